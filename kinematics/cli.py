@@ -1,0 +1,85 @@
+"""`kinematics`: check robot configs and run the published trajectory demo."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from kinematics.fk import FKResult, Verdict
+from kinematics.paper import PAPER_ROBOT, perturbed_guesses, published_trajectory
+from kinematics.robot import Robot
+from kinematics.yamlconfig import ConfigError
+
+console = Console()
+
+
+def _load_robot(path: Path) -> Robot:
+    try:
+        return Robot.from_yaml(path)
+    except ConfigError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """Robot model and forward kinematics of the cable-climbing squad (numpy only)."""
+
+
+@main.command()
+@click.argument("robot_yaml", type=click.Path(path_type=Path))
+def check(robot_yaml: Path) -> None:
+    """Validate a robot config (configs/robot/*.yaml) and print its content hash."""
+    robot = _load_robot(robot_yaml)
+    console.print(f"[green]ok[/green] {robot_yaml}: robot [bold]{robot.config.name}[/bold]")
+    console.print(f"content hash {robot.content_hash}")
+
+
+@main.command()
+@click.option("--robot", "robot_yaml", type=click.Path(path_type=Path), default=PAPER_ROBOT, show_default=True,
+              help="Robot config with a nominal configuration.")
+@click.option("--points", default=50, show_default=True, type=click.IntRange(2, 100_000),
+              help="Points along the published trajectory.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the initial guesses.")
+def demo(robot_yaml: Path, points: int, seed: int) -> None:
+    """Solve FK along the published trajectory: refinement from guesses within 2 cm / 5 deg,
+    against the published baseline (Gauss-Newton from random starts)."""
+    robot = _load_robot(robot_yaml)
+    try:
+        config = robot.nominal_configuration()
+    except ValueError as exc:
+        raise click.ClickException(f"{robot_yaml}: {exc}") from None
+    truth = published_trajectory(points)
+    lengths = robot.inverse(truth, config)
+    rng = np.random.default_rng(seed)
+    refined = robot.forward(lengths, config, perturbed_guesses(truth, rng))
+    baseline = robot.forward_random_start(lengths, config, seed=seed)
+    tf = robot.tension_factor(truth, config)
+
+    table = Table(title=f"FK along the published trajectory ({robot.config.name}), |pose error| in m / rad")
+    for column in ("t", "x cm", "y cm", "TF", "refinement", "baseline"):
+        table.add_column(column, justify="right")
+    t = np.linspace(0.0, 50.0, points)
+    for i in range(points):
+        table.add_row(
+            f"{t[i]:.1f}", f"{truth[i, 0] * 100:.2f}", f"{truth[i, 1] * 100:.2f}", f"{tf[i]:.3f}",
+            _outcome(refined, i, truth[i]), _outcome(baseline, i, truth[i]),
+        )
+    console.print(table)
+    outside = int(np.sum(~(tf > 0)))
+    console.print(f"{points - outside}/{points} points inside the wrench-closure workspace (TF > 0)")
+    for name, result in (("refinement", refined), ("baseline  ", baseline)):
+        ok = result.converged
+        position = np.abs(result.poses[ok, :2] - truth[ok, :2]).max(initial=0.0)
+        angle = np.abs(result.poses[ok, 2] - truth[ok, 2]).max(initial=0.0)
+        console.print(f"{name}: {ok.sum()}/{points} converged, max error {position:.1e} m, {angle:.1e} rad; {result.counts()}")
+
+
+def _outcome(result: FKResult, i: int, truth: np.ndarray) -> str:
+    """The pose error where converged, else the verdict, in red."""
+    if result.verdict[i] == Verdict.CONVERGED:
+        return f"[green]{np.abs(result.poses[i] - truth).max():.1e}[/green]"
+    return f"[red]{Verdict(result.verdict[i]).name.lower()}[/red]"

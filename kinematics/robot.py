@@ -1,0 +1,219 @@
+"""The planar cable robot: inverse kinematics, Jacobian, structure matrix and workspace.
+
+Shapes: poses (N, 3) as (x, y, phi); configurations (N, 6) as (u1..u4, alpha, beta), or one
+(6,) configuration shared by all N poses; lengths (N, 4). SI units, radians.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from kinematics.robot_config import RobotConfig, load_robot_config
+
+SINGULAR_TENSION_SCALE = 1e-12
+
+
+class Robot:
+    """Geometry of one robot, with vectorised kinematics over batches of poses."""
+
+    def __init__(self, config: RobotConfig) -> None:
+        self.config = config
+        base = np.zeros((4, 2))
+        angle = np.zeros(4, dtype=int)
+        for column, name in ((0, "alpha"), (1, "beta")):
+            cable = config.stay_cables[name]
+            for anchor in cable.anchors:
+                base[anchor - 1] = cable.base_m
+                angle[anchor - 1] = column
+        self.base = base
+        self.angle_column = angle
+        self.attachments = np.asarray(config.attachments_m, dtype=float)
+        self.length_limits = config.cable_length_m
+        self.u_limits = config.u_m
+        self.alpha_limits = _radians(config.alpha_deg)
+        self.beta_limits = _radians(config.beta_deg)
+        self.phi_limits = _radians(config.phi_deg)
+        self.platform_radius = float(np.max(np.linalg.norm(self.attachments, axis=1)))
+        self.base_list = [tuple(p) for p in base.tolist()]
+        self.angle_column_list = angle.tolist()
+        self.attachments_list = [tuple(p) for p in self.attachments.tolist()]
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "Robot":
+        """Load and validate `configs/robot/*.yaml`; raises ConfigError naming file and key."""
+        return cls(load_robot_config(path))
+
+    @property
+    def content_hash(self) -> str:
+        return self.config.content_hash
+
+    def nominal_configuration(self) -> np.ndarray:
+        """The config's nominal (u1..u4, alpha, beta) in metres and radians, shape (6,)."""
+        nominal = self.config.nominal
+        if nominal is None:
+            raise ValueError(f"robot {self.config.name!r} has no nominal configuration")
+        return np.array([*nominal.u_m, np.radians(nominal.alpha_deg), np.radians(nominal.beta_deg)])
+
+    def anchors(self, configs: np.ndarray) -> np.ndarray:
+        """Anchor points A_i(u_i) in {g}, shape (N, 4, 2)."""
+        configs = as_configs(configs, None)
+        ax, ay = self._anchor_xy(configs)
+        return np.stack([ax, ay], axis=-1)
+
+    def _anchor_xy(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        theta = configs[:, 4:6][:, self.angle_column]
+        u = configs[:, :4]
+        return self.base[:, 0] - u * np.cos(theta), self.base[:, 1] + u * np.sin(theta)
+
+    def cable_vectors(self, poses: np.ndarray, configs: np.ndarray):
+        """v_i = A_i - p - R(phi) B_i and R(phi) B_i, each as (x, y) arrays of shape (N, 4)."""
+        ax, ay = self._anchor_xy(configs)
+        c = np.cos(poses[:, 2:3])
+        s = np.sin(poses[:, 2:3])
+        bx, by = self.attachments[:, 0], self.attachments[:, 1]
+        rbx = c * bx - s * by
+        rby = s * bx + c * by
+        vx = ax - poses[:, 0:1] - rbx
+        vy = ay - poses[:, 1:2] - rby
+        return vx, vy, rbx, rby
+
+    def inverse(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
+        """Cable lengths l_i = ||A_i - p - R(phi) B_i||, shape (N, 4). Closed form, unique."""
+        poses = as_poses(poses)
+        vx, vy, _, _ = self.cable_vectors(poses, as_configs(configs, len(poses)))
+        return np.sqrt(vx * vx + vy * vy)
+
+    def jacobian(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
+        """d l_i / d (x, y, phi), shape (N, 4, 3); equals -W^T (W the structure matrix)."""
+        poses = as_poses(poses)
+        jx, jy, jp = length_jacobian(*self.cable_vectors(poses, as_configs(configs, len(poses))))[1:]
+        return np.stack([jx, jy, jp], axis=-1)
+
+    def structure_matrix(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
+        """W, shape (N, 3, 4): column i is the unit cable direction e_i and the moment B_i^g x e_i."""
+        return -np.swapaxes(self.jacobian(poses, configs), 1, 2)
+
+    def tension_factor(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
+        """TF = min(n)/max(n) of the null vector n of W, shape (N,).
+
+        In (0, 1] inside the wrench-closure workspace, <= 0 outside it (mixed signs), NaN where
+        W has rank below 3 (no unique null vector).
+        """
+        w = self.structure_matrix(poses, configs)
+        n = null_vector(w)
+        scale = np.max(np.abs(n), axis=1)
+        sign = np.sign(np.take_along_axis(n, np.argmax(np.abs(n), axis=1)[:, None], axis=1))
+        n = n * sign
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tf = n.min(axis=1) / n.max(axis=1)
+        return np.where(scale > SINGULAR_TENSION_SCALE, tf, np.nan)
+
+    def in_workspace(
+        self, poses: np.ndarray, configs: np.ndarray, min_tension_factor: float = 0.0, min_cable_m: float | None = None
+    ) -> np.ndarray:
+        """Inside the WCW with TF > min_tension_factor, inside the pose bounds, and every cable
+        within its length limits (raised to `min_cable_m` when given), shape (N,)."""
+        poses = as_poses(poses)
+        configs = as_configs(configs, len(poses))
+        tf = self.tension_factor(poses, configs)
+        lengths = self.inverse(poses, configs)
+        shortest = self.length_limits[0] if min_cable_m is None else max(self.length_limits[0], min_cable_m)
+        lo, hi = self.pose_bounds(configs)
+        return (
+            (np.nan_to_num(tf, nan=-1.0) > max(min_tension_factor, 0.0))
+            & np.all((lengths >= shortest) & (lengths <= self.length_limits[1]), axis=1)
+            & np.all((poses >= lo) & (poses <= hi), axis=1)
+        )
+
+    def pose_bounds(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Box that holds every pose the platform can take: the anchors' bounding box grown by
+        the platform radius, and the configured phi limits. Each (N, 3)."""
+        configs = as_configs(configs, None)
+        ax, ay = self._anchor_xy(configs)
+        r = self.platform_radius
+        lo = np.stack([ax.min(axis=1) - r, ay.min(axis=1) - r, np.full(len(configs), self.phi_limits[0])], axis=1)
+        hi = np.stack([ax.max(axis=1) + r, ay.max(axis=1) + r, np.full(len(configs), self.phi_limits[1])], axis=1)
+        return lo, hi
+
+    def valid_configurations(self, configs: np.ndarray) -> np.ndarray:
+        """Finite and within the configured limits of u, alpha and beta, shape (N,)."""
+        configs = as_configs(configs, None)
+        u, alpha, beta = configs[:, :4], configs[:, 4], configs[:, 5]
+        with np.errstate(invalid="ignore"):
+            return (
+                np.all(np.isfinite(configs), axis=1)
+                & np.all((u >= self.u_limits[0]) & (u <= self.u_limits[1]), axis=1)
+                & (alpha >= self.alpha_limits[0]) & (alpha <= self.alpha_limits[1])
+                & (beta >= self.beta_limits[0]) & (beta <= self.beta_limits[1])
+            )
+
+    def valid_lengths(self, lengths: np.ndarray) -> np.ndarray:
+        """Finite and within the cable-length limits, shape (N,)."""
+        with np.errstate(invalid="ignore"):
+            return np.all(
+                np.isfinite(lengths) & (lengths >= self.length_limits[0]) & (lengths <= self.length_limits[1]), axis=1
+            )
+
+    def forward(self, lengths, configs, initial, **options):
+        """FK refinement (Levenberg-Marquardt within the pose bounds) from initial guesses; see `kinematics.fk.refine`."""
+        from kinematics.fk import refine
+
+        return refine(self, lengths, configs, initial, **options)
+
+    def forward_random_start(self, lengths, configs, seed: int = 0, **options):
+        """Baseline FK: Gauss-Newton from one random guess per sample; see `kinematics.fk.random_start`."""
+        from kinematics.fk import random_start
+
+        return random_start(self, lengths, configs, seed=seed, **options)
+
+
+def length_jacobian(vx, vy, rbx, rby):
+    """Cable lengths and their derivatives by x, y and phi, each (N, 4), from `cable_vectors`."""
+    lengths = np.sqrt(vx * vx + vy * vy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = 1.0 / lengths
+        return lengths, -vx * inv, -vy * inv, (rby * vx - rbx * vy) * inv
+
+
+def null_vector(w: np.ndarray) -> np.ndarray:
+    """The generalised cross product of the rows of W (N, 3, 4): W n = 0, shape (N, 4)."""
+    c = [w[:, :, i] for i in range(4)]
+
+    def det(a, b, d):
+        return np.einsum("ni,ni->n", a, np.cross(b, d))
+
+    return np.stack([det(c[1], c[2], c[3]), -det(c[0], c[2], c[3]), det(c[0], c[1], c[3]), -det(c[0], c[1], c[2])], axis=1)
+
+
+def as_poses(poses: np.ndarray) -> np.ndarray:
+    """Validate the shape of a batch of poses, (N, 3)."""
+    return _as_batch(poses, 3, "poses (x, y, phi)")
+
+
+def as_lengths(lengths: np.ndarray) -> np.ndarray:
+    """Validate the shape of a batch of cable lengths, (N, 4)."""
+    return _as_batch(lengths, 4, "lengths (l1..l4)")
+
+
+def as_configs(configs: np.ndarray, n: int | None) -> np.ndarray:
+    """Validate configurations, (N, 6) or one (6,) broadcast to n rows."""
+    configs = np.asarray(configs, dtype=float)
+    if configs.ndim == 1 and configs.shape == (6,):
+        return np.broadcast_to(configs, (1 if n is None else n, 6))
+    configs = _as_batch(configs, 6, "configurations (u1..u4, alpha, beta)")
+    if n is not None and len(configs) != n:
+        raise ValueError(f"configurations: expected {n} rows (one per sample) or a single (6,) row, got {len(configs)}")
+    return configs
+
+
+def _as_batch(values: np.ndarray, width: int, what: str) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 2 or values.shape[1] != width:
+        raise ValueError(f"{what}: expected an array of shape (N, {width}), got shape {values.shape}")
+    return values
+
+
+def _radians(interval_deg: tuple[float, float]) -> tuple[float, float]:
+    return tuple(float(np.radians(v)) for v in interval_deg)

@@ -1,0 +1,95 @@
+"""Pose sampling inside the wrench-closure workspace (WCW) of a configuration."""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+
+from kinematics.robot import Robot, as_configs
+
+OVERSAMPLE = 16
+MAX_ROUNDS = 400
+
+
+def grid_poses(
+    robot: Robot,
+    config: np.ndarray,
+    step_m: float = 0.005,
+    step_deg: float = 0.5,
+    min_tension_factor: float = 0.0,
+    min_cable_m: float | None = None,
+) -> np.ndarray:
+    """Every pose of a regular grid (multiples of the steps) inside the workspace of one
+    configuration (6,), as in the published data set (0.5 cm, 0.5 deg). Shape (M, 3)."""
+    return np.concatenate(
+        list(iter_grid_poses(robot, config, step_m, step_deg, min_tension_factor, min_cable_m)) or [np.empty((0, 3))]
+    )
+
+
+def iter_grid_poses(
+    robot: Robot,
+    config: np.ndarray,
+    step_m: float = 0.005,
+    step_deg: float = 0.5,
+    min_tension_factor: float = 0.0,
+    min_cable_m: float | None = None,
+) -> Iterator[np.ndarray]:
+    """`grid_poses` one phi slice at a time, so memory stays flat for fine grids."""
+    config = np.asarray(config, dtype=float)
+    if config.shape != (6,):
+        raise ValueError(f"config: expected one configuration of shape (6,), got shape {config.shape}")
+    if not (step_m > 0 and step_deg > 0):
+        raise ValueError(f"grid steps must be positive, got step_m={step_m}, step_deg={step_deg}")
+    lo, hi = robot.pose_bounds(config)
+    xs = _multiples(lo[0, 0], hi[0, 0], step_m)
+    ys = _multiples(lo[0, 1], hi[0, 1], step_m)
+    phis = np.radians(_multiples(np.degrees(lo[0, 2]), np.degrees(hi[0, 2]), step_deg))
+    gx, gy = (g.ravel() for g in np.meshgrid(xs, ys, indexing="ij"))
+    for phi in phis:
+        poses = np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
+        yield poses[robot.in_workspace(poses, config, min_tension_factor, min_cable_m)]
+
+
+def random_poses(
+    robot: Robot,
+    configs: np.ndarray,
+    seed: int | np.random.Generator = 0,
+    count: int | None = None,
+    min_tension_factor: float = 0.0,
+    min_cable_m: float | None = None,
+) -> np.ndarray:
+    """One pose drawn uniformly from the workspace of each configuration (N, 6), or `count`
+    poses for one configuration (6,). Rejection sampling from the pose bounds; raises
+    ValueError naming the configurations whose workspace looks empty."""
+    configs = np.asarray(configs, dtype=float)
+    if configs.ndim == 1:
+        if count is None:
+            raise ValueError("random_poses: give `count` when sampling one configuration")
+        configs = np.broadcast_to(configs, (count, 6))
+    configs = as_configs(configs, None)
+    rng = np.random.default_rng(seed)
+    lo, hi = robot.pose_bounds(configs)
+    poses = np.full((len(configs), 3), np.nan)
+    pending = np.arange(len(configs))
+    for _ in range(MAX_ROUNDS):
+        if not pending.size:
+            return poses
+        rows = np.repeat(pending, OVERSAMPLE)
+        candidates = rng.uniform(lo[rows], hi[rows])
+        inside = robot.in_workspace(candidates, configs[rows], min_tension_factor, min_cable_m)
+        hit = inside.reshape(-1, OVERSAMPLE)
+        found = hit.any(axis=1)
+        first = np.argmax(hit, axis=1)
+        chosen = candidates.reshape(-1, OVERSAMPLE, 3)[np.flatnonzero(found), first[found]]
+        poses[pending[found]] = chosen
+        pending = pending[~found]
+    raise ValueError(
+        f"no pose found inside the workspace for {pending.size} configuration(s) after "
+        f"{MAX_ROUNDS * OVERSAMPLE} draws each (first: row {pending[0]}); the workspace may be empty"
+    )
+
+
+def _multiples(lo: float, hi: float, step: float) -> np.ndarray:
+    """Multiples of step within [lo, hi], so grids line up across configurations."""
+    return step * np.arange(np.ceil(lo / step - 1e-9), np.floor(hi / step + 1e-9) + 1)

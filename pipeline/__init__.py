@@ -1,0 +1,1 @@
+"""Versioned datasets from field logs and inverse-kinematics simulation, and geometry calibration."""

@@ -1,0 +1,1 @@
+"""The cascaded estimator over logs, audited in Rerun."""

@@ -1,0 +1,1 @@
+"""Lightning training of the pose network, model artifacts, registry and scheduled retraining."""
