@@ -1,0 +1,3 @@
+from kinematics.cli import main
+
+main()

@@ -1,0 +1,138 @@
+"""Scalar twin of `kinematics.lm.levenberg_marquardt` for one sample, in plain floats.
+
+At N = 1 numpy's per-call overhead dominates, and the control loop solves one sample per
+tick, so this runs the same iteration and verdict rules with `math` (tests hold the two equal).
+"""
+
+from __future__ import annotations
+
+import math
+
+from kinematics.lm import (
+    CONVERGED, EPS, INVALID_INPUT, LAMBDA_MAX, LAMBDA_START, LEFT_WORKSPACE, NOT_CONVERGED, SINGULAR,
+    SINGULAR_TOL, STEP_TOL,
+)
+from kinematics.robot import Robot
+
+
+def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol: float, max_iter: int):
+    """One sample: returns (final iterate [x, y, phi], RMS residual, iterations, verdict code)."""
+    l = [float(v) for v in lengths]
+    q = [float(v) for v in config]
+    x = [float(v) for v in initial]
+    lmin, lmax = robot.length_limits
+    if not (all(lmin <= v <= lmax for v in l) and valid_config(robot, q) and all(map(math.isfinite, x))):
+        return x, math.nan, 0, INVALID_INPUT
+    geometry = Geometry(robot, q, l)
+    lo, hi = geometry.lo, geometry.hi
+    x = [min(max(v, a), b) for v, a, b in zip(x, lo, hi)]
+    cost, normal = geometry.normal_equations(x)
+    floor = 4.0 * (8.0 * EPS * max(l)) ** 2
+    lam = LAMBDA_START
+    stationary = False
+    iterations = 0
+    while iterations < max_iter:
+        iterations += 1
+        step = solve(normal, lam)
+        if all(map(math.isfinite, step)):
+            candidate = [min(max(v - d, a), b) for v, d, a, b in zip(x, step, lo, hi)]
+            cost_c, normal_c = geometry.normal_equations(candidate)
+            better = cost_c < cost
+            small = max(abs(c - v) for c, v in zip(candidate, x)) <= STEP_TOL
+        else:
+            better = small = False
+            cost_c = math.inf
+        done = (small and (not better or lam <= 1.0)) or min(cost_c, cost) <= floor
+        if better:
+            x, cost, normal = candidate, cost_c, normal_c
+            lam = max(lam * 0.1, EPS)
+        else:
+            lam *= 10.0
+        if done or lam > LAMBDA_MAX:
+            stationary = True
+            break
+    residual = math.sqrt(cost / 4.0)
+    a, b, c, d, e, f = normal[:6]
+    s = 1.0 / robot.platform_radius
+    if not min_eigenvalue(a, b, c * s, d, e * s, f * s * s) >= SINGULAR_TOL:
+        verdict = SINGULAR
+    elif stationary and residual <= residual_tol:
+        verdict = CONVERGED
+    elif stationary and any(v <= p or v >= u for v, p, u in zip(x, lo, hi)):
+        verdict = LEFT_WORKSPACE
+    else:
+        verdict = NOT_CONVERGED
+    return x, residual, iterations, verdict
+
+
+def solve(normal, lam):
+    """Scalar twin of `kinematics.lm.solve_normal`."""
+    a, b, c, d, e, f, g0, g1, g2 = normal
+    damp = 1.0 + lam
+    a, d, f = a * damp, d * damp, f * damp
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    if det == 0.0 or not math.isfinite(det):
+        return (math.nan, math.nan, math.nan)
+    return ((ca * g0 + cb * g1 + cc * g2) / det, (cb * g0 + cd * g1 + ce * g2) / det, (cc * g0 + ce * g1 + cf * g2) / det)
+
+
+def min_eigenvalue(a, b, c, d, e, f) -> float:
+    """Scalar twin of `kinematics.lm.symmetric3_min_eigenvalue`."""
+    q = (a + d + f) / 3.0
+    p1 = b * b + c * c + e * e
+    p = math.sqrt(((a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2.0 * p1) / 6.0)
+    if not p > 0:
+        return q
+    ba, bd, bf, bb, bc, be = (a - q) / p, (d - q) / p, (f - q) / p, b / p, c / p, e / p
+    half_det = (ba * (bd * bf - be * be) - bb * (bb * bf - be * bc) + bc * (bb * be - bd * bc)) / 2.0
+    return q + 2.0 * p * math.cos(math.acos(min(max(half_det, -1.0), 1.0)) / 3.0 + 2.0 * math.pi / 3.0)
+
+
+def valid_config(robot: Robot, q: list[float]) -> bool:
+    """Scalar twin of `Robot.valid_configurations` (NaN fails every comparison)."""
+    (ulo, uhi), (alo, ahi), (blo, bhi) = robot.u_limits, robot.alpha_limits, robot.beta_limits
+    return all(ulo <= u <= uhi for u in q[:4]) and alo <= q[4] <= ahi and blo <= q[5] <= bhi
+
+
+class Geometry:
+    """One sample's anchors, attachments, measured lengths and pose bounds, in plain floats."""
+
+    def __init__(self, robot: Robot, q: list[float], lengths: list[float]) -> None:
+        trig = ((math.cos(q[4]), math.sin(q[4])), (math.cos(q[5]), math.sin(q[5])))
+        anchors = []
+        for (sx, sy), column, u in zip(robot.base_list, robot.angle_column_list, q[:4]):
+            cos_t, sin_t = trig[column]
+            anchors.append((sx - u * cos_t, sy + u * sin_t))
+        self.cables = [(ax, ay, bx, by, m) for (ax, ay), (bx, by), m in zip(anchors, robot.attachments_list, lengths)]
+        r = robot.platform_radius
+        xs, ys = [a[0] for a in anchors], [a[1] for a in anchors]
+        self.lo = [min(xs) - r, min(ys) - r, robot.phi_limits[0]]
+        self.hi = [max(xs) + r, max(ys) + r, robot.phi_limits[1]]
+
+    def normal_equations(self, pose):
+        """Squared residual and (J^T J upper triangle a, b, c, d, e, f; J^T r) at `pose`."""
+        x, y, phi = pose
+        cos_p, sin_p = math.cos(phi), math.sin(phi)
+        a = b = c = d = e = f = g0 = g1 = g2 = cost = 0.0
+        for ax, ay, bx, by, measured in self.cables:
+            rbx = cos_p * bx - sin_p * by
+            rby = sin_p * bx + cos_p * by
+            vx = ax - x - rbx
+            vy = ay - y - rby
+            length = math.sqrt(vx * vx + vy * vy)
+            inv = 1.0 / length if length > 0.0 else math.inf
+            jx, jy, jp = -vx * inv, -vy * inv, (rby * vx - rbx * vy) * inv
+            res = length - measured
+            a += jx * jx
+            b += jx * jy
+            c += jx * jp
+            d += jy * jy
+            e += jy * jp
+            f += jp * jp
+            g0 += jx * res
+            g1 += jy * res
+            g2 += jp * res
+            cost += res * res
+        return cost, (a, b, c, d, e, f, g0, g1, g2)

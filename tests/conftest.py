@@ -1,0 +1,44 @@
+"""Shared fixtures: the published robot and random samples around its configuration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kinematics.robot import Robot
+from kinematics.workspace import random_poses
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_YAML = ROOT / "configs" / "robot" / "paper-table3.yaml"
+
+
+@pytest.fixture(scope="session")
+def robot() -> Robot:
+    return Robot.from_yaml(PAPER_YAML)
+
+
+def random_configs(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Configurations around the published one, as the squad sees while it climbs: each u_i
+    within 0.25 m of it, alpha 28..38 deg, beta 40..50 deg."""
+    nominal = robot.nominal_configuration()
+    u = np.clip(nominal[:4] + rng.uniform(-0.25, 0.25, (n, 4)), 0.0, None)
+    alpha = np.radians(rng.uniform(28.0, 38.0, n))
+    beta = np.radians(rng.uniform(40.0, 50.0, n))
+    return np.column_stack([u, alpha, beta])
+
+
+def random_samples(robot: Robot, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """n (poses, configs) pairs, each pose uniform in its configuration's WCW, cables >= 5 cm."""
+    rng = np.random.default_rng(seed)
+    configs = random_configs(robot, n, rng)
+    return random_poses(robot, configs, seed=rng, min_cable_m=0.05), configs
+
+
+def perturb(poses: np.ndarray, rng: np.random.Generator, metres: float = 0.02, degrees: float = 5.0) -> np.ndarray:
+    """Initial guesses within `metres` and `degrees` of each pose."""
+    n = len(poses)
+    return poses + np.column_stack(
+        [rng.uniform(-metres, metres, (n, 2)), np.radians(rng.uniform(-degrees, degrees, n))]
+    )
