@@ -13,6 +13,7 @@ NaN in `poses` (the last iterate stays in `iterates` for diagnosis).
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from enum import IntEnum
@@ -37,6 +38,7 @@ class Verdict(IntEnum):
 
 
 RETRIED = (Verdict.NOT_CONVERGED, Verdict.LEFT_WORKSPACE)
+SCALAR_RETRIES_BELOW = 64
 
 
 @dataclass(frozen=True)
@@ -109,57 +111,94 @@ def random_start(
     residual = np.full(len(x), np.nan)
     iterations = np.zeros(len(x), dtype=np.int64)
     verdict = np.full(len(x), Verdict.INVALID_INPUT, dtype=np.int8)
-    l, q = lengths[valid], configs[valid]
-    xv, iterations[valid], stationary = lm.gauss_newton(robot, l, q, start[valid], max_iter)
-    xv[:, 2] = np.angle(np.exp(1j * xv[:, 2]))
-    x[valid] = xv
+    l, anchors = np.ascontiguousarray(lengths[valid].T), robot.anchor_xy(configs[valid])
+    xv, iterations[valid], stationary = lm.gauss_newton(robot, l, anchors, np.ascontiguousarray(start[valid].T), max_iter)
+    xv[2] = np.angle(np.exp(1j * xv[2]))
+    x[valid] = xv.T
+    with np.errstate(over="ignore", invalid="ignore"):
+        cost, normal = lm.evaluate(robot, xv, anchors, l)
     verdict[valid], residual[valid] = lm.verdicts(
-        robot, xv, l, q, stationary, lo[valid], hi[valid], residual_tol, bounded=False
+        robot, xv, cost, normal, stationary, lo[valid].T, hi[valid].T, residual_tol, bounded=False
     )
     return _result(x, residual, iterations, verdict)
 
 
+@functools.lru_cache(maxsize=16)
 def retry_offsets(radius_m: float, radius_deg: float) -> np.ndarray:
     """The 26 neighbours of a guess on a 3x3x3 grid of the given radius, nearest first."""
     if radius_m == 0 and radius_deg == 0:
         return np.empty((0, 3))
     steps = itertools.product((0.0, -1.0, 1.0), repeat=3)
-    offsets = sorted((s for s in steps if any(s)), key=lambda s: sum(map(abs, s)))
-    return np.array(offsets) * [radius_m, radius_m, np.radians(radius_deg)]
+    offsets = np.array(sorted((s for s in steps if any(s)), key=lambda s: sum(map(abs, s))))
+    offsets = offsets * [radius_m, radius_m, np.radians(radius_deg)]
+    offsets.flags.writeable = False
+    return offsets
 
 
 def _refine_batch(robot, lengths, configs, initial, residual_tol, max_iter, offsets) -> FKResult:
-    lo, hi = robot.pose_bounds(configs)
     valid = _valid_inputs(robot, lengths, configs, initial)
-    x = np.where(np.isfinite(initial), initial, np.nan)
+    x = np.full(initial.shape, np.nan)
     residual = np.full(len(x), np.nan)
     iterations = np.zeros(len(x), dtype=np.int64)
     verdict = np.full(len(x), Verdict.INVALID_INPUT, dtype=np.int8)
     todo = np.flatnonzero(valid)
-    for offset in (np.zeros(3), *offsets):
-        xs, its, stationary = lm.levenberg_marquardt(
-            robot, lengths[todo], configs[todo], initial[todo] + offset, lo[todo], hi[todo], max_iter
+    ax, ay = robot.anchor_xy(configs[todo])
+    lo, hi = robot.bounds_of_anchors((ax, ay))
+    l, start = np.ascontiguousarray(lengths[todo].T), np.ascontiguousarray(initial[todo].T)
+    pending = np.arange(todo.size)
+    for k, offset in enumerate((np.zeros(3), *offsets)):
+        if k and pending.size <= SCALAR_RETRIES_BELOW:
+            _retry_one_by_one(robot, todo[pending], lengths, configs, initial, residual_tol, max_iter, offsets[k - 1:],
+                              x, residual, iterations, verdict)
+            break
+        xs, its, stationary, cost, normal = lm.levenberg_marquardt(
+            robot, l[:, pending], (ax[:, pending], ay[:, pending]), start[:, pending] + offset[:, None],
+            lo[:, pending], hi[:, pending], max_iter,
         )
-        v, res = lm.verdicts(robot, xs, lengths[todo], configs[todo], stationary, lo[todo], hi[todo], residual_tol, bounded=True)
-        first = verdict[todo] == Verdict.INVALID_INPUT
-        take = first | (v == Verdict.CONVERGED)
-        x[todo[take]], residual[todo[take]], verdict[todo[take]] = xs[take], res[take], v[take]
-        iterations[todo] += its
-        todo = todo[np.isin(verdict[todo], RETRIED)]
-        if not todo.size:
+        v, res = lm.verdicts(robot, xs, cost, normal, stationary, lo[:, pending], hi[:, pending], residual_tol, bounded=True)
+        rows = todo[pending]
+        take = (verdict[rows] == Verdict.INVALID_INPUT) | (v == Verdict.CONVERGED)
+        x[rows[take]], residual[rows[take]], verdict[rows[take]] = xs[:, take].T, res[take], v[take]
+        iterations[rows] += its
+        pending = pending[np.isin(verdict[rows], RETRIED)]
+        if not pending.size:
             break
     return _result(x, residual, iterations, verdict)
 
 
+def _retry_one_by_one(robot, rows, lengths, configs, initial, residual_tol, max_iter, offsets,
+                      x, residual, iterations, verdict) -> None:
+    """Retries of a few samples on the scalar path, where numpy's per-call cost would dominate."""
+    for row in rows:
+        xs, res, its, v = _retries_one(robot, lengths[row], configs[row], initial[row], residual_tol, max_iter, offsets)
+        iterations[row] += its
+        if v == Verdict.CONVERGED:
+            x[row], residual[row], verdict[row] = xs, res, v
+
+
+def _retries_one(robot, lengths, config, initial, residual_tol, max_iter, offsets):
+    """The first converged solve from initial + each offset in turn, with the iterations spent;
+    the last attempt's outcome when none converges."""
+    spent = 0
+    x, residual, verdict = None, np.nan, Verdict.NOT_CONVERGED
+    for offset in offsets:
+        x, residual, its, verdict = levenberg_marquardt_one(robot, lengths, config, initial + offset, residual_tol, max_iter)
+        spent += its
+        if verdict == Verdict.CONVERGED:
+            break
+    return x, residual, spent, verdict
+
+
 def _refine_one(robot, lengths, config, initial, residual_tol, max_iter, offsets) -> FKResult:
     x, residual, iterations, verdict = levenberg_marquardt_one(robot, lengths, config, initial, residual_tol, max_iter)
-    for offset in offsets if verdict in RETRIED else ():
-        xs, res, its, v = levenberg_marquardt_one(robot, lengths, config, initial + offset, residual_tol, max_iter)
+    if verdict in RETRIED and len(offsets):
+        xs, res, its, v = _retries_one(robot, lengths, config, initial, residual_tol, max_iter, offsets)
         iterations += its
         if v == Verdict.CONVERGED:
             x, residual, verdict = xs, res, v
-            break
-    return _result(np.array([x]), np.array([residual]), np.array([iterations]), np.array([verdict], dtype=np.int8))
+    iterate = np.array([x])
+    pose = iterate if verdict == Verdict.CONVERGED else np.full((1, 3), np.nan)
+    return FKResult(pose, iterate, np.array([residual]), np.array([iterations]), np.array([verdict], dtype=np.int8))
 
 
 def _valid_inputs(robot: Robot, lengths, configs, initial) -> np.ndarray:

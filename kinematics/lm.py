@@ -1,5 +1,9 @@
 """Vectorised least-squares iterations for FK over batches (numpy): Levenberg-Marquardt within
-pose bounds, undamped Gauss-Newton, and the verdict rules both share with the scalar twin."""
+pose bounds, undamped Gauss-Newton, and the verdict rules both share with the scalar twin.
+
+Arrays here are component-major: poses and bounds (3, N), per-cable values (4, N), so each
+numpy operation runs over long contiguous rows (short inner axes are several times slower).
+"""
 
 from __future__ import annotations
 
@@ -9,128 +13,147 @@ from kinematics.robot import Robot, length_jacobian
 
 EPS = np.finfo(float).eps
 STEP_TOL = 1e-12
-LAMBDA_START = 1e-3
+LAMBDA_START = 1e-5
 LAMBDA_MAX = 1e12
 SINGULAR_TOL = 1e-8
+# Relative length error that rounding in the geometry (anchors, rotation, norm) can leave.
+ROUNDING = 64.0 * EPS
 
 CONVERGED, NOT_CONVERGED, SINGULAR, LEFT_WORKSPACE, INVALID_INPUT = range(5)
 
 
-def levenberg_marquardt(robot: Robot, lengths, configs, initial, lo, hi, max_iter: int):
-    """Marquardt-scaled LM from `initial`, each iterate clipped to [lo, hi]; samples stop when a
-    step no longer moves them (stationary), when the lengths are matched to rounding, or at
-    max_iter. Returns final iterates (N, 3), iteration counts and the stationary mask."""
+def levenberg_marquardt(robot: Robot, lengths, anchors, initial, lo, hi, max_iter: int):
+    """Marquardt-scaled LM from `initial` (3, N), each iterate clipped to [lo, hi]; samples
+    stop when a step no longer moves them (stationary), when the lengths (4, N) are matched to
+    rounding, or at max_iter. `anchors` come from `Robot.anchor_xy`. Returns final iterates
+    (3, N), iteration counts, the stationary mask, and the squared residual (N,) and normal
+    equations (9, N) at the final iterates."""
     x = np.clip(initial, lo, hi)
-    stationary = np.zeros(len(x), dtype=bool)
-    iterations = np.zeros(len(x), dtype=np.int64)
-    idx = np.arange(len(x))
-    xa, la, ca, loa, hia = x.copy(), lengths, configs, lo, hi
-    r, jx, jy, jp = residuals(robot, xa, ca, la)
-    cost = np.sum(r * r, axis=1)
-    floor = cost_floor(la)
-    lam = np.full(len(idx), LAMBDA_START)
+    n = x.shape[1]
+    stationary = np.zeros(n, dtype=bool)
+    iterations = np.zeros(n, dtype=np.int64)
+    cost, normal = evaluate(robot, x, anchors, lengths)
+    out_cost, out_normal = cost.copy(), normal.copy()
+    # Per-sample state of the samples still iterating (sample axis last); compacted whenever some finish.
+    state = [np.arange(n), x.copy(), lengths, *anchors, lo, hi, cost, normal, cost_floor(lengths), np.full(n, LAMBDA_START)]
     for _ in range(max_iter):
+        idx, xa, la, ax, ay, loa, hia, cost, normal, floor, lam = state
         if not idx.size:
             break
-        candidate = np.clip(xa - solve_normal(jx, jy, jp, r, lam), loa, hia)
-        rc, jxc, jyc, jpc = residuals(robot, candidate, ca, la)
-        cost_c = np.sum(rc * rc, axis=1)
+        candidate = np.clip(xa - solve(normal, lam, free_variables(xa, loa, hia, normal[6:])), loa, hia)
+        cost_c, normal_c = evaluate(robot, candidate, (ax, ay), la)
         better = cost_c < cost
-        small = np.max(np.abs(candidate - xa), axis=1) <= STEP_TOL
+        moved = np.abs(candidate - xa)
+        small = (moved[0] <= STEP_TOL) & (moved[1] <= STEP_TOL) & (moved[2] <= STEP_TOL)
         done = (small & (~better | (lam <= 1.0))) | (np.minimum(cost_c, cost) <= floor)
-        xa[better], r[better], cost[better] = candidate[better], rc[better], cost_c[better]
-        jx[better], jy[better], jp[better] = jxc[better], jyc[better], jpc[better]
-        lam = np.where(better, np.maximum(lam * 0.1, EPS), lam * 10.0)
+        if not better.all():
+            worse = ~better
+            for new, old in ((candidate, xa), (cost_c, cost), (normal_c, normal)):
+                np.copyto(new, old, where=worse)
+        state[1], state[7], state[8] = candidate, cost_c, normal_c
+        state[-1] = np.where(better, np.maximum(lam * 0.1, EPS), lam * 10.0)
         iterations[idx] += 1
-        done |= lam > LAMBDA_MAX
-        x[idx] = xa
-        stationary[idx[done]] = True
-        keep = ~done
-        idx, xa, la, ca, loa, hia = idx[keep], xa[keep], la[keep], ca[keep], loa[keep], hia[keep]
-        r, jx, jy, jp, cost, floor, lam = r[keep], jx[keep], jy[keep], jp[keep], cost[keep], floor[keep], lam[keep]
-    return x, iterations, stationary
+        done |= state[-1] > LAMBDA_MAX
+        if done.any():
+            rows = idx[done]
+            x[:, rows], out_cost[rows], out_normal[:, rows] = candidate[:, done], cost_c[done], normal_c[:, done]
+            stationary[rows] = True
+            state = [a[..., ~done] for a in state]
+    idx, xa, cost, normal = state[0], state[1], state[7], state[8]
+    if idx.size == n:
+        return xa, iterations, stationary, cost, normal
+    x[:, idx], out_cost[idx], out_normal[:, idx] = xa, cost, normal
+    return x, iterations, stationary, out_cost, out_normal
 
 
-def gauss_newton(robot: Robot, lengths, configs, initial, max_iter: int):
-    """Undamped, unbounded Gauss-Newton (the published baseline); stops when a step is below
-    STEP_TOL (stationary) or not finite (singular normal equations)."""
+def gauss_newton(robot: Robot, lengths, anchors, initial, max_iter: int):
+    """Undamped, unbounded Gauss-Newton (the published baseline) from `initial` (3, N); stops
+    when a step is below STEP_TOL (stationary) or not finite (singular normal equations)."""
     x = initial.copy()
-    stationary = np.zeros(len(x), dtype=bool)
-    iterations = np.zeros(len(x), dtype=np.int64)
-    active = np.arange(len(x))
+    stationary = np.zeros(x.shape[1], dtype=bool)
+    iterations = np.zeros(x.shape[1], dtype=np.int64)
+    active = np.arange(x.shape[1])
+    ax, ay = anchors
     for _ in range(max_iter):
         if not active.size:
             break
         with np.errstate(over="ignore", invalid="ignore"):
-            r, jx, jy, jp = residuals(robot, x[active], configs[active], lengths[active])
-            step = solve_normal(jx, jy, jp, r, 0.0)
-        moved = x[active] - step
-        blown = ~np.all(np.isfinite(moved), axis=1)
-        x[active[~blown]] = moved[~blown]
+            step = solve(evaluate(robot, x[:, active], (ax[:, active], ay[:, active]), lengths[:, active])[1], 0.0, None)
+        moved = x[:, active] - step
+        blown = ~np.all(np.isfinite(moved), axis=0)
+        x[:, active[~blown]] = moved[:, ~blown]
         iterations[active] += 1
-        small = np.max(np.abs(step), axis=1) <= STEP_TOL
+        small = np.all(np.abs(step) <= STEP_TOL, axis=0)
         stationary[active[small]] = True
         active = active[~(small | blown)]
     return x, iterations, stationary
 
 
-def verdicts(robot: Robot, x, lengths, configs, stationary, lo, hi, residual_tol: float, *, bounded: bool):
-    """Verdict codes and RMS residuals from final iterates of valid samples.
+def verdicts(robot: Robot, x, cost, normal, stationary, lo, hi, residual_tol: float, *, bounded: bool):
+    """Verdict codes and RMS residuals from final iterates (3, N) of valid samples, with their
+    squared residuals and normal equations (as `evaluate` returns them).
 
-    CONVERGED: stationary, RMS residual <= residual_tol, Jacobian of full rank (and, for the
-    unbounded baseline, inside the bounds). SINGULAR overrides everything: the lengths do not
-    pin the pose down. LEFT_WORKSPACE: a bounded solve stuck on the bounds with a residual, or
-    an unbounded one that ended outside them.
+    CONVERGED: stationary, RMS residual <= residual_tol, Jacobian of full rank. SINGULAR
+    overrides everything: the lengths do not pin the pose down. LEFT_WORKSPACE: a bounded
+    solve stuck on the bounds with a residual, or an unbounded one that ended outside them.
     """
-    r, jx, jy, jp = residuals(robot, x, configs, lengths)
-    residual = np.sqrt(np.mean(r * r, axis=1))
-    singular = ~(smallest_scaled_eigenvalue(jx, jy, jp, robot.platform_radius) >= SINGULAR_TOL)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):
+        residual = np.sqrt(cost / 4.0)
+        singular = ~(smallest_scaled_eigenvalue(normal, robot.platform_radius) >= SINGULAR_TOL)
         matched = stationary & (residual <= residual_tol)
-    verdict = np.full(len(x), NOT_CONVERGED, dtype=np.int8)
+    verdict = np.full(x.shape[1], NOT_CONVERGED, dtype=np.int8)
+    verdict[matched] = CONVERGED
     if bounded:
-        verdict[matched] = CONVERGED
-        verdict[stationary & ~matched & np.any((x <= lo) | (x >= hi), axis=1)] = LEFT_WORKSPACE
+        verdict[stationary & ~matched & np.any((x <= lo) | (x >= hi), axis=0)] = LEFT_WORKSPACE
     else:
-        verdict[matched] = CONVERGED
-        verdict[np.any((x < lo) | (x > hi), axis=1)] = LEFT_WORKSPACE
+        verdict[np.any((x < lo) | (x > hi), axis=0)] = LEFT_WORKSPACE
     verdict[singular] = SINGULAR
     return verdict, residual
 
 
-def residuals(robot: Robot, poses, configs, lengths):
-    """Residuals l(k) - l_measured and the Jacobian columns, each (N, 4)."""
-    model, jx, jy, jp = length_jacobian(*robot.cable_vectors(poses, configs))
-    return model - lengths, jx, jy, jp
+def evaluate(robot: Robot, poses, anchors, lengths):
+    """Squared residual ||l(k) - l_measured||^2 (N,) and the normal equations (9, N): J^T J's
+    upper triangle a, b, c, d, e, f and the gradient J^T r, at poses (3, N)."""
+    model, jx, jy, jp = length_jacobian(*robot.cable_vectors(poses, anchors))
+    r = model - lengths
+    return _dot(r, r), np.stack([*_gram(jx, jy, jp), _dot(jx, r), _dot(jy, r), _dot(jp, r)])
 
 
 def cost_floor(lengths: np.ndarray) -> np.ndarray:
-    """Squared residual below which the lengths are matched to rounding error."""
-    return 4.0 * (8.0 * EPS * np.max(lengths, axis=-1)) ** 2
+    """Squared residual below which the lengths (4, N) are matched to rounding error."""
+    return 4.0 * (ROUNDING * np.max(lengths, axis=0)) ** 2
 
 
-def solve_normal(jx, jy, jp, r, lam) -> np.ndarray:
-    """Step d of (J^T J + lam diag(J^T J)) d = J^T r by a closed-form 3x3 solve, (N, 3)."""
+def free_variables(x, lo, hi, gradient):
+    """(3, N) masks, 0 where a variable sits on a bound and descent would push it out: those
+    are held fixed, so the step solves the reduced problem (projected Newton)."""
+    g = np.stack(gradient)
+    return np.where(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)), 0.0, 1.0)
+
+
+def solve(normal, lam, free) -> np.ndarray:
+    """Step d of (J^T J + lam diag(J^T J)) d = J^T r over the free variables (all when `free`
+    is None), by a closed-form 3x3 solve, (3, N)."""
+    a, b, c, d, e, f, g0, g1, g2 = normal
     damp = 1.0 + lam
-    a, b, c, d, e, f = _gram(jx, jy, jp)
     a, d, f = a * damp, d * damp, f * damp
-    g0, g1, g2 = np.sum(jx * r, axis=1), np.sum(jy * r, axis=1), np.sum(jp * r, axis=1)
+    if free is not None:
+        fx, fy, fp = free
+        b, c, e = b * fx * fy, c * fx * fp, e * fy * fp
+        g0, g1, g2 = g0 * fx, g1 * fy, g2 * fp
     ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
     cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         inv_det = 1.0 / (a * ca + b * cb + c * cc)
-        return np.stack(
-            [(ca * g0 + cb * g1 + cc * g2) * inv_det, (cb * g0 + cd * g1 + ce * g2) * inv_det,
-             (cc * g0 + ce * g1 + cf * g2) * inv_det],
-            axis=1,
-        )
+        return np.stack([(ca * g0 + cb * g1 + cc * g2) * inv_det, (cb * g0 + cd * g1 + ce * g2) * inv_det,
+                         (cc * g0 + ce * g1 + cf * g2) * inv_det])
 
 
-def smallest_scaled_eigenvalue(jx, jy, jp, radius: float) -> np.ndarray:
+def smallest_scaled_eigenvalue(normal, radius: float) -> np.ndarray:
     """Smallest eigenvalue of J^T J with the phi column in metres of platform radius, so all
     three columns are dimensionless; its square root is J's smallest singular value."""
-    a, b, c, d, e, f = _gram(jx, jy, jp / radius)
-    return symmetric3_min_eigenvalue(a, b, c, d, e, f)
+    a, b, c, d, e, f = normal[:6]
+    return symmetric3_min_eigenvalue(a, b, c / radius, d, e / radius, f / radius**2)
 
 
 def symmetric3_min_eigenvalue(a, b, c, d, e, f):
@@ -147,5 +170,9 @@ def symmetric3_min_eigenvalue(a, b, c, d, e, f):
 
 def _gram(jx, jy, jp):
     """Upper triangle (a, b, c, d, e, f) of J^T J."""
-    return (np.sum(jx * jx, axis=1), np.sum(jx * jy, axis=1), np.sum(jx * jp, axis=1),
-            np.sum(jy * jy, axis=1), np.sum(jy * jp, axis=1), np.sum(jp * jp, axis=1))
+    return _dot(jx, jx), _dot(jx, jy), _dot(jx, jp), _dot(jy, jy), _dot(jy, jp), _dot(jp, jp)
+
+
+def _dot(u, v):
+    """Per-sample dot products over the cables of two (4, N) arrays."""
+    return np.einsum("ij,ij->j", u, v)

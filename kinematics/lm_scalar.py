@@ -9,36 +9,38 @@ from __future__ import annotations
 import math
 
 from kinematics.lm import (
-    CONVERGED, EPS, INVALID_INPUT, LAMBDA_MAX, LAMBDA_START, LEFT_WORKSPACE, NOT_CONVERGED, SINGULAR,
+    CONVERGED, EPS, INVALID_INPUT, ROUNDING, LAMBDA_MAX, LAMBDA_START, LEFT_WORKSPACE, NOT_CONVERGED, SINGULAR,
     SINGULAR_TOL, STEP_TOL,
 )
 from kinematics.robot import Robot
 
 
 def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol: float, max_iter: int):
-    """One sample: returns (final iterate [x, y, phi], RMS residual, iterations, verdict code)."""
-    l = [float(v) for v in lengths]
-    q = [float(v) for v in config]
-    x = [float(v) for v in initial]
+    """One sample, arrays (4,), (6,), (3,): returns (final iterate [x, y, phi], RMS residual, iterations, verdict code)."""
+    l, q, x = lengths.tolist(), config.tolist(), initial.tolist()
     lmin, lmax = robot.length_limits
     if not (all(lmin <= v <= lmax for v in l) and valid_config(robot, q) and all(map(math.isfinite, x))):
-        return x, math.nan, 0, INVALID_INPUT
+        return [math.nan, math.nan, math.nan], math.nan, 0, INVALID_INPUT
     geometry = Geometry(robot, q, l)
     lo, hi = geometry.lo, geometry.hi
     x = [min(max(v, a), b) for v, a, b in zip(x, lo, hi)]
     cost, normal = geometry.normal_equations(x)
-    floor = 4.0 * (8.0 * EPS * max(l)) ** 2
+    floor = 4.0 * (ROUNDING * max(l)) ** 2
     lam = LAMBDA_START
     stationary = False
     iterations = 0
     while iterations < max_iter:
         iterations += 1
-        step = solve(normal, lam)
-        if all(map(math.isfinite, step)):
-            candidate = [min(max(v - d, a), b) for v, d, a, b in zip(x, step, lo, hi)]
+        free = free_variables(x, lo, hi, normal[6:]) if on_bound(x, lo, hi) else ALL_FREE
+        s0, s1, s2 = solve(normal, lam, free)
+        if math.isfinite(s0) and math.isfinite(s1) and math.isfinite(s2):
+            candidate = [x[0] - s0, x[1] - s1, x[2] - s2]
+            if on_bound(candidate, lo, hi):
+                candidate = [min(max(v, p), u) for v, p, u in zip(candidate, lo, hi)]
             cost_c, normal_c = geometry.normal_equations(candidate)
             better = cost_c < cost
-            small = max(abs(c - v) for c, v in zip(candidate, x)) <= STEP_TOL
+            small = (abs(candidate[0] - x[0]) <= STEP_TOL and abs(candidate[1] - x[1]) <= STEP_TOL
+                     and abs(candidate[2] - x[2]) <= STEP_TOL)
         else:
             better = small = False
             cost_c = math.inf
@@ -58,18 +60,34 @@ def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol
         verdict = SINGULAR
     elif stationary and residual <= residual_tol:
         verdict = CONVERGED
-    elif stationary and any(v <= p or v >= u for v, p, u in zip(x, lo, hi)):
+    elif stationary and on_bound(x, lo, hi):
         verdict = LEFT_WORKSPACE
     else:
         verdict = NOT_CONVERGED
     return x, residual, iterations, verdict
 
 
-def solve(normal, lam):
-    """Scalar twin of `kinematics.lm.solve_normal`."""
+ALL_FREE = (1.0, 1.0, 1.0)
+
+
+def on_bound(x, lo, hi) -> bool:
+    """Whether any coordinate is on or beyond its bound."""
+    return not (lo[0] < x[0] < hi[0] and lo[1] < x[1] < hi[1] and lo[2] < x[2] < hi[2])
+
+
+def free_variables(x, lo, hi, gradient):
+    """Scalar twin of `kinematics.lm.free_variables`."""
+    return [0.0 if (v <= p and g > 0) or (v >= u and g < 0) else 1.0 for v, p, u, g in zip(x, lo, hi, gradient)]
+
+
+def solve(normal, lam, free):
+    """Scalar twin of `kinematics.lm.solve`."""
     a, b, c, d, e, f, g0, g1, g2 = normal
+    fx, fy, fp = free
     damp = 1.0 + lam
     a, d, f = a * damp, d * damp, f * damp
+    b, c, e = b * fx * fy, c * fx * fp, e * fy * fp
+    g0, g1, g2 = g0 * fx, g1 * fy, g2 * fp
     ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
     cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
     det = a * ca + b * cb + c * cc
@@ -115,13 +133,14 @@ class Geometry:
         """Squared residual and (J^T J upper triangle a, b, c, d, e, f; J^T r) at `pose`."""
         x, y, phi = pose
         cos_p, sin_p = math.cos(phi), math.sin(phi)
+        sqrt = math.sqrt
         a = b = c = d = e = f = g0 = g1 = g2 = cost = 0.0
         for ax, ay, bx, by, measured in self.cables:
             rbx = cos_p * bx - sin_p * by
             rby = sin_p * bx + cos_p * by
             vx = ax - x - rbx
             vy = ay - y - rby
-            length = math.sqrt(vx * vx + vy * vy)
+            length = sqrt(vx * vx + vy * vy)
             inv = 1.0 / length if length > 0.0 else math.inf
             jx, jy, jp = -vx * inv, -vy * inv, (rby * vx - rbx * vy) * inv
             res = length - measured

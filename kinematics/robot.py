@@ -58,38 +58,19 @@ class Robot:
 
     def anchors(self, configs: np.ndarray) -> np.ndarray:
         """Anchor points A_i(u_i) in {g}, shape (N, 4, 2)."""
-        configs = as_configs(configs, None)
-        ax, ay = self._anchor_xy(configs)
-        return np.stack([ax, ay], axis=-1)
-
-    def _anchor_xy(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        theta = configs[:, 4:6][:, self.angle_column]
-        u = configs[:, :4]
-        return self.base[:, 0] - u * np.cos(theta), self.base[:, 1] + u * np.sin(theta)
-
-    def cable_vectors(self, poses: np.ndarray, configs: np.ndarray):
-        """v_i = A_i - p - R(phi) B_i and R(phi) B_i, each as (x, y) arrays of shape (N, 4)."""
-        ax, ay = self._anchor_xy(configs)
-        c = np.cos(poses[:, 2:3])
-        s = np.sin(poses[:, 2:3])
-        bx, by = self.attachments[:, 0], self.attachments[:, 1]
-        rbx = c * bx - s * by
-        rby = s * bx + c * by
-        vx = ax - poses[:, 0:1] - rbx
-        vy = ay - poses[:, 1:2] - rby
-        return vx, vy, rbx, rby
+        ax, ay = self.anchor_xy(as_configs(configs, None))
+        return np.stack([ax.T, ay.T], axis=-1)
 
     def inverse(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
         """Cable lengths l_i = ||A_i - p - R(phi) B_i||, shape (N, 4). Closed form, unique."""
         poses = as_poses(poses)
-        vx, vy, _, _ = self.cable_vectors(poses, as_configs(configs, len(poses)))
-        return np.sqrt(vx * vx + vy * vy)
+        vx, vy, _, _ = self.cable_vectors(poses.T, self.anchor_xy(as_configs(configs, len(poses))))
+        return np.sqrt(vx * vx + vy * vy).T
 
     def jacobian(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
         """d l_i / d (x, y, phi), shape (N, 4, 3); equals -W^T (W the structure matrix)."""
-        poses = as_poses(poses)
-        jx, jy, jp = length_jacobian(*self.cable_vectors(poses, as_configs(configs, len(poses))))[1:]
-        return np.stack([jx, jy, jp], axis=-1)
+        _, jx, jy, jp = self._length_jacobian(poses, configs)
+        return np.stack([jx.T, jy.T, jp.T], axis=-1)
 
     def structure_matrix(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
         """W, shape (N, 3, 4): column i is the unit cable direction e_i and the moment B_i^g x e_i."""
@@ -101,14 +82,8 @@ class Robot:
         In (0, 1] inside the wrench-closure workspace, <= 0 outside it (mixed signs), NaN where
         W has rank below 3 (no unique null vector).
         """
-        w = self.structure_matrix(poses, configs)
-        n = null_vector(w)
-        scale = np.max(np.abs(n), axis=1)
-        sign = np.sign(np.take_along_axis(n, np.argmax(np.abs(n), axis=1)[:, None], axis=1))
-        n = n * sign
-        with np.errstate(invalid="ignore", divide="ignore"):
-            tf = n.min(axis=1) / n.max(axis=1)
-        return np.where(scale > SINGULAR_TENSION_SCALE, tf, np.nan)
+        _, jx, jy, jp = self._length_jacobian(poses, configs)
+        return tension_factor(jx, jy, jp)
 
     def in_workspace(
         self, poses: np.ndarray, configs: np.ndarray, min_tension_factor: float = 0.0, min_cable_m: float | None = None
@@ -116,26 +91,59 @@ class Robot:
         """Inside the WCW with TF > min_tension_factor, inside the pose bounds, and every cable
         within its length limits (raised to `min_cable_m` when given), shape (N,)."""
         poses = as_poses(poses)
-        configs = as_configs(configs, len(poses))
-        tf = self.tension_factor(poses, configs)
-        lengths = self.inverse(poses, configs)
+        anchors = self.anchor_xy(as_configs(configs, len(poses)))
+        lengths, jx, jy, jp = length_jacobian(*self.cable_vectors(poses.T, anchors))
         shortest = self.length_limits[0] if min_cable_m is None else max(self.length_limits[0], min_cable_m)
-        lo, hi = self.pose_bounds(configs)
-        return (
-            (np.nan_to_num(tf, nan=-1.0) > max(min_tension_factor, 0.0))
-            & np.all((lengths >= shortest) & (lengths <= self.length_limits[1]), axis=1)
-            & np.all((poses >= lo) & (poses <= hi), axis=1)
-        )
+        lo, hi = self.bounds_of_anchors(anchors)
+        with np.errstate(invalid="ignore"):
+            return (
+                (tension_factor(jx, jy, jp) > max(min_tension_factor, 0.0))
+                & np.all((lengths >= shortest) & (lengths <= self.length_limits[1]), axis=0)
+                & np.all((poses.T >= lo) & (poses.T <= hi), axis=0)
+            )
 
     def pose_bounds(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Box that holds every pose the platform can take: the anchors' bounding box grown by
         the platform radius, and the configured phi limits. Each (N, 3)."""
-        configs = as_configs(configs, None)
-        ax, ay = self._anchor_xy(configs)
+        lo, hi = self.bounds_of_anchors(self.anchor_xy(as_configs(configs, None)))
+        return lo.T, hi.T
+
+    def anchor_xy(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Anchor coordinates x and y, cable-major (4, N) each, for validated configurations (N, 6).
+
+        The batch kernels keep cables (and pose components) on the first axis so that every
+        operation runs over long contiguous rows of N samples.
+        """
+        u = configs[:, :4].T
+        angles = configs[:, 4:6].T
+        column = self.angle_column
+        return self.base[:, :1] - u * np.cos(angles)[column], self.base[:, 1:] + u * np.sin(angles)[column]
+
+    def cable_vectors(self, poses: np.ndarray, anchors: tuple[np.ndarray, np.ndarray]):
+        """v_i = A_i - p - R(phi) B_i and R(phi) B_i as (x, y) pairs, cable-major (4, N), from
+        component-major poses (3, N) and `anchor_xy`."""
+        ax, ay = anchors
+        c = np.cos(poses[2])
+        s = np.sin(poses[2])
+        bx, by = self.attachments[:, :1], self.attachments[:, 1:]
+        rbx = bx * c - by * s
+        rby = bx * s + by * c
+        vx = ax - poses[0] - rbx
+        vy = ay - poses[1] - rby
+        return vx, vy, rbx, rby
+
+    def bounds_of_anchors(self, anchors: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """`pose_bounds`, component-major (3, N), from `anchor_xy`."""
+        ax, ay = anchors
         r = self.platform_radius
-        lo = np.stack([ax.min(axis=1) - r, ay.min(axis=1) - r, np.full(len(configs), self.phi_limits[0])], axis=1)
-        hi = np.stack([ax.max(axis=1) + r, ay.max(axis=1) + r, np.full(len(configs), self.phi_limits[1])], axis=1)
+        n = ax.shape[1]
+        lo = np.stack([ax.min(axis=0) - r, ay.min(axis=0) - r, np.full(n, self.phi_limits[0])])
+        hi = np.stack([ax.max(axis=0) + r, ay.max(axis=0) + r, np.full(n, self.phi_limits[1])])
         return lo, hi
+
+    def _length_jacobian(self, poses: np.ndarray, configs: np.ndarray):
+        poses = as_poses(poses)
+        return length_jacobian(*self.cable_vectors(poses.T, self.anchor_xy(as_configs(configs, len(poses)))))
 
     def valid_configurations(self, configs: np.ndarray) -> np.ndarray:
         """Finite and within the configured limits of u, alpha and beta, shape (N,)."""
@@ -170,21 +178,30 @@ class Robot:
 
 
 def length_jacobian(vx, vy, rbx, rby):
-    """Cable lengths and their derivatives by x, y and phi, each (N, 4), from `cable_vectors`."""
+    """Cable lengths and their derivatives by x, y and phi, cable-major (4, N), from `cable_vectors`."""
     lengths = np.sqrt(vx * vx + vy * vy)
     with np.errstate(invalid="ignore", divide="ignore"):
-        inv = 1.0 / lengths
-        return lengths, -vx * inv, -vy * inv, (rby * vx - rbx * vy) * inv
+        minus_inv = -1.0 / lengths
+        return lengths, vx * minus_inv, vy * minus_inv, (rbx * vy - rby * vx) * minus_inv
 
 
-def null_vector(w: np.ndarray) -> np.ndarray:
-    """The generalised cross product of the rows of W (N, 3, 4): W n = 0, shape (N, 4)."""
-    c = [w[:, :, i] for i in range(4)]
+def tension_factor(jx, jy, jp) -> np.ndarray:
+    """TF from the cable-major Jacobian columns (4, N): the null vector of W = -J^T is the
+    generalised cross product of J^T's columns, normalised so its largest entry is positive."""
+    cols = [(jx[i], jy[i], jp[i]) for i in range(4)]
 
-    def det(a, b, d):
-        return np.einsum("ni,ni->n", a, np.cross(b, d))
+    def det(a, b, c):
+        return a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
 
-    return np.stack([det(c[1], c[2], c[3]), -det(c[0], c[2], c[3]), det(c[0], c[1], c[3]), -det(c[0], c[1], c[2])], axis=1)
+    n = np.stack([det(cols[1], cols[2], cols[3]), -det(cols[0], cols[2], cols[3]),
+                  det(cols[0], cols[1], cols[3]), -det(cols[0], cols[1], cols[2])])
+    largest = np.max(n, axis=0)
+    smallest = np.min(n, axis=0)
+    flip = -smallest > largest
+    top = np.where(flip, -smallest, largest)
+    bottom = np.where(flip, -largest, smallest)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(top > SINGULAR_TENSION_SCALE, bottom / top, np.nan)
 
 
 def as_poses(poses: np.ndarray) -> np.ndarray:

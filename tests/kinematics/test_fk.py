@@ -104,17 +104,14 @@ def test_lengths_no_pose_can_produce_are_not_converged(robot, samples):
     assert np.all(result.residual > 1e-9)
 
 
-def test_a_pose_beyond_the_bounds_is_never_converged(robot, samples):
+def test_a_pose_beyond_the_bounds_is_reported_as_left_workspace(robot, samples):
     poses, configs, _ = (a[:50].copy() for a in samples)
     beyond = poses.copy()
     beyond[:, 2] = np.radians(91.0)  # phi just outside the configured [-90, 90] deg
     result = robot.forward(robot.inverse(beyond, configs), configs, beyond)
-    assert not np.any(result.converged) and np.all(np.isnan(result.poses))
-    left = result.verdict == Verdict.LEFT_WORKSPACE
-    # The projected iteration creeps along an active bound; those that stop there say so.
-    assert set(np.unique(result.verdict[~left])) <= {Verdict.NOT_CONVERGED}
-    assert np.allclose(result.iterates[left, 2], np.radians(90.0), rtol=0, atol=1e-15)
-    assert left.any()
+    assert np.all(result.verdict == Verdict.LEFT_WORKSPACE)
+    assert np.all(np.isnan(result.poses))
+    assert np.allclose(result.iterates[:, 2], np.radians(90.0), rtol=0, atol=1e-15)
     far = beyond.copy()
     far[:, 2] = np.radians(150.0)
     elsewhere = robot.forward(robot.inverse(far, configs), configs, poses)

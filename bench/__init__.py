@@ -1,0 +1,1 @@
+"""Benchmarks: each runs the project and a baseline in one process and reports the ratio."""

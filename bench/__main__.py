@@ -1,0 +1,54 @@
+"""`python -m bench`: run every benchmark on one core and rewrite BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import datetime  # noqa: E402
+import platform  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from bench import kinematics_bench  # noqa: E402
+
+SUITES = {"kinematics": kinematics_bench.run}
+REPORT = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
+
+
+def main() -> None:
+    console = Console()
+    rows = []
+    for name, run in SUITES.items():
+        with console.status(f"running {name} benchmarks"):
+            rows += run()
+    table = Table(title="Benchmarks (one core)")
+    for column in ("benchmark", "ours", "baseline", "ratio", "goal", "met"):
+        table.add_column(column)
+    lines = [
+        "# Benchmarks",
+        "",
+        "Written by `make bench` (`python -m bench`); every figure is measured against its baseline in the same run, "
+        f"on one core (thread pools pinned to 1). Last run: {datetime.date.today()}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, Python {platform.python_version()}.",
+        "",
+        "| benchmark | ours | baseline | ratio | goal | met |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        ratio = f"{row.ratio:.1f}x"
+        met = "yes" if row.met else "NO"
+        table.add_row(row.name, row.ours, row.baseline, ratio, row.goal, met)
+        lines.append(f"| {row.name} | {row.ours} | {row.baseline} | {ratio} | {row.goal} | {met} |")
+    lines += ["", (Path(__file__).parent / "NOTES.md").read_text().strip(), ""]
+    console.print(table)
+    REPORT.write_text("\n".join(lines))
+    console.print(f"wrote {REPORT}")
+
+
+if __name__ == "__main__":
+    main()
