@@ -217,8 +217,8 @@ def as_lengths(lengths: np.ndarray) -> np.ndarray:
 def as_configs(configs: np.ndarray, n: int | None) -> np.ndarray:
     """Validate configurations, (N, 6) or one (6,) broadcast to n rows."""
     configs = np.asarray(configs, dtype=float)
-    if configs.ndim == 1 and configs.shape == (6,):
-        return np.broadcast_to(configs, (1 if n is None else n, 6))
+    if configs.shape == (6,):
+        return configs[None] if n in (None, 1) else np.broadcast_to(configs, (n, 6))
     configs = _as_batch(configs, 6, "configurations (u1..u4, alpha, beta)")
     if n is not None and len(configs) != n:
         raise ValueError(f"configurations: expected {n} rows (one per sample) or a single (6,) row, got {len(configs)}")

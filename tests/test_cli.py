@@ -1,0 +1,45 @@
+"""The console commands, run as a user runs them: real subprocesses."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent  # the console scripts installed beside this interpreter
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("command", ["kinematics", "recorder", "pipeline", "training", "replay"])
+def test_every_console_command_explains_itself(command):
+    result = run(command, "--help")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"Usage: {command}")
+
+
+def test_demo_solves_the_published_trajectory():
+    result = run("kinematics", "demo", "--points", "20")
+    assert result.returncode == 0, result.stderr
+    refined = re.search(r"refinement: (\d+)/20 converged, max error (\S+) m, (\S+) rad", result.stdout)
+    assert refined, result.stdout
+    assert int(refined.group(1)) == 20
+    assert float(refined.group(2)) < 1e-9 and float(refined.group(3)) < 1e-9
+    baseline = re.search(r"baseline\s*: (\d+)/20 converged", result.stdout)
+    assert baseline and 0 < int(baseline.group(1)) <= 20
+
+
+def test_demo_refuses_a_robot_without_a_nominal_configuration(tmp_path):
+    source = Path(__file__).resolve().parent.parent / "configs" / "robot" / "paper-table3.yaml"
+    text = source.read_text()
+    path = tmp_path / "no-nominal.yaml"
+    path.write_text(text[: text.index("nominal:")])
+    result = run("kinematics", "demo", "--robot", str(path))
+    assert result.returncode == 1
+    assert "has no nominal configuration" in result.stderr
+    assert "Traceback" not in result.stderr
