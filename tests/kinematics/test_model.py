@@ -23,11 +23,16 @@ def reference_lengths(robot, pose, config):
     return np.array(out)
 
 
-def test_inverse_matches_the_published_formula(robot):
-    rng = np.random.default_rng(3)
-    configs = random_configs(robot, 200, rng)
+def poses_in_bounds(robot, n, seed):
+    """Random configurations and poses uniform in their bounds, inside the WCW or not."""
+    rng = np.random.default_rng(seed)
+    configs = random_configs(robot, n, rng)
     lo, hi = robot.pose_bounds(configs)
-    poses = rng.uniform(lo, hi)
+    return rng.uniform(lo, hi), configs
+
+
+def test_inverse_matches_the_published_formula(robot):
+    poses, configs = poses_in_bounds(robot, 200, seed=3)
     lengths = robot.inverse(poses, configs)
     expected = np.array([reference_lengths(robot, p, q) for p, q in zip(poses, configs)])
     assert np.allclose(lengths, expected, rtol=1e-14, atol=1e-15)
@@ -63,10 +68,7 @@ def test_jacobian_matches_central_differences(robot):
 
 
 def test_structure_matrix_null_vector_and_tension_factor(robot):
-    rng = np.random.default_rng(6)
-    configs = random_configs(robot, 300, rng)
-    lo, hi = robot.pose_bounds(configs)
-    poses = rng.uniform(lo, hi)
+    poses, configs = poses_in_bounds(robot, 300, seed=6)
     w = robot.structure_matrix(poses, configs)
     assert np.allclose(np.linalg.norm(w[:, :2, :], axis=1), 1.0, rtol=1e-14)
     tf = robot.tension_factor(poses, configs)
@@ -79,10 +81,7 @@ def test_structure_matrix_null_vector_and_tension_factor(robot):
 
 
 def test_workspace_membership_follows_tension_factor_and_limits(robot):
-    rng = np.random.default_rng(7)
-    configs = random_configs(robot, 2000, rng)
-    lo, hi = robot.pose_bounds(configs)
-    poses = rng.uniform(lo, hi)
+    poses, configs = poses_in_bounds(robot, 2000, seed=7)
     tf = robot.tension_factor(poses, configs)
     lengths = robot.inverse(poses, configs)
     inside = robot.in_workspace(poses, configs, min_tension_factor=0.1, min_cable_m=0.05)
