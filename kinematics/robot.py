@@ -7,10 +7,14 @@ Shapes: poses (N, 3) as (x, y, phi); configurations (N, 6) as (u1..u4, alpha, be
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from kinematics.robot_config import RobotConfig, load_robot_config
+
+if TYPE_CHECKING:
+    from kinematics.fk import FKResult
 
 SINGULAR_TENSION_SCALE = 1e-12
 
@@ -164,13 +168,13 @@ class Robot:
                 np.isfinite(lengths) & (lengths >= self.length_limits[0]) & (lengths <= self.length_limits[1]), axis=1
             )
 
-    def forward(self, lengths, configs, initial, **options):
+    def forward(self, lengths: np.ndarray, configs: np.ndarray, initial: np.ndarray, **options) -> "FKResult":
         """FK refinement (Levenberg-Marquardt within the pose bounds) from initial guesses; see `kinematics.fk.refine`."""
         from kinematics.fk import refine
 
         return refine(self, lengths, configs, initial, **options)
 
-    def forward_random_start(self, lengths, configs, seed: int = 0, **options):
+    def forward_random_start(self, lengths: np.ndarray, configs: np.ndarray, seed: int = 0, **options) -> "FKResult":
         """Baseline FK: Gauss-Newton from one random guess per sample; see `kinematics.fk.random_start`."""
         from kinematics.fk import random_start
 
