@@ -1,8 +1,180 @@
-"""`recorder` console command; its subcommands arrive with the issue that builds this package."""
+"""`recorder`: simulate the robot side, record field runs to MCAP, inspect and recover logs."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
 
 import click
+from rich.console import Console
+from rich.table import Table
+
+from kinematics.paper import PAPER_ROBOT
+from kinematics.robot import Robot
+from kinematics.yamlconfig import ConfigError
+from recorder.calibration import Calibration
+from recorder.info import describe
+from recorder.ingest import Ingest
+from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
+from recorder.record import Listen, Recorder, default_stem
+from recorder.salvage import salvage, write_salvage
+from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
+from recorder.wire import Kind
+
+console = Console(stderr=True)
+VERSION = "0.1.0"
+
+
+def _robot(path: Path) -> Robot:
+    try:
+        return Robot.from_yaml(path)
+    except ConfigError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise click.BadParameter(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
     """Encoder streams from the robot into crash-safe MCAP logs, and the log reader other packages use."""
+
+
+@main.command()
+@click.option("--to", "target", default="127.0.0.1:7400", show_default=True, help="HOST:PORT of the recorder.")
+@click.option("--transport", type=click.Choice(["udp", "tcp"]), default="udp", show_default=True)
+@click.option("--trajectory", type=click.Choice(TRAJECTORIES), default="line", show_default=True,
+              help="line: the published one; zigzag: across it between the cables; walk: random, anchors climbing.")
+@click.option("--duration", default=10.0, show_default=True, help="Seconds of run.")
+@click.option("--speed", default=1.0, show_default=True, help="Times real time; 0 sends as fast as possible.")
+@click.option("--robot", "robot_yaml", type=click.Path(path_type=Path), default=PAPER_ROBOT, show_default=True)
+@click.option("--encoder-rate", default=DEFAULT_RATES[Kind.ANCHOR], show_default=True, help="Hz per anchor base.")
+@click.option("--inclinometer-rate", default=DEFAULT_RATES[Kind.INCLINOMETER], show_default=True, help="Hz per inclinometer.")
+@click.option("--tracker-rate", default=DEFAULT_RATES[Kind.TRACKER], show_default=True, help="Hz of the reference tracker; 0: no tracker.")
+@click.option("--clean", is_flag=True, help="No imperfections at all (each can also be set below).")
+@click.option("--noise-ticks", type=float, help=f"Encoder noise std [{Imperfections.noise_ticks}].")
+@click.option("--bias-ticks", type=float, help=f"Encoder bias std [{Imperfections.bias_ticks}].")
+@click.option("--clock-offset-ms", type=float, help=f"Clock offsets within +- [{Imperfections.clock_offset_ms}].")
+@click.option("--clock-drift-ppm", type=float, help=f"Clock drifts within +- [{Imperfections.clock_drift_ppm}].")
+@click.option("--loss", type=float, help=f"Frame loss probability [{Imperfections.loss}].")
+@click.option("--burst", type=float, help=f"Probability a loss burst starts [{Imperfections.burst}].")
+@click.option("--reorder", type=float, help=f"Reordering probability [{Imperfections.reorder}].")
+@click.option("--duplicate", type=float, help=f"Duplication probability [{Imperfections.duplicate}].")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--truth", type=click.Path(path_type=Path), help="Write the true poses and configurations (.npz).")
+def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder_rate, inclinometer_rate, tracker_rate,
+             clean, seed, truth, **overrides) -> None:
+    """Play the robot side of a field run: every source's frames, with imperfections, sent to a recorder."""
+    robot = _robot(robot_yaml)
+    chosen = {k: v for k, v in overrides.items() if v is not None}
+    imperfections = Imperfections(**{**(vars(CLEAN) if clean else {}), **chosen})
+    rates = {Kind.ANCHOR: encoder_rate, Kind.INCLINOMETER: inclinometer_rate, Kind.TRACKER: tracker_rate}
+    motion = make_truth(robot, trajectory, duration, seed)
+    frames = schedule(robot, motion, imperfections, rates, seed, time.time_ns())
+    if truth:
+        motion.save(truth)
+        console.print(f"truth written to {truth}")
+    console.print(f"sending {len(frames)} frames ({trajectory}, {duration:g} s) to {transport}://{target}")
+    try:
+        sent = send(frames, _address(target), transport, speed)
+    except OSError as exc:
+        raise click.ClickException(f"cannot send to {transport}://{target}: {exc.strerror or exc}") from None
+    console.print(f"sent {sent} frames")
+
+
+@main.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("logs"), show_default=True, help="Folder for the logs.")
+@click.option("--robot", "robot_yaml", type=click.Path(path_type=Path), default=PAPER_ROBOT, show_default=True)
+@click.option("--bind", default="127.0.0.1", show_default=True, help="Interface to listen on (another one only when asked).")
+@click.option("--udp-port", type=int, default=7400, show_default=True, help="UDP port; -1 disables, 0 picks a free one.")
+@click.option("--tcp-port", type=int, default=-1, show_default=True, help="TCP port; -1 disables, 0 picks a free one.")
+@click.option("--bridge", default="", help="Bridge id, kept in the log's metadata.")
+@click.option("--cables", default="", help="Stay cable ids, e.g. 'C12,C13'.")
+@click.option("--note", default="", help="Operator note.")
+@click.option("--duration", type=float, help="Stop after this many seconds (default: until Ctrl-C or SIGTERM).")
+@click.option("--split-size-mb", type=float, default=0, show_default=True, help="Start a new file past this size (0: never).")
+@click.option("--split-duration", type=float, default=0, show_default=True, help="Start a new file past this many seconds (0: never).")
+@click.option("--status/--no-status", default=True, show_default=True, help="Live status line on the terminal.")
+def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, duration, split_size_mb, split_duration, status) -> None:
+    """Record a field run: listen for frames, write MCAP (flushed every second) until stopped."""
+    robot = _robot(robot_yaml)
+    start = time.time()
+    run = run_metadata(
+        robot_name=robot.config.name, robot_config_hash=robot.content_hash, calibration=asdict(robot.config.encoders),
+        bridge_id=bridge, cable_ids=cables, operator_note=note, software_version=VERSION, log_format="1",
+        start_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)), start_time_ns=str(time.time_ns()),
+    )
+    series = LogSeries(out, default_stem(start), Path(robot_yaml).read_bytes(), run,
+                       SplitPolicy(int(split_size_mb * 1e6), split_duration))
+    listen = Listen(bind, None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port)
+    try:
+        recorder = Recorder(listen, Ingest(Calibration(robot.config)), series)
+    except (OSError, ValueError) as exc:
+        raise click.ClickException(f"cannot listen on {bind}: {exc}") from None
+    for address in recorder.addresses:
+        click.echo(f"listening on {address}", err=True)
+    click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
+    recorder.run(duration, _status_line if status and console.is_terminal else None)
+    summary = recorder.ingest.summary()
+    for name, counts in summary["sources"].items():
+        click.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)
+    click.echo(f"rejected: {summary['rejected'] or 'none'}", err=True)
+    for path in series.paths:
+        click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+
+
+def _status_line(recorder: Recorder) -> None:
+    stats = recorder.ingest.stats.values()
+    rate = sum(s.received_this_second for s in stats)
+    lost = sum(s.lost for s in stats)
+    size = sum(p.stat().st_size for p in recorder.series.paths) / 1e6
+    console.print(f"\r{rate:6d} frames/s  lost {lost}  rejected {sum(recorder.ingest.rejected.values())}  {size:.1f} MB", end="")
+
+
+@main.command()
+@click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the description as JSON.")
+def info(log: Path, as_json: bool) -> None:
+    """Topics, counts, duration, rates, loss and metadata of a log."""
+    described = describe(log)
+    if as_json:
+        click.echo(json.dumps(described, indent=2, sort_keys=True))
+        return
+    out = Console()
+    state = "complete" if described["complete"] else f"DAMAGED ({described['unreadable_bytes']} bytes unreadable; run `recorder recover`)"
+    out.print(f"[bold]{log}[/bold]: {state}, {described['duration_s']} s")
+    table = Table("topic", "type", "messages", "rate Hz")
+    for topic, t in sorted(described["topics"].items()):
+        table.add_row(topic, t["type"], str(t["messages"]), str(t["rate_hz"] or "-"))
+    out.print(table)
+    for key, value in described["run"].items():
+        out.print(f"  {key}: {value}")
+    summary = described["end"].get("summary")
+    if isinstance(summary, dict):
+        for name, counts in summary.get("sources", {}).items():
+            out.print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        out.print(f"  rejected: {summary.get('rejected') or 'none'}")
+
+
+@main.command()
+@click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), help="Where to write (default: LOG with .recovered.mcap).")
+def recover(log: Path, out: Path | None) -> None:
+    """Salvage a damaged or truncated log into a valid indexed MCAP, keeping every intact message."""
+    out = out or log.with_suffix(".recovered.mcap")
+    if out.exists():
+        raise click.ClickException(f"{out} exists; choose another --out")
+    found = salvage(log)
+    if not found.schemas:
+        raise click.ClickException(f"{log}: no readable MCAP records (not an MCAP log, or damaged from the start)")
+    write_salvage(found, out)
+    click.echo(f"{log}: {'complete' if found.complete else 'not closed properly'}; "
+               f"{len(found.messages)} messages kept ({found.partial_chunk_messages} from a chunk cut short), "
+               f"{found.unreadable_bytes} bytes at the end unreadable", err=True)
+    click.echo(f"wrote {out}")

@@ -1,0 +1,82 @@
+"""The log format (docs/log-format.md): topics, ROS 2 message definitions, metadata names.
+
+Logs are MCAP with the ros2 profile and CDR-encoded messages, so Foxglove and ROS 2 tools open
+them; the message definitions travel inside each file.
+"""
+
+from __future__ import annotations
+
+FORMAT_VERSION = "1"
+
+TOPIC_RAW = "/squad/raw"
+TOPIC_REJECTED = "/squad/rejected"
+TOPIC_JOINTS = "/squad/joint_states"
+TOPIC_REFERENCE = "/squad/reference_pose"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+
+JOINT_NAMES = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
+
+METADATA_RUN = "run"
+METADATA_END = "run_end"
+ATTACHMENT_ROBOT = "robot.yaml"
+
+_SEPARATOR = "=" * 80 + "\n"
+_TIME = "int32 sec\nuint32 nanosec\n"
+_HEADER = "builtin_interfaces/Time stamp\nstring frame_id\n"
+
+
+def _definition(body: str, *dependencies: tuple[str, str]) -> str:
+    return body + "".join(f"{_SEPARATOR}MSG: {name}\n{text}" for name, text in dependencies)
+
+
+SCHEMAS = {
+    "cablesquad_msgs/msg/RawFrame": _definition(
+        "# One datagram or stream slice exactly as received, with the recorder's receive time.\n"
+        "builtin_interfaces/Time receive_stamp\n"
+        "string transport\n"
+        "string reason\n"
+        "uint8[] data\n",
+        ("builtin_interfaces/Time", _TIME),
+    ),
+    "sensor_msgs/msg/JointState": _definition(
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n",
+        ("std_msgs/Header", _HEADER),
+        ("builtin_interfaces/Time", _TIME),
+    ),
+    "geometry_msgs/msg/PoseStamped": _definition(
+        "std_msgs/Header header\ngeometry_msgs/Pose pose\n",
+        ("std_msgs/Header", _HEADER),
+        ("builtin_interfaces/Time", _TIME),
+        ("geometry_msgs/Pose", "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n"),
+        ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
+        ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
+    ),
+    "diagnostic_msgs/msg/DiagnosticArray": _definition(
+        "std_msgs/Header header\ndiagnostic_msgs/DiagnosticStatus[] status\n",
+        ("std_msgs/Header", _HEADER),
+        ("builtin_interfaces/Time", _TIME),
+        ("diagnostic_msgs/DiagnosticStatus",
+         "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\n"
+         "string hardware_id\ndiagnostic_msgs/KeyValue[] values\n"),
+        ("diagnostic_msgs/KeyValue", "string key\nstring value\n"),
+    ),
+}
+
+TOPIC_SCHEMAS = {
+    TOPIC_RAW: "cablesquad_msgs/msg/RawFrame",
+    TOPIC_REJECTED: "cablesquad_msgs/msg/RawFrame",
+    TOPIC_JOINTS: "sensor_msgs/msg/JointState",
+    TOPIC_REFERENCE: "geometry_msgs/msg/PoseStamped",
+    TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+
+def stamp(ns: int) -> dict:
+    """builtin_interfaces/Time from integer nanoseconds."""
+    sec, nanosec = divmod(ns, 1_000_000_000)
+    return {"sec": sec, "nanosec": nanosec}
+
+
+def stamp_ns(value) -> int:
+    """Integer nanoseconds from a decoded builtin_interfaces/Time."""
+    return value.sec * 1_000_000_000 + value.nanosec

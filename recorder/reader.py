@@ -1,0 +1,106 @@
+"""The log reader other packages use: a log's configuration and reference-pose streams as
+arrays, and their synchronisation onto a common timeline without inventing samples."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap_ros2.decoder import DecoderFactory
+
+from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_REFERENCE, stamp_ns
+from recorder.salvage import Salvage, salvage
+
+
+class DamagedLogWarning(UserWarning):
+    """The log was not closed properly; what could be read was read."""
+
+
+@dataclass(frozen=True)
+class LogStreams:
+    """A log's measurements: per joint (l1..l4, u1..u4, alpha, beta) the times (ns, recorder
+    clock, source clocks' offsets removed) and values in SI units; the reference poses."""
+
+    path: Path
+    run: dict[str, str]
+    robot_yaml: bytes
+    joints: dict[str, tuple[np.ndarray, np.ndarray]]
+    reference_times: np.ndarray
+    reference_poses: np.ndarray
+    damaged: bool
+
+    @property
+    def has_reference(self) -> bool:
+        return len(self.reference_times) > 0
+
+
+def read_log(path: str | Path) -> LogStreams:
+    """Open a log; a damaged one is read as far as it is intact, with a DamagedLogWarning."""
+    path = Path(path)
+    found = salvage(path)
+    if not found.complete:
+        warnings.warn(f"{path}: log not closed properly; {found.unreadable_bytes} bytes at the end unreadable, "
+                      f"{len(found.messages)} messages read", DamagedLogWarning, stacklevel=2)
+    decoded = _decode(found)
+    joints = {name: ([], []) for name in JOINT_NAMES}
+    for message in decoded.get(TOPIC_JOINTS, []):
+        t = stamp_ns(message.header.stamp)
+        for name, value in zip(message.name, message.position):
+            if name in joints:
+                joints[name][0].append(t)
+                joints[name][1].append(value)
+    reference = decoded.get(TOPIC_REFERENCE, [])
+    ref_t = np.array([stamp_ns(m.header.stamp) for m in reference], dtype=np.int64)
+    ref_pose = np.array([[m.pose.position.x, m.pose.position.y, 2.0 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)]
+                         for m in reference]).reshape(-1, 3)
+    run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), {})
+    robot_yaml = next((a.data for a in found.attachments if a.name == ATTACHMENT_ROBOT), b"")
+    order = np.argsort(ref_t, kind="stable")
+    return LogStreams(path, dict(run), robot_yaml, {name: _sorted(t, v) for name, (t, v) in joints.items()},
+                      ref_t[order], ref_pose[order], not found.complete)
+
+
+def _decode(found: Salvage) -> dict[str, list]:
+    factory = DecoderFactory()
+    decoders, out = {}, {}
+    for message in found.messages:
+        channel = found.channels.get(message.channel_id)
+        if channel is None or channel.topic not in (TOPIC_JOINTS, TOPIC_REFERENCE):
+            continue
+        if channel.id not in decoders:
+            decoders[channel.id] = factory.decoder_for(channel.message_encoding, found.schemas[channel.schema_id])
+        out.setdefault(channel.topic, []).append(decoders[channel.id](message.data))
+    return out
+
+
+def _sorted(t: list[int], v: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    t, v = np.array(t, dtype=np.int64), np.array(v, dtype=float)
+    order = np.argsort(t, kind="stable")
+    return t[order], v[order]
+
+
+def synchronise(streams: LogStreams, times_ns: np.ndarray, max_gap_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Configurations q (T, 10) in JOINT_NAMES order at `times_ns`, linearly interpolated, and
+    a validity mask: a time is valid only when, for every joint, samples on both sides lie at
+    most `max_gap_s` apart (no interpolation across gaps, no extrapolation). Invalid rows hold NaN."""
+    times_ns = np.asarray(times_ns, dtype=np.int64)
+    q = np.full((len(times_ns), len(JOINT_NAMES)), np.nan)
+    valid = np.ones(len(times_ns), dtype=bool)
+    gap_ns = max_gap_s * 1e9
+    for k, name in enumerate(JOINT_NAMES):
+        t, v = streams.joints[name]
+        if len(t) < 2:
+            valid[:] = False
+            continue
+        after = np.searchsorted(t, times_ns, side="right")
+        before = np.clip(after - 1, 0, len(t) - 1)
+        has_before = after > 0
+        exact = has_before & (t[before] == times_ns)
+        bracketed = has_before & (after < len(t)) & (t[np.minimum(after, len(t) - 1)] - t[before] <= gap_ns)
+        valid &= exact | bracketed
+        q[:, k] = np.interp(times_ns, t, v)
+    q[~valid] = np.nan
+    return q, valid
+

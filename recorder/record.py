@@ -1,0 +1,137 @@
+"""`recorder record`: listen on UDP and/or TCP, write the run to MCAP, flush every second."""
+
+from __future__ import annotations
+
+import selectors
+import signal
+import socket
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from recorder.ingest import Ingest
+from recorder.mcap_log import LogSeries, run_metadata
+from recorder.wire import StreamDecoder
+
+FLUSH_PERIOD_S = 1.0
+UDP_BUFFER_BYTES = 8 * 1024 * 1024
+MAX_TCP_CLIENTS = 16
+
+
+@dataclass(frozen=True)
+class Listen:
+    """Where to listen; a port of None disables that transport, 0 picks a free one."""
+
+    bind: str = "127.0.0.1"
+    udp_port: int | None = 7400
+    tcp_port: int | None = None
+
+
+class Recorder:
+    """The receive loop: one thread, non-blocking sockets, a flush and a diagnostics record
+    every second. Stops on SIGINT/SIGTERM, after `duration_s`, or when `stop()` says so."""
+
+    def __init__(self, listen: Listen, ingest: Ingest, series: LogSeries) -> None:
+        self.ingest, self.series = ingest, series
+        self.selector = selectors.DefaultSelector()
+        self.streams: dict[socket.socket, tuple[StreamDecoder, str]] = {}
+        self.addresses: list[str] = []
+        self.running = False
+        if listen.udp_port is not None:
+            udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_BUFFER_BYTES)
+            udp.bind((listen.bind, listen.udp_port))
+            udp.setblocking(False)
+            self.selector.register(udp, selectors.EVENT_READ, self._read_udp)
+            self.addresses.append(f"udp://{listen.bind}:{udp.getsockname()[1]}")
+        if listen.tcp_port is not None:
+            server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            server.bind((listen.bind, listen.tcp_port))
+            server.listen(MAX_TCP_CLIENTS)
+            server.setblocking(False)
+            self.selector.register(server, selectors.EVENT_READ, self._accept)
+            self.addresses.append(f"tcp://{listen.bind}:{server.getsockname()[1]}")
+        if not self.addresses:
+            raise ValueError("nothing to listen on: enable UDP, TCP or both")
+
+    def run(self, duration_s: float | None = None, on_second: Callable[["Recorder"], None] | None = None) -> None:
+        self.running = True
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        start = time.monotonic()
+        next_flush = start + FLUSH_PERIOD_S
+        try:
+            while self.running:
+                now = time.monotonic()
+                if duration_s is not None and now - start >= duration_s:
+                    break
+                for key, _ in self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1))):
+                    key.data(key.fileobj)
+                if time.monotonic() >= next_flush:
+                    if on_second:
+                        on_second(self)
+                    self._write(self.ingest.diagnostics(time.time_ns()))
+                    self.series.flush()
+                    next_flush += FLUSH_PERIOD_S
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            self._drain()
+            self.series.close(run_metadata(end_time_ns=str(time.time_ns()), summary=self.ingest.summary()))
+            for key in list(self.selector.get_map().values()):
+                key.fileobj.close()
+            self.selector.close()
+
+    def stop(self) -> None:
+        self.running = False
+
+    def _on_signal(self, signum, frame) -> None:
+        self.running = False
+
+    def _write(self, record: tuple) -> None:
+        topic, message, log_time, publish_time = record
+        self.series.writer(log_time).write(topic, message, log_time, publish_time)
+
+    def _read_udp(self, sock: socket.socket) -> None:
+        for _ in range(256):
+            try:
+                data = sock.recv(65536)
+            except BlockingIOError:
+                return
+            for record in self.ingest.datagram(data, time.time_ns(), "udp"):
+                self._write(record)
+
+    def _accept(self, server: socket.socket) -> None:
+        conn, peer = server.accept()
+        conn.setblocking(False)
+        self.streams[conn] = (StreamDecoder(), f"tcp {peer[0]}:{peer[1]}")
+        self.selector.register(conn, selectors.EVENT_READ, self._read_tcp)
+
+    def _read_tcp(self, conn: socket.socket) -> None:
+        decoder, _ = self.streams[conn]
+        try:
+            chunk = conn.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except ConnectionError:
+            chunk = b""
+        if not chunk:
+            self.selector.unregister(conn)
+            conn.close()
+            del self.streams[conn]
+            return
+        now = time.time_ns()
+        for raw, decoded in decoder.feed(chunk):
+            for record in self.ingest.decoded(raw, decoded, now, "tcp"):
+                self._write(record)
+
+    def _drain(self) -> None:
+        """Read what the kernel still holds for UDP before closing."""
+        for key in list(self.selector.get_map().values()):
+            if key.data == self._read_udp:
+                self._read_udp(key.fileobj)
+
+
+def default_stem(now: float | None = None) -> str:
+    """File stem of a run started now: run_YYYYmmdd_HHMMSS (UTC)."""
+    return time.strftime("run_%Y%m%d_%H%M%S", time.gmtime(now))
