@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from mcap_ros2.decoder import DecoderFactory
 
-from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_REFERENCE, stamp_ns
+from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, stamp_ns
 from recorder.salvage import Salvage, salvage
 
 
@@ -43,7 +43,7 @@ def read_log(path: str | Path) -> LogStreams:
     if not found.complete:
         warnings.warn(f"{path}: log not closed properly; {found.unreadable_bytes} bytes at the end unreadable, "
                       f"{len(found.messages)} messages read", DamagedLogWarning, stacklevel=2)
-    decoded = _decode(found)
+    decoded = decode_topics(found, (TOPIC_JOINTS, TOPIC_REFERENCE))
     joints = {name: ([], []) for name in JOINT_NAMES}
     for message in decoded.get(TOPIC_JOINTS, []):
         t = stamp_ns(message.header.stamp)
@@ -62,12 +62,19 @@ def read_log(path: str | Path) -> LogStreams:
                       ref_t[order], ref_pose[order], not found.complete)
 
 
-def _decode(found: Salvage) -> dict[str, list]:
+def raw_frames(path: str | Path) -> list[tuple[int, bytes]]:
+    """Every frame kept as received: (receive time ns, bytes), in log order."""
+    messages = decode_topics(salvage(Path(path)), (TOPIC_RAW,)).get(TOPIC_RAW, [])
+    return [(stamp_ns(m.receive_stamp), bytes(m.data)) for m in messages]
+
+
+def decode_topics(found: Salvage, topics: tuple[str, ...]) -> dict[str, list]:
+    """Decoded ROS 2 messages of the given topics, per topic, in log order."""
     factory = DecoderFactory()
     decoders, out = {}, {}
     for message in found.messages:
         channel = found.channels.get(message.channel_id)
-        if channel is None or channel.topic not in (TOPIC_JOINTS, TOPIC_REFERENCE):
+        if channel is None or channel.topic not in topics:
             continue
         if channel.id not in decoders:
             decoders[channel.id] = factory.decoder_for(channel.message_encoding, found.schemas[channel.schema_id])
@@ -81,7 +88,7 @@ def _sorted(t: list[int], v: list[float]) -> tuple[np.ndarray, np.ndarray]:
     return t[order], v[order]
 
 
-def synchronise(streams: LogStreams, times_ns: np.ndarray, max_gap_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def synchronise(streams: LogStreams, times_ns: np.ndarray, max_gap_s: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """Configurations q (T, 10) in JOINT_NAMES order at `times_ns`, linearly interpolated, and
     a validity mask: a time is valid only when, for every joint, samples on both sides lie at
     most `max_gap_s` apart (no interpolation across gaps, no extrapolation). Invalid rows hold NaN."""

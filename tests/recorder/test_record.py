@@ -1,0 +1,118 @@
+"""End to end on loopback: simulate, record, read back."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from kinematics.robot import Robot
+from recorder.calibration import Calibration
+from recorder.info import describe
+from recorder.reader import raw_frames, read_log, synchronise
+from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, make_truth, schedule, send
+from recorder.wire import SOURCES, Frame, decode
+from tests.conftest import PAPER_YAML
+from tests.recorder.helpers import BIN, RecorderProcess
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Robot.from_yaml(PAPER_YAML)
+
+
+def frame_ids(blobs):
+    decoded = [decode(b) for b in blobs]
+    return [(d.source.id, d.sequence) for d in decoded if isinstance(d, Frame)]
+
+
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_every_delivered_frame_is_logged_and_calibrated_to_encoder_resolution(tmp_path, robot, transport):
+    truth = make_truth(robot, "walk", 2.0, seed=1)
+    epoch = time.time_ns()
+    frames = schedule(robot, truth, CLEAN, DEFAULT_RATES, seed=2, epoch_ns=epoch)
+    recorder = RecorderProcess(tmp_path, "--bridge", "B7", "--cables", "C12,C13", "--note", "test run")
+    send(frames, recorder.addresses[transport], transport, speed=1.0)
+    time.sleep(0.3)
+    paths, err = recorder.stop()
+    assert len(paths) == 1
+    raw = [decode(blob) for _, blob in raw_frames(paths[0])]
+    assert sorted((f.source.id, f.sequence) for f in raw) == sorted(frame_ids(f.frame for f in frames))
+
+    streams = read_log(paths[0])
+    assert not streams.damaged
+    assert streams.run["bridge_id"] == "B7" and streams.run["cable_ids"] == "C12,C13"
+    assert streams.run["robot_config_hash"] == robot.content_hash
+    assert streams.robot_yaml == PAPER_YAML.read_bytes()
+    calibration = Calibration(robot.config)
+    # Each joint value is the truth at its frame's source time, to half a tick (quantisation).
+    for anchor in range(1, 5):
+        source_s = np.array([(f.source_time_ns - epoch) / 1e9 for f in raw if f.source.id == anchor])
+        pose, config = truth.at(source_s)
+        wheel_res, winch_res = calibration.resolution(anchor)
+        _, l = streams.joints[f"l{anchor}"]
+        _, u = streams.joints[f"u{anchor}"]
+        assert np.max(np.abs(l - robot.inverse(pose, config)[:, anchor - 1])) <= winch_res / 2 + 1e-12
+        assert np.max(np.abs(u - config[:, anchor - 1])) <= wheel_res / 2 + 1e-12
+    source_s = np.array([(f.source_time_ns - epoch) / 1e9 for f in raw if f.source.name == "tracker"])
+    assert np.allclose(streams.reference_poses, truth.at(source_s)[0], rtol=0, atol=1e-12)
+    # On loopback the stamps (source time plus the estimated offset) stay within a few ms of it.
+    t_l1, _ = streams.joints["l1"]
+    source_ns = np.array([f.source_time_ns for f in raw if f.source.id == 1])
+    assert np.ptp(t_l1 - source_ns) < 20e6
+
+
+def test_imperfect_run_counts_loss_duplicates_and_reordering(tmp_path, robot):
+    truth = make_truth(robot, "zigzag", 4.0, seed=3)
+    imperfect = Imperfections(loss=0.02, duplicate=0.02, reorder=0.02, burst=0.002)
+    frames = schedule(robot, truth, imperfect, DEFAULT_RATES, seed=4, epoch_ns=time.time_ns())
+    recorder = RecorderProcess(tmp_path)
+    send(frames, recorder.addresses["udp"], "udp", speed=10.0)
+    time.sleep(0.3)
+    paths, err = recorder.stop(signal.SIGTERM)
+    sent = frame_ids(f.frame for f in frames)
+    unique = set(sent)
+    logged = frame_ids(blob for _, blob in raw_frames(paths[0]))
+    assert sorted(logged) == sorted(unique)
+    summary = describe(paths[0])["end"]["summary"]
+    assert summary["rejected"].get("duplicate", 0) == len(sent) - len(unique)
+    for name, counts in summary["sources"].items():
+        ids = sorted(s for src, s in unique if SOURCES[src].name == name)
+        expected_lost = (ids[-1] - ids[0] + 1) - len(ids)
+        assert counts["lost"] == expected_lost, name
+        assert counts["received"] == len(ids)
+
+
+def test_reader_synchronises_without_inventing_samples(tmp_path, robot):
+    truth = make_truth(robot, "line", 2.0, seed=5)
+    frames = schedule(robot, truth, CLEAN, DEFAULT_RATES, seed=6, epoch_ns=time.time_ns())
+    dropped = [f for f in frames if not (decode(f.frame).source.id == 3 and 100 <= decode(f.frame).sequence < 130)]
+    recorder = RecorderProcess(tmp_path)
+    send(dropped, recorder.addresses["udp"], "udp", speed=1.0)
+    time.sleep(0.3)
+    paths, _ = recorder.stop()
+    streams = read_log(paths[0])
+    q, valid = synchronise(streams, streams.reference_times, max_gap_s=0.15)  # inclinometers: 10 Hz
+    assert valid.sum() > 0.6 * len(valid)
+    assert np.all(np.isnan(q[~valid]))
+    t3, _ = streams.joints["l3"]
+    hole = (streams.reference_times > t3[99]) & (streams.reference_times < t3[100])
+    assert hole.sum() >= 4 and not valid[hole].any()  # 0.3 s without anchor 3: no pose there
+
+
+def test_info_and_cli_summary(tmp_path, robot):
+    recorder = RecorderProcess(tmp_path, "--note", "cli")
+    sim = subprocess.run([str(BIN / "recorder"), "simulate", "--to", "%s:%d" % recorder.addresses["udp"],
+                          "--duration", "2", "--speed", "10", "--clean"], capture_output=True, text=True, timeout=60)
+    assert sim.returncode == 0, sim.stderr
+    time.sleep(0.3)
+    paths, err = recorder.stop()
+    assert "anchor1: received 200" in err
+    info = subprocess.run([str(BIN / "recorder"), "info", str(paths[0])], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0 and "complete" in info.stdout and "/squad/joint_states" in info.stdout
+    described = describe(paths[0])
+    assert described["topics"]["/squad/raw"]["messages"] == int(sim.stderr.split("sent ")[-1].split()[0])
+    assert described["run"]["operator_note"] == "cli"
