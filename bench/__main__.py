@@ -14,9 +14,9 @@ from pathlib import Path  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from bench import kinematics_bench  # noqa: E402
+from bench import kinematics_bench, recorder_bench  # noqa: E402
 
-SUITES = {"kinematics": kinematics_bench.run}
+SUITES = {"kinematics": kinematics_bench.run, "recorder": recorder_bench.run}
 REPORT = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 
 
@@ -40,7 +40,7 @@ def main() -> None:
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
-        ratio = f"{row.ratio:.1f}x"
+        ratio = f"{row.ratio:.3g}x"
         met = "yes" if row.met else "NO"
         table.add_row(row.name, row.ours, row.baseline, ratio, row.goal, met)
         lines.append(f"| {row.name} | {row.ours} | {row.baseline} | {ratio} | {row.goal} | {met} |")

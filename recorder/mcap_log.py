@@ -11,32 +11,40 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.writer import CompressionType
-from mcap_ros2.writer import Writer as Ros2Writer
+import mcap
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
 
+from recorder.cdr import ENCODERS
 from recorder.log_format import ATTACHMENT_ROBOT, METADATA_END, METADATA_RUN, SCHEMAS, TOPIC_SCHEMAS
 
 
 class LogWriter:
-    """One MCAP file. `flush()` closes the open chunk and fsyncs, bounding what a crash loses."""
+    """One MCAP file (ros2 profile, CDR messages). `flush()` closes the open chunk and fsyncs,
+    bounding what a crash or power loss can take to what arrived since."""
 
     def __init__(self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int) -> None:
         self.path = path
         self.file = open(path, "xb")
-        self.mcap = Ros2Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
-        self.schemas = {name: self.mcap.register_msgdef(name, text) for name, text in SCHEMAS.items()}
+        self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+        self.mcap.start(profile="ros2", library=f"cablesquad recorder, mcap {mcap.__version__}")
+        schema_ids = {name: self.mcap.register_schema(name, SchemaEncoding.ROS2, text.encode()) for name, text in SCHEMAS.items()}
+        self.channels = {
+            topic: (self.mcap.register_channel(topic, MessageEncoding.CDR, schema_ids[schema]), ENCODERS[schema])
+            for topic, schema in TOPIC_SCHEMAS.items()
+        }
         self.mcap.add_attachment(start_ns, start_ns, ATTACHMENT_ROBOT, "application/yaml", robot_yaml)
         self.mcap.add_metadata(METADATA_RUN, run)
         self.messages = 0
         self.flush()
 
     def write(self, topic: str, message: dict, log_time_ns: int, publish_time_ns: int) -> None:
-        self.mcap.write_message(topic, self.schemas[TOPIC_SCHEMAS[topic]], message, log_time_ns, publish_time_ns, self.messages)
+        channel, encode = self.channels[topic]
+        self.mcap.add_message(channel, log_time_ns, encode(message), publish_time_ns, self.messages)
         self.messages += 1
 
     def flush(self) -> None:
-        # mcap's own writer finishes a chunk on flush(); the ros2 wrapper keeps it as `_writer`.
-        self.mcap._writer.flush()
+        self.mcap.flush()
         os.fsync(self.file.fileno())
 
     def size(self) -> int:

@@ -1,8 +1,9 @@
-"""The Python examples in the docs run as written."""
+"""The Python examples in the docs run as written (a log example gets a freshly recorded log)."""
 
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,22 @@ EXAMPLES = [(path.name, block) for path in sorted((ROOT / "docs").glob("*.md"))
             for block in re.findall(r"```python\n(.*?)```", path.read_text(), re.S)]
 
 
+@pytest.fixture(scope="module")
+def recorded_log(tmp_path_factory):
+    from kinematics.robot import Robot
+    from recorder.simulate import CLEAN, DEFAULT_RATES, make_truth, schedule, send
+    from tests.conftest import PAPER_YAML
+    from tests.recorder.helpers import RecorderProcess
+
+    robot = Robot.from_yaml(PAPER_YAML)
+    recorder = RecorderProcess(tmp_path_factory.mktemp("docs"))
+    frames = schedule(robot, make_truth(robot, "line", 1.0, 0), CLEAN, DEFAULT_RATES, 0, time.time_ns())
+    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
+    paths, _ = recorder.stop()
+    return paths[0]
+
+
 @pytest.mark.parametrize("name, code", EXAMPLES, ids=[e[0] for e in EXAMPLES])
-def test_python_example_runs(name, code, monkeypatch):
+def test_python_example_runs(name, code, monkeypatch, recorded_log):
     monkeypatch.chdir(ROOT)
-    exec(compile(code, name, "exec"), {})
+    exec(compile(code, name, "exec"), {"path": recorded_log})
