@@ -12,7 +12,8 @@ import pytest
 from kinematics.robot import Robot
 from recorder.calibration import Calibration
 from recorder.info import describe
-from recorder.reader import raw_frames, read_log, synchronise
+from recorder.reader import DamagedLogWarning, decode_topics, raw_frames, read_log, synchronise
+from recorder.salvage import salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, make_truth, schedule, send
 from recorder.wire import SOURCES, Frame, decode
 from tests.conftest import PAPER_YAML
@@ -116,3 +117,53 @@ def test_info_and_cli_summary(tmp_path, robot):
     described = describe(paths[0])
     assert described["topics"]["/squad/raw"]["messages"] == int(sim.stderr.split("sent ")[-1].split()[0])
     assert described["run"]["operator_note"] == "cli"
+
+
+def test_clock_offsets_are_removed_from_the_stamps(tmp_path, robot):
+    """Sources whose clocks are off by up to 0.5 s: the measurement stamps land on the
+    recorder's clock (within network delay), the raw frames keep the source's own time."""
+    truth = make_truth(robot, "line", 2.0, seed=7)
+    frames = schedule(robot, truth, Imperfections(**{**vars(CLEAN), "clock_offset_ms": 500.0}), DEFAULT_RATES,
+                      seed=8, epoch_ns=time.time_ns())
+    recorder = RecorderProcess(tmp_path)
+    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
+    paths, _ = recorder.stop()
+    raw = [(receive_ns, decode(blob)) for receive_ns, blob in raw_frames(paths[0])]
+    joints = decode_topics(salvage(paths[0]), ("/squad/joint_states",))["/squad/joint_states"]
+    skews, offsets = [], []
+    for name in ("anchor1", "anchor2", "inclinometer_alpha"):
+        frames_of = [(r, f.source_time_ns) for r, f in raw if f.source.name == name]
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in joints if m.header.frame_id == name]
+        assert len(frames_of) == len(stamps)  # one measurement per accepted frame, in the same order
+        skews += [abs(r - s) for (r, _), s in zip(frames_of, stamps)]
+        offsets += [abs(r - src) for r, src in frames_of]
+    assert max(offsets) > 0.05e9  # the sources' clocks really are off
+    assert np.median(skews) < 5e6 and max(skews) < 50e6
+
+
+def test_runs_split_by_duration_into_self_describing_files(tmp_path, robot):
+    frames = schedule(robot, make_truth(robot, "line", 3.0, 9), CLEAN, DEFAULT_RATES, 9, time.time_ns())
+    recorder = RecorderProcess(tmp_path, "--split-duration", "1")
+    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
+    paths, _ = recorder.stop()
+    assert len(paths) >= 3
+    total = 0
+    for index, path in enumerate(paths):
+        streams = read_log(path)
+        assert streams.robot_yaml == PAPER_YAML.read_bytes() and streams.run["split_index"] == str(index)
+        total += len(raw_frames(path))
+    assert total == len(frames)
+
+
+def test_a_damaged_log_is_read_with_a_warning(tmp_path, robot):
+    frames = schedule(robot, make_truth(robot, "line", 2.0, 10), CLEAN, DEFAULT_RATES, 10, time.time_ns())
+    recorder = RecorderProcess(tmp_path)
+    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
+    time.sleep(1.2)
+    recorder.kill()
+    with pytest.warns(DamagedLogWarning, match="not closed properly"):
+        streams = read_log(recorder.log)
+    assert streams.damaged and len(streams.joints["l1"][0]) > 100
+    bad = subprocess.run([str(BIN / "recorder"), "recover", str(PAPER_YAML), "--out", str(tmp_path / "x.mcap")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 1 and "no readable MCAP records" in bad.stderr and "Traceback" not in bad.stderr
