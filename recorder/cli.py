@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import click
@@ -25,6 +25,14 @@ from recorder.wire import Kind
 
 console = Console(stderr=True)
 VERSION = "0.1.0"
+
+
+def _imperfection_options(command):
+    """One option per field of `Imperfections`, e.g. --noise-ticks, defaulting to its value."""
+    for spec in reversed(fields(Imperfections)):
+        command = click.option(f"--{spec.name.replace('_', '-')}", spec.name, type=type(spec.default),
+                               help=f"{spec.metadata['help'].capitalize()} [{spec.default}].")(command)
+    return command
 
 
 def _robot(path: Path) -> Robot:
@@ -58,14 +66,7 @@ def main() -> None:
 @click.option("--inclinometer-rate", default=DEFAULT_RATES[Kind.INCLINOMETER], show_default=True, help="Hz per inclinometer.")
 @click.option("--tracker-rate", default=DEFAULT_RATES[Kind.TRACKER], show_default=True, help="Hz of the reference tracker; 0: no tracker.")
 @click.option("--clean", is_flag=True, help="No imperfections at all (each can also be set below).")
-@click.option("--noise-ticks", type=float, help=f"Encoder noise std [{Imperfections.noise_ticks}].")
-@click.option("--bias-ticks", type=float, help=f"Encoder bias std [{Imperfections.bias_ticks}].")
-@click.option("--clock-offset-ms", type=float, help=f"Clock offsets within +- [{Imperfections.clock_offset_ms}].")
-@click.option("--clock-drift-ppm", type=float, help=f"Clock drifts within +- [{Imperfections.clock_drift_ppm}].")
-@click.option("--loss", type=float, help=f"Frame loss probability [{Imperfections.loss}].")
-@click.option("--burst", type=float, help=f"Probability a loss burst starts [{Imperfections.burst}].")
-@click.option("--reorder", type=float, help=f"Reordering probability [{Imperfections.reorder}].")
-@click.option("--duplicate", type=float, help=f"Duplication probability [{Imperfections.duplicate}].")
+@_imperfection_options
 @click.option("--seed", default=0, show_default=True)
 @click.option("--truth", type=click.Path(path_type=Path), help="Write the true poses and configurations (.npz).")
 def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder_rate, inclinometer_rate, tracker_rate,
@@ -110,17 +111,25 @@ def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, dura
         bridge_id=bridge, cable_ids=cables, operator_note=note, software_version=VERSION, log_format="1",
         start_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)), start_time_ns=str(time.time_ns()),
     )
-    series = LogSeries(out, default_stem(start), Path(robot_yaml).read_bytes(), run,
-                       SplitPolicy(int(split_size_mb * 1e6), split_duration))
     listen = Listen(bind, None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port)
+    try:
+        series = LogSeries(out, default_stem(start), Path(robot_yaml).read_bytes(), run,
+                           SplitPolicy(int(split_size_mb * 1e6), split_duration))
+        series.writer(time.time_ns())
+    except OSError as exc:
+        raise click.ClickException(f"cannot write logs to {out}: {exc.strerror or exc}") from None
     try:
         recorder = Recorder(listen, Ingest(Calibration(robot.config)), series)
     except (OSError, ValueError) as exc:
+        series.close(run_metadata(end_time_ns=str(time.time_ns()), summary={"error": str(exc)}))
         raise click.ClickException(f"cannot listen on {bind}: {exc}") from None
     for address in recorder.addresses:
         click.echo(f"listening on {address}", err=True)
     click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
-    recorder.run(duration, _status_line if status and console.is_terminal else None)
+    live = status and console.is_terminal
+    recorder.run(duration, _status_line if live else None)
+    if live:
+        console.print()
     summary = recorder.ingest.summary()
     for name, counts in summary["sources"].items():
         click.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)

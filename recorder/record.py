@@ -11,7 +11,7 @@ from typing import Callable
 
 from recorder.ingest import Ingest
 from recorder.mcap_log import LogSeries, run_metadata
-from recorder.wire import StreamDecoder
+from recorder.wire import Reason, Rejection, StreamDecoder
 
 FLUSH_PERIOD_S = 1.0
 UDP_BUFFER_BYTES = 8 * 1024 * 1024
@@ -119,6 +119,10 @@ class Recorder:
             self.selector.unregister(conn)
             conn.close()
             del self.streams[conn]
+            if decoder.pending():
+                cut = Rejection(Reason.TRUNCATED, "connection closed inside a frame")
+                for record in self.ingest.decoded(bytes(decoder.buffer), cut, time.time_ns(), "tcp"):
+                    self._write(record)
             return
         now = time.time_ns()
         for raw, decoded in decoder.feed(chunk):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import socket
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -27,19 +27,18 @@ class Imperfections:
     """What real sensors and a radio link do; every field 0 is a clean run. Encoder
     quantisation is inherent: the wire carries whole ticks."""
 
-    noise_ticks: float = 1.0  # std of encoder noise
-    bias_ticks: float = 3.0  # std of each encoder's constant bias
-    inclinometer_noise_udeg: float = 1000.0  # std, micro-degrees
-    tracker_noise_m: float = 0.0005  # std of the reference pose position
-    tracker_noise_rad: float = 0.0005
-    clock_offset_ms: float = 50.0  # each source's clock offset, uniform in +-
-    clock_drift_ppm: float = 50.0  # each source's clock rate error, uniform in +-
-    loss: float = 0.005  # probability a frame is lost
-    burst: float = 0.0005  # probability a burst of losses starts at a frame
-    burst_length: int = 20
-    reorder: float = 0.002  # probability a frame is delayed behind later ones
-    duplicate: float = 0.002  # probability a frame is sent twice
-
+    noise_ticks: float = field(default=1.0, metadata={"help": "std of encoder noise, ticks"})
+    bias_ticks: float = field(default=3.0, metadata={"help": "std of each encoder's constant bias, ticks"})
+    inclinometer_noise_udeg: float = field(default=1000.0, metadata={"help": "std of inclinometer noise, micro-degrees"})
+    tracker_noise_m: float = field(default=0.0005, metadata={"help": "std of the reference position noise, m"})
+    tracker_noise_rad: float = field(default=0.0005, metadata={"help": "std of the reference angle noise, rad"})
+    clock_offset_ms: float = field(default=50.0, metadata={"help": "each source's clock offset, uniform within +-"})
+    clock_drift_ppm: float = field(default=50.0, metadata={"help": "each source's clock rate error, uniform within +-"})
+    loss: float = field(default=0.005, metadata={"help": "probability a frame is lost"})
+    burst: float = field(default=0.0005, metadata={"help": "probability a burst of losses starts at a frame"})
+    burst_length: int = field(default=20, metadata={"help": "frames lost in a burst"})
+    reorder: float = field(default=0.002, metadata={"help": "probability a frame is delayed behind later ones"})
+    duplicate: float = field(default=0.002, metadata={"help": "probability a frame is sent twice"})
 
 CLEAN = Imperfections(**{f.name: 0 for f in fields(Imperfections)})
 
@@ -188,8 +187,3 @@ def send(frames: list[Scheduled], address: tuple[str, int], transport: str, spee
     finally:
         sock.close()
     return len(frames)
-
-
-def without(imperfections: Imperfections, *names: str) -> Imperfections:
-    """The same imperfections with the named ones off."""
-    return replace(imperfections, **{name: 0 for name in names})

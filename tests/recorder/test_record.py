@@ -167,3 +167,14 @@ def test_a_damaged_log_is_read_with_a_warning(tmp_path, robot):
     bad = subprocess.run([str(BIN / "recorder"), "recover", str(PAPER_YAML), "--out", str(tmp_path / "x.mcap")],
                          capture_output=True, text=True)
     assert bad.returncode == 1 and "no readable MCAP records" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_user_mistakes_get_clear_errors(tmp_path):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    run = subprocess.run([str(BIN / "recorder"), "record", "--out", str(blocked), "--udp-port", "0", "--duration", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1 and f"cannot write logs to {blocked}" in run.stderr and "Traceback" not in run.stderr
+    run = subprocess.run([str(BIN / "recorder"), "simulate", "--to", "localhost", "--duration", "0.1"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "expected HOST:PORT" in run.stderr
