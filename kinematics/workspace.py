@@ -36,19 +36,33 @@ def iter_grid_poses(
     min_cable_m: float | None = None,
 ) -> Iterator[np.ndarray]:
     """`grid_poses` one phi slice at a time, so memory stays flat for fine grids."""
-    config = np.asarray(config, dtype=float)
-    if config.shape != (6,):
-        raise ValueError(f"config: expected one configuration of shape (6,), got shape {config.shape}")
-    if not (step_m > 0 and step_deg > 0):
-        raise ValueError(f"grid steps must be positive, got step_m={step_m}, step_deg={step_deg}")
+    for phi in grid_angles(robot, config, step_deg):
+        yield grid_slice(robot, config, phi, step_m, min_tension_factor, min_cable_m)
+
+
+def grid_angles(robot: Robot, config: np.ndarray, step_deg: float) -> np.ndarray:
+    """The grid's phi values (radians): multiples of step_deg within the phi limits."""
+    _check_grid(config, step_deg)
     lo, hi = robot.pose_bounds(config)
-    xs = _multiples(lo[0, 0], hi[0, 0], step_m)
-    ys = _multiples(lo[0, 1], hi[0, 1], step_m)
-    phis = np.radians(_multiples(np.degrees(lo[0, 2]), np.degrees(hi[0, 2]), step_deg))
-    gx, gy = (g.ravel() for g in np.meshgrid(xs, ys, indexing="ij"))
-    for phi in phis:
-        poses = np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
-        yield poses[robot.in_workspace(poses, config, min_tension_factor, min_cable_m)]
+    return np.radians(_multiples(np.degrees(lo[0, 2]), np.degrees(hi[0, 2]), step_deg))
+
+
+def grid_slice(robot: Robot, config: np.ndarray, phi: float, step_m: float = 0.005,
+               min_tension_factor: float = 0.0, min_cable_m: float | None = None) -> np.ndarray:
+    """The grid poses at one phi inside the workspace, x-major then y, shape (M, 3)."""
+    _check_grid(config, step_m)
+    lo, hi = robot.pose_bounds(config)
+    gx, gy = (g.ravel() for g in np.meshgrid(_multiples(lo[0, 0], hi[0, 0], step_m), _multiples(lo[0, 1], hi[0, 1], step_m),
+                                             indexing="ij"))
+    poses = np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
+    return poses[robot.in_workspace(poses, config, min_tension_factor, min_cable_m)]
+
+
+def _check_grid(config: np.ndarray, step: float) -> None:
+    if np.shape(config) != (6,):
+        raise ValueError(f"config: expected one configuration of shape (6,), got shape {np.shape(config)}")
+    if not step > 0:
+        raise ValueError(f"grid steps must be positive, got {step}")
 
 
 def random_poses(

@@ -1,8 +1,166 @@
-"""`pipeline` console command; its subcommands arrive with the issue that builds this package."""
+"""`pipeline`: build versioned datasets from recipes, field logs and paper text; inspect them."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
 
 import click
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from kinematics.yamlconfig import ConfigError
+from pipeline.recipe import SPLITS, load_recipe
+from pipeline.sources import SourceError
+from pipeline.store import BuildOptions, Store, StoreError, diff
+from pipeline.synthetic import EmptyWorkspace
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_RECIPE = ROOT / "configs" / "dataset" / "paper.yaml"
+DEFAULT_STORE = ROOT / "datasets"
+console = Console(stderr=True)
+store_option = click.option("--store", "store_dir", type=click.Path(path_type=Path), default=DEFAULT_STORE, show_default=True,
+                            help="Dataset store folder.")
+
+
+def _store(folder: Path) -> Store:
+    try:
+        return Store(folder)
+    except StoreError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:
+    """Files as given, folders as the .mcap files inside them (sorted)."""
+    out = []
+    for path in paths:
+        if path.is_dir():
+            out += sorted(path.glob("*.mcap"))
+        elif path.is_file():
+            out.append(path)
+        else:
+            raise click.ClickException(f"{path}: no such log file or folder")
+    return tuple(out)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
     """Versioned datasets from field logs and inverse-kinematics simulation, and geometry calibration."""
+
+
+@main.command("build-dataset")
+@click.argument("recipe", type=click.Path(path_type=Path), default=DEFAULT_RECIPE)
+@click.option("--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Field log (.mcap) or folder of logs; repeatable.")
+@click.option("--paper-txt", "papers", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="13-column paper text file (cm, degrees); repeatable.")
+@click.option("--no-synthetic", is_flag=True, help="Only field and paper samples, none simulated from the recipe.")
+@click.option("--max-field", default=0, show_default=True, help="At most this many field samples (seeded draw; 0: all).")
+@click.option("--field-weight", default=1.0, show_default=True, help="Training weight of each field sample.")
+@click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a field sample may be interpolated across.")
+@click.option("--strict", is_flag=True, help="Refuse damaged logs instead of reading what is intact.")
+@click.option("--workers", type=int, help="Processes for synthetic generation [all cores].")
+@store_option
+def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, workers, store_dir) -> None:
+    """Build an immutable dataset version from RECIPE (default: the published data set), field
+    logs and paper text files, and print its id."""
+    try:
+        parsed = load_recipe(recipe)
+    except ConfigError as exc:
+        raise click.ClickException(str(exc)) from None
+    store = _store(store_dir)
+    options = BuildOptions(_logs(logs), papers, not no_synthetic, max_field, field_weight, max_gap, strict, workers)
+    started = time.perf_counter()
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=True) as progress:
+        task = progress.add_task(f"building {parsed.name}", total=None)
+        try:
+            manifest, new = store.build(parsed, options, lambda n: progress.advance(task, n))
+        except (SourceError, StoreError, EmptyWorkspace) as exc:
+            raise click.ClickException(str(exc)) from None
+    for entry in manifest["inputs"]:
+        if entry.get("skipped"):
+            console.print(f"skipped {entry['path']}: {entry['skipped']}")
+        elif entry.get("damaged"):
+            console.print(f"[yellow]warning[/yellow]: {entry['path']} was not closed properly; its intact part was used")
+    _print_counts(manifest)
+    state = "built" if new else "already in the store (same inputs, same id)"
+    console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")
+    click.echo(manifest["id"])
+
+
+def _print_counts(manifest: dict) -> None:
+    table = Table("source", *SPLITS, "total", title=f"dataset {manifest['id'][:12]} ({manifest['recipe']['name']})")
+    for source, counts in sorted(manifest["counts"].items()):
+        table.add_row(source, *(f"{counts.get(s, 0):,}" for s in SPLITS), f"{sum(counts.values()):,}")
+    console.print(table)
+
+
+@main.command("list")
+@store_option
+def list_versions(store_dir) -> None:
+    """The dataset versions in the store."""
+    versions = _store(store_dir).versions()
+    if not versions:
+        console.print(f"no datasets in {store_dir}")
+        return
+    table = Table("id", "recipe", "rows", "sources", "inputs")
+    for m in versions:
+        table.add_row(m["id"][:16], m["recipe"]["name"], f"{m['rows']:,}", ", ".join(sorted(m["counts"])), str(len(m["inputs"])))
+    Console().print(table)
+
+
+@main.command()
+@click.argument("dataset_id")
+@click.option("--json", "as_json", is_flag=True, help="The whole manifest as JSON.")
+@store_option
+def show(dataset_id, as_json, store_dir) -> None:
+    """Manifest, counts and per-column statistics of a version (an id or a unique prefix)."""
+    try:
+        manifest = _store(store_dir).manifest(dataset_id)
+    except StoreError as exc:
+        raise click.ClickException(str(exc)) from None
+    if as_json:
+        click.echo(json.dumps(manifest, indent=2, sort_keys=True))
+        return
+    out = Console()
+    out.print(f"[bold]{manifest['id']}[/bold]  recipe {manifest['recipe']['name']} ({manifest['recipe']['hash'][:12]}), "
+              f"robot {manifest['robot']['name']} ({manifest['robot']['hash'][:12]}), seed {manifest['seed']}, "
+              f"code {manifest['code_version']}")
+    _print_counts(manifest)
+    stats = Table("column", "mean", "std", "min", "max")
+    for name, s in manifest["statistics"].items():
+        stats.add_row(name, *(f"{s[k]:.6g}" if s.get(k) is not None else "-" for k in ("mean", "std", "min", "max")))
+    out.print(stats)
+    for entry in manifest["inputs"]:
+        out.print(f"input {entry['kind']} {entry['path']} sha256 {entry['sha256'][:12]} "
+                  + (f"skipped: {entry['skipped']}" if entry.get("skipped") else f"{entry.get('samples', 0)} samples"))
+
+
+@main.command("diff")
+@click.argument("first")
+@click.argument("second")
+@store_option
+def diff_versions(first, second, store_dir) -> None:
+    """What changed from version FIRST to SECOND: inputs, recipe, counts, statistics."""
+    store = _store(store_dir)
+    try:
+        click.echo(json.dumps(diff(store.manifest(first), store.manifest(second)), indent=2, sort_keys=True))
+    except StoreError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+@main.command()
+@click.argument("dataset_id")
+@click.option("--format", "fmt", type=click.Choice(["paper-txt", "csv", "parquet"]), default="paper-txt", show_default=True)
+@click.option("--split", type=click.Choice(SPLITS), help="Only this split.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="File to write.")
+@store_option
+def export(dataset_id, fmt, split, out, store_dir) -> None:
+    """Write a version as the paper's 13-column text (cm, degrees), CSV or one Parquet file."""
+    try:
+        written = _store(store_dir).export(dataset_id, fmt, out, split)
+    except StoreError as exc:
+        raise click.ClickException(str(exc)) from None
+    console.print(f"wrote {written:,} rows to {out}")

@@ -1,0 +1,87 @@
+"""Samples from outside the simulator: field logs with reference poses, and the paper's
+13-column text format (cm and degrees)."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kinematics.robot import Robot
+from pipeline.table import file_sha256
+from recorder.reader import DamagedLogWarning, read_log, synchronise
+
+PAPER_COLUMNS = 13
+
+
+class SourceError(ValueError):
+    """An input that cannot be used, naming the file and why."""
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Configurations q (N, 6), lengths (N, 4), poses (N, 3), per-sample times (ns; 0 when
+    the source has none), and the input's lineage entry."""
+
+    q: np.ndarray
+    lengths: np.ndarray
+    poses: np.ndarray
+    time_ns: np.ndarray
+    lineage: dict
+
+
+def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool) -> Samples | None:
+    """The log's configurations synchronised onto its reference-pose times, rows that would
+    need interpolating across a gap dropped. None (with the reason in `skipped`) when the log
+    has no reference pose."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DamagedLogWarning)
+        try:
+            streams = read_log(path)
+        except (OSError, ValueError) as exc:
+            raise SourceError(f"{path}: cannot read the log ({exc})") from None
+    damaged = any(issubclass(w.category, DamagedLogWarning) for w in caught)
+    if damaged and strict:
+        raise SourceError(f"{path}: log not closed properly (refused with --strict; `recorder recover` it first)")
+    logged_hash = streams.run.get("robot_config_hash")
+    if logged_hash != robot.content_hash:
+        raise SourceError(f"{path}: recorded with robot config {str(logged_hash)[:12]}..., "
+                          f"the recipe's robot is {robot.content_hash[:12]}...")
+    lineage = {"kind": "log", "path": str(path), "sha256": file_sha256(path), "damaged": damaged}
+    if not streams.has_reference:
+        return Samples(*_empty(), {**lineage, "skipped": "no reference pose in the log"})
+    q10, valid = synchronise(streams, streams.reference_times, max_gap_s)
+    finite = valid & np.all(np.isfinite(streams.reference_poses), axis=1)
+    q10, poses, times = q10[finite], streams.reference_poses[finite], streams.reference_times[finite]
+    lineage.update(samples=int(finite.sum()), dropped=int((~finite).sum()))
+    return Samples(q10[:, 4:], q10[:, :4], poses, times, lineage)
+
+
+def paper_text_samples(path: Path) -> Samples:
+    """Rows of l1..l4, u1..u4, alpha, beta, x, y, phi in cm and degrees (whitespace or commas)."""
+    try:
+        table = np.loadtxt(path, delimiter=None if "," not in path.read_text()[:1000] else ",", ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise SourceError(f"{path}: not a 13-column paper text file ({exc})") from None
+    if table.shape[1] != PAPER_COLUMNS:
+        raise SourceError(f"{path}: expected {PAPER_COLUMNS} columns (l1..l4, u1..u4, alpha, beta, x, y, phi), got {table.shape[1]}")
+    bad = ~np.all(np.isfinite(table), axis=1)
+    if bad.any():
+        raise SourceError(f"{path}: row {int(np.flatnonzero(bad)[0]) + 1} holds a non-finite value")
+    lengths, u = table[:, 0:4] / 100.0, table[:, 4:8] / 100.0
+    q = np.column_stack([u, np.radians(table[:, 8:10])])
+    poses = np.column_stack([table[:, 10:12] / 100.0, np.radians(table[:, 12])])
+    return Samples(q, lengths, poses, np.zeros(len(table), dtype=np.int64),
+                   {"kind": "paper-txt", "path": str(path), "sha256": file_sha256(path), "samples": len(table)})
+
+
+def to_paper_text(q: np.ndarray, lengths: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """The 13 paper columns in cm and degrees."""
+    return np.column_stack([lengths * 100.0, q[:, :4] * 100.0, np.degrees(q[:, 4:6]), poses[:, :2] * 100.0,
+                            np.degrees(poses[:, 2])])
+
+
+def _empty():
+    return np.empty((0, 6)), np.empty((0, 4)), np.empty((0, 3)), np.empty(0, dtype=np.int64)

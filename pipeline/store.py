@@ -1,0 +1,252 @@
+"""The dataset store: immutable versions named by their content hash.
+
+A version is a folder `<store>/<id>/` with Parquet shards and `manifest.json`. It is built in
+a hidden `.building-*` folder and renamed into place only when complete, so an interrupted
+build leaves nothing that looks like a version, and two builds at once cannot mix their files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from pipeline.recipe import SPLITS, Recipe
+from pipeline.sources import Samples, field_samples, paper_text_samples, to_paper_text
+from pipeline.synthetic import assign_splits, generate
+from pipeline.table import merge_statistics, rows, write_shard
+
+FORMAT = "cablesquad-dataset/1"
+MARKER = ".cablesquad-store"
+
+
+class StoreError(ValueError):
+    """A store or version that cannot be used, with what is wrong."""
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    logs: tuple[Path, ...] = ()
+    paper_files: tuple[Path, ...] = ()
+    synthetic: bool = True
+    max_field: int = 0  # 0: all
+    field_weight: float = 1.0
+    max_gap_s: float = 0.25
+    strict: bool = False
+    workers: int | None = None
+
+
+class Store:
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        if self.root.exists():
+            if not self.root.is_dir():
+                raise StoreError(f"{self.root} is not a folder")
+            if not (self.root / MARKER).exists() and any(p.name not in (MARKER, "README.md") for p in self.root.iterdir()):
+                raise StoreError(f"{self.root} is not a dataset store (no {MARKER}); choose an empty folder or a store")
+
+    def _ensure(self) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / MARKER).touch()
+
+    def build(self, recipe: Recipe, options: BuildOptions, progress: Callable[[int], None] | None = None) -> tuple[dict, bool]:
+        """Build a version; returns its manifest and whether it is new (False: the same inputs
+        were built before and the existing version stands)."""
+        self._ensure()
+        robot = recipe.robot()
+        staging = self.root / f".building-{uuid.uuid4().hex}"
+        staging.mkdir()
+        try:
+            shards = generate(recipe, staging, options.workers, progress) if options.synthetic else []
+            inputs = []
+            field = [field_samples(p, robot, options.max_gap_s, options.strict) for p in options.logs]
+            inputs += [s.lineage for s in field]
+            usable = [s for s in field if len(s.poses)]
+            shards += self._field_shards(recipe, usable, options, staging)
+            for path in options.paper_files:
+                samples = paper_text_samples(path)
+                inputs.append(samples.lineage)
+                split = assign_splits(np.random.default_rng([recipe.seed, 6]).permutation(len(samples.poses)), len(samples.poses),
+                                recipe.split.fractions)
+                table = rows(samples.q, samples.lengths, samples.poses, "paper-txt", Path(path).name, 0, 1.0, split)
+                shards.append(write_shard(table, staging / f"paper-{len(inputs):05d}.parquet"))
+            if not shards or not sum(s["rows"] for s in shards):
+                raise StoreError("nothing to build: no synthetic samples and no usable field or paper samples")
+            manifest = _manifest(recipe, options, inputs, shards)
+            (staging / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
+            _fsync_tree(staging)
+            target = self.root / manifest["id"]
+            try:
+                os.rename(staging, target)
+            except OSError:
+                if (target / "manifest.json").exists():
+                    return self.manifest(manifest["id"]), False
+                raise
+            return manifest, True
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging)
+
+    def _field_shards(self, recipe: Recipe, field: list[Samples], options: BuildOptions, staging: Path) -> list[dict]:
+        """One shard per log; each log (one field run) lands whole in one split."""
+        if not field:
+            return []
+        rng = np.random.default_rng([recipe.seed, 5])
+        keep = [np.arange(len(s.poses)) for s in field]
+        total = sum(len(k) for k in keep)
+        if options.max_field and total > options.max_field:
+            chosen = np.sort(rng.choice(total, options.max_field, replace=False))
+            offsets = np.cumsum([0] + [len(k) for k in keep])
+            keep = [chosen[(chosen >= a) & (chosen < b)] - a for a, b in zip(offsets[:-1], offsets[1:])]
+        splits = _group_splits([len(k) for k in keep], recipe.split.fractions, rng)
+        out = []
+        for index, (samples, rows_kept, split) in enumerate(zip(field, keep, splits)):
+            if not len(rows_kept):
+                continue
+            run = samples.lineage["sha256"][:16]
+            table = rows(samples.q[rows_kept], samples.lengths[rows_kept], samples.poses[rows_kept], "field", f"log-{run}",
+                         samples.time_ns[rows_kept], options.field_weight, np.full(len(rows_kept), split, dtype=object))
+            out.append(write_shard(table, staging / f"field-{index:05d}.parquet"))
+        return out
+
+    def versions(self) -> list[dict]:
+        if not self.root.exists():
+            return []
+        found = [self.manifest(p.name) for p in sorted(self.root.iterdir()) if (p / "manifest.json").is_file() and not p.name.startswith(".")]
+        return sorted(found, key=lambda m: m["recipe"]["name"])
+
+    def resolve(self, prefix: str) -> Path:
+        """The version folder of an id or a unique id prefix."""
+        if not prefix or any(c not in "0123456789abcdef" for c in prefix):
+            raise StoreError(f"{prefix!r} is not a dataset id (hexadecimal)")
+        matches = [p for p in self.root.glob(f"{prefix}*") if (p / "manifest.json").is_file()] if self.root.exists() else []
+        if not matches:
+            raise StoreError(f"no dataset {prefix!r} in {self.root}")
+        if len(matches) > 1:
+            raise StoreError(f"{prefix!r} matches {len(matches)} datasets in {self.root}; give more of the id")
+        return matches[0]
+
+    def manifest(self, prefix: str) -> dict:
+        path = self.resolve(prefix) / "manifest.json"
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"{path}: not a valid manifest ({exc})") from None
+
+    def table(self, prefix: str, split: str | None = None) -> pa.Table:
+        """All shards of a version as one table (optionally one split)."""
+        folder = self.resolve(prefix)
+        tables = [pq.read_table(folder / shard["file"]) for shard in self.manifest(prefix)["shards"]]
+        table = pa.concat_tables(tables)
+        if split is not None:
+            table = table.filter(pc.equal(table.column("split"), split))
+        return table
+
+    def export(self, prefix: str, fmt: str, out: Path, split: str | None = None) -> int:
+        """Write a version (or one split) as paper-txt, csv or parquet; returns the rows written."""
+        table = self.table(prefix, split)
+        if out.exists():
+            raise StoreError(f"{out} exists; choose another path")
+        partial = out.with_name(out.name + ".partial")
+        if fmt == "paper-txt":
+            columns = {name: table.column(name).to_numpy() for name in table.column_names}
+            q = np.column_stack([columns[c] for c in ("u1", "u2", "u3", "u4", "alpha", "beta")])
+            lengths = np.column_stack([columns[c] for c in ("l1", "l2", "l3", "l4")])
+            poses = np.column_stack([columns[c] for c in ("x", "y", "phi")])
+            np.savetxt(partial, to_paper_text(q, lengths, poses), fmt="%.9g")
+        elif fmt == "csv":
+            pacsv.write_csv(table, partial)
+        elif fmt == "parquet":
+            pq.write_table(table, partial, compression="zstd")
+        else:
+            raise StoreError(f"unknown export format {fmt!r}; expected paper-txt, csv or parquet")
+        os.rename(partial, out)
+        return table.num_rows
+
+
+def _group_splits(sizes: list[int], fractions, rng: np.random.Generator) -> list[str]:
+    """A split per group: groups in seeded random order fill train, then val, then test, each
+    up to its share of the samples."""
+    total = sum(sizes)
+    targets = np.cumsum(fractions) * total
+    out = [""] * len(sizes)
+    filled = 0
+    for index in rng.permutation(len(sizes)):
+        position = filled + sizes[index] / 2
+        out[index] = SPLITS[int(np.searchsorted(targets, position, side="right").clip(0, 2))]
+        filled += sizes[index]
+    return out
+
+
+def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards: list[dict]) -> dict:
+    counts: dict[str, dict[str, int]] = {}
+    for shard in shards:
+        source = shard["file"].split("-")[0]
+        for split, n in shard["splits"].items():
+            counts.setdefault(source, {s: 0 for s in SPLITS})[split] += n
+    robot = recipe.robot()
+    manifest = {
+        "format": FORMAT,
+        "recipe": {"name": recipe.name, "hash": recipe.content_hash, "content": recipe.content()},
+        "robot": {"name": robot.config.name, "hash": robot.content_hash},
+        "seed": recipe.seed,
+        "code_version": version("cablesquad"),
+        "options": {"synthetic": options.synthetic, "max_field": options.max_field, "field_weight": options.field_weight,
+                    "max_gap_s": options.max_gap_s, "strict": options.strict},
+        "inputs": inputs,
+        "rows": sum(s["rows"] for s in shards),
+        "counts": counts,
+        "statistics": merge_statistics([s["stats"] for s in shards]),
+        "shards": [{k: v for k, v in s.items() if k != "stats"} for s in shards],
+    }
+    manifest["id"] = content_id(manifest)
+    return manifest
+
+
+def content_id(manifest: dict) -> str:
+    """sha256 of the manifest's canonical JSON, without the id itself."""
+    body = {k: v for k, v in manifest.items() if k != "id"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def diff(a: dict, b: dict) -> dict:
+    """What changed from version a to version b: inputs, recipe, counts, column statistics."""
+    inputs_a = {i["sha256"]: i for i in a["inputs"]}
+    inputs_b = {i["sha256"]: i for i in b["inputs"]}
+    recipe = {k: (a["recipe"]["content"].get(k), b["recipe"]["content"].get(k))
+              for k in sorted(set(a["recipe"]["content"]) | set(b["recipe"]["content"]))
+              if a["recipe"]["content"].get(k) != b["recipe"]["content"].get(k)}
+    return {
+        "inputs_added": [inputs_b[h]["path"] for h in inputs_b.keys() - inputs_a.keys()],
+        "inputs_removed": [inputs_a[h]["path"] for h in inputs_a.keys() - inputs_b.keys()],
+        "recipe": recipe,
+        "robot": None if a["robot"]["hash"] == b["robot"]["hash"] else (a["robot"]["hash"], b["robot"]["hash"]),
+        "rows": (a["rows"], b["rows"]),
+        "counts": {source: (a["counts"].get(source), b["counts"].get(source))
+                   for source in sorted(set(a["counts"]) | set(b["counts"])) if a["counts"].get(source) != b["counts"].get(source)},
+        "statistics": {name: {k: (a["statistics"][name].get(k), b["statistics"][name].get(k)) for k in ("mean", "std")}
+                       for name in a["statistics"] if a["statistics"][name] != b["statistics"].get(name)},
+    }
+
+
+def _fsync_tree(folder: Path) -> None:
+    for path in folder.iterdir():
+        with open(path, "rb") as stream:
+            os.fsync(stream.fileno())
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)

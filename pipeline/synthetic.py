@@ -1,0 +1,150 @@
+"""Synthetic samples from a recipe: configurations, poses inside their workspace, and the
+inverse kinematics, generated in shards across processes and written as Parquet.
+
+Shards depend only on the recipe (never on the number of workers), so the output is the same
+bit for bit whatever machine builds it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from kinematics.robot import Robot
+from kinematics.workspace import grid_angles, grid_slice, random_poses
+from pipeline.recipe import SPLITS, Recipe
+from pipeline.table import rows, write_shard
+
+ROWS_PER_SHARD = 100_000
+
+
+@dataclass(frozen=True)
+class Shard:
+    index: int
+    first_config: int
+    configs: np.ndarray  # (k, 6)
+
+
+def configurations(recipe: Recipe, robot: Robot) -> np.ndarray:
+    """The recipe's configurations (C, 6), metres and radians."""
+    nominal = robot.nominal_configuration()
+    spec = recipe.configurations
+    if spec.kind == "nominal":
+        return nominal[None]
+    rng = np.random.default_rng([recipe.seed, 1])
+    u = np.clip(nominal[:4] + rng.uniform(*spec.u_offset_m, (spec.count, 4)), robot.u_limits[0], robot.u_limits[1])
+    alpha = np.radians(rng.uniform(*spec.alpha_deg, spec.count))
+    beta = np.radians(rng.uniform(*spec.beta_deg, spec.count))
+    return np.column_stack([u, alpha, beta])
+
+
+def configuration_splits(recipe: Recipe, count: int) -> np.ndarray:
+    """For split group `configuration`: the split of each configuration, by a seeded shuffle."""
+    order = np.random.default_rng([recipe.seed, 2]).permutation(count)
+    return assign_splits(order, count, recipe.split.fractions)
+
+
+def assign_splits(order: np.ndarray, n: int, fractions) -> np.ndarray:
+    """Split names for n items, cutting the shuffled `order` by the fractions."""
+    cuts = np.round(np.cumsum(fractions)[:2] * n).astype(int)
+    names = np.empty(n, dtype=object)
+    names[order[: cuts[0]]], names[order[cuts[0] : cuts[1]]], names[order[cuts[1] :]] = SPLITS
+    return names
+
+
+def generate(recipe: Recipe, folder: Path, workers: int | None = None, progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Write the recipe's synthetic samples as Parquet shards in `folder`; returns their
+    manifest entries in shard order."""
+    robot = recipe.robot()
+    if recipe.poses.kind == "grid":
+        return _grid(recipe, robot, folder, workers, progress)
+    configs = configurations(recipe, robot)
+    per_shard = max(1, ROWS_PER_SHARD // recipe.poses.per_configuration)
+    shards = [Shard(i, start, configs[start : start + per_shard]) for i, start in enumerate(range(0, len(configs), per_shard))]
+    splits = configuration_splits(recipe, len(configs)) if recipe.split.group == "configuration" else None
+    jobs = [(recipe, shard, folder, splits) for shard in shards]
+    return _run(_random_shard, jobs, workers, progress)
+
+
+def _run(function, jobs, workers, progress) -> list[dict]:
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers <= 1:
+        results = []
+        for job in jobs:
+            results.append(function(job))
+            if progress:
+                progress(results[-1]["rows"])
+        return results
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        results = []
+        for result in pool.imap(function, jobs):
+            results.append(result)
+            if progress:
+                progress(result["rows"])
+        return results
+
+
+def _random_shard(job) -> dict:
+    recipe, shard, folder, splits = job
+    robot = recipe.robot()
+    n = recipe.poses.per_configuration
+    q = np.repeat(shard.configs, n, axis=0)
+    rng = np.random.default_rng([recipe.seed, 3, shard.index])
+    try:
+        poses = random_poses(robot, q, seed=rng, min_tension_factor=recipe.poses.min_tension_factor,
+                             min_cable_m=recipe.poses.min_cable_m)
+    except ValueError as exc:
+        raise EmptyWorkspace(f"recipe {recipe.name!r}: {exc}") from None
+    config_index = np.repeat(np.arange(shard.first_config, shard.first_config + len(shard.configs)), n)
+    if splits is not None:
+        split = splits[config_index]
+    else:
+        split = assign_splits(rng.permutation(len(q)), len(q), recipe.split.fractions)
+    group = np.array([f"config-{i:07d}" for i in config_index], dtype=object)
+    table = rows(q, robot.inverse(poses, q), poses, "synthetic", group, 0, 1.0, split)
+    return write_shard(table, folder / f"synthetic-{shard.index:05d}.parquet")
+
+
+def _grid(recipe: Recipe, robot: Robot, folder: Path, workers, progress) -> list[dict]:
+    """The grid of the nominal configuration: phi slices in parallel, then the seeded draw of
+    `limit` poses and the split, then shards."""
+    spec = recipe.poses
+    q = configurations(recipe, robot)[0]
+    angles = grid_angles(robot, q, spec.step_deg)
+    blocks = np.array_split(np.arange(len(angles)), max(1, min(len(angles), 8 * (workers or os.cpu_count() or 1))))
+    pieces = _run(_grid_slices, [(recipe, q, angles[block]) for block in blocks], workers, None)
+    poses = np.concatenate([p["poses"] for p in pieces])
+    if not len(poses):
+        raise EmptyWorkspace(f"recipe {recipe.name!r}: no grid pose lies inside the workspace")
+    rng = np.random.default_rng([recipe.seed, 4])
+    if spec.limit and spec.limit < len(poses):
+        poses = poses[np.sort(rng.choice(len(poses), spec.limit, replace=False))]
+    split = assign_splits(rng.permutation(len(poses)), len(poses), recipe.split.fractions)
+    lengths = robot.inverse(poses, q)
+    out = []
+    for index, start in enumerate(range(0, len(poses), ROWS_PER_SHARD)):
+        part = slice(start, start + ROWS_PER_SHARD)
+        n = len(poses[part])
+        table = rows(np.tile(q, (n, 1)), lengths[part], poses[part], "synthetic", "config-0000000", 0, 1.0, split[part])
+        out.append(write_shard(table, folder / f"synthetic-{index:05d}.parquet"))
+        if progress:
+            progress(n)
+    return out
+
+
+def _grid_slices(job) -> dict:
+    """The grid poses at the given phi values, in order."""
+    recipe, q, angles = job
+    robot = recipe.robot()
+    spec = recipe.poses
+    found = [grid_slice(robot, q, phi, spec.step_m, spec.min_tension_factor, spec.min_cable_m) for phi in angles]
+    return {"poses": np.concatenate(found) if found else np.empty((0, 3)), "rows": 0}
+
+
+class EmptyWorkspace(ValueError):
+    """A recipe whose workspace holds no pose."""
