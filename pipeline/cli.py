@@ -84,17 +84,17 @@ def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, m
             console.print(f"skipped {entry['path']}: {entry['skipped']}")
         elif entry.get("damaged"):
             console.print(f"[yellow]warning[/yellow]: {entry['path']} was not closed properly; its intact part was used")
-    _print_counts(manifest)
+    _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
     console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")
     click.echo(manifest["id"])
 
 
-def _print_counts(manifest: dict) -> None:
+def _print_counts(manifest: dict, out: Console) -> None:
     table = Table("source", *SPLITS, "total", title=f"dataset {manifest['id'][:12]} ({manifest['recipe']['name']})")
     for source, counts in sorted(manifest["counts"].items()):
         table.add_row(source, *(f"{counts.get(s, 0):,}" for s in SPLITS), f"{sum(counts.values()):,}")
-    console.print(table)
+    out.print(table)
 
 
 @main.command("list")
@@ -128,7 +128,7 @@ def show(dataset_id, as_json, store_dir) -> None:
     out.print(f"[bold]{manifest['id']}[/bold]  recipe {manifest['recipe']['name']} ({manifest['recipe']['hash'][:12]}), "
               f"robot {manifest['robot']['name']} ({manifest['robot']['hash'][:12]}), seed {manifest['seed']}, "
               f"code {manifest['code_version']}")
-    _print_counts(manifest)
+    _print_counts(manifest, out)
     stats = Table("column", "mean", "std", "min", "max")
     for name, s in manifest["statistics"].items():
         stats.add_row(name, *(f"{s[k]:.6g}" if s.get(k) is not None else "-" for k in ("mean", "std", "min", "max")))

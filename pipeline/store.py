@@ -165,7 +165,7 @@ class Store:
             q = np.column_stack([columns[c] for c in ("u1", "u2", "u3", "u4", "alpha", "beta")])
             lengths = np.column_stack([columns[c] for c in ("l1", "l2", "l3", "l4")])
             poses = np.column_stack([columns[c] for c in ("x", "y", "phi")])
-            np.savetxt(partial, to_paper_text(q, lengths, poses), fmt="%.9g")
+            np.savetxt(partial, to_paper_text(q, lengths, poses), fmt="%.12g")
         elif fmt == "csv":
             pacsv.write_csv(table, partial)
         elif fmt == "parquet":
