@@ -67,7 +67,7 @@ def refine(
     initial: np.ndarray,
     *,
     residual_tol: float = RESIDUAL_TOL_M,
-    max_iter: int = 50,
+    max_iter: int = 200,
     retry_radius_m: float = 0.02,
     retry_radius_deg: float = 5.0,
 ) -> FKResult:
@@ -75,10 +75,12 @@ def refine(
 
     CONVERGED needs a stationary point whose RMS length residual is at most `residual_tol`
     (metres; the default suits exact lengths, measured ones need their noise level) and a
-    Jacobian of full rank. Where a guess ends in a wrong local minimum, the solve is retried
-    from the 26 neighbours of the guess on a grid of +-retry_radius (0 disables): the basin of
-    the true pose can be smaller than the guess's error where the Jacobian is ill-conditioned.
-    `iterations` counts every attempt.
+    Jacobian of full rank. Where a guess ends in a wrong local minimum (stationary, residual
+    above the tolerance), the solve is retried from the 26 neighbours of the guess on a grid of
+    +-retry_radius (0 disables): the basin of the true pose can be smaller than the guess's
+    error where the Jacobian is ill-conditioned. A retry counts only if it converges within
+    twice the radius of the guess. `iterations` counts every attempt. Noisy
+    lengths at an ill-conditioned pose converge only linearly, hence the generous max_iter.
     """
     lengths = as_lengths(lengths)
     initial = as_poses(initial)
@@ -157,10 +159,15 @@ def _refine_batch(robot, lengths, configs, initial, residual_tol, max_iter, offs
         )
         v, res = lm.verdicts(robot, xs, cost, normal, stationary, lo[:, pending], hi[:, pending], residual_tol, bounded=True)
         rows = todo[pending]
+        if k:
+            v[~_near(xs.T, initial[rows], offsets)] = Verdict.NOT_CONVERGED
         take = (verdict[rows] == Verdict.INVALID_INPUT) | (v == Verdict.CONVERGED)
         x[rows[take]], residual[rows[take]], verdict[rows[take]] = xs[:, take].T, res[take], v[take]
         iterations[rows] += its
-        pending = pending[np.isin(verdict[rows], RETRIED)]
+        retry = np.isin(verdict[rows], RETRIED)
+        if k == 0:
+            retry &= its < max_iter  # a slow solve is not a wrong minimum: no retries for it
+        pending = pending[retry]
         if not pending.size:
             break
     return _result(x, residual, iterations, verdict)
@@ -184,14 +191,15 @@ def _retries_one(robot, lengths, config, initial, residual_tol, max_iter, offset
     for offset in offsets:
         x, residual, its, verdict = levenberg_marquardt_one(robot, lengths, config, initial + offset, residual_tol, max_iter)
         spent += its
-        if verdict == Verdict.CONVERGED:
+        if verdict == Verdict.CONVERGED and _near(np.array([x]), initial[None], offsets)[0]:
             break
+        verdict = Verdict.NOT_CONVERGED
     return x, residual, spent, verdict
 
 
 def _refine_one(robot, lengths, config, initial, residual_tol, max_iter, offsets) -> FKResult:
     x, residual, iterations, verdict = levenberg_marquardt_one(robot, lengths, config, initial, residual_tol, max_iter)
-    if verdict in RETRIED and len(offsets):
+    if verdict in RETRIED and iterations < max_iter and len(offsets):
         xs, res, its, v = _retries_one(robot, lengths, config, initial, residual_tol, max_iter, offsets)
         iterations += its
         if v == Verdict.CONVERGED:
@@ -199,6 +207,14 @@ def _refine_one(robot, lengths, config, initial, residual_tol, max_iter, offsets
     iterate = np.array([x])
     pose = iterate if verdict == Verdict.CONVERGED else np.full((1, 3), np.nan)
     return FKResult(pose, iterate, np.array([residual]), np.array([iterations]), np.array([verdict], dtype=np.int8))
+
+
+def _near(poses: np.ndarray, initial: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Whether retried solutions stay within twice the retry radius of their guesses: a retry
+    explores the guess's neighbourhood; a minimum found far away (noisy lengths can fit a wrong
+    pose better than the true one) is not trusted."""
+    reach = 2.0 * np.max(np.abs(offsets), axis=0)
+    return np.all(np.abs(poses - initial) <= reach, axis=1)
 
 
 def _valid_inputs(robot: Robot, lengths, configs, initial) -> np.ndarray:

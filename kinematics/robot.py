@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     from kinematics.fk import FKResult
 
 SINGULAR_TENSION_SCALE = 1e-12
+WORKSPACE_BLOCK = 8192  # poses per evaluation: small enough for the working set to stay in cache
 
 
 class Robot:
@@ -95,15 +96,27 @@ class Robot:
         """Inside the WCW with TF > min_tension_factor, inside the pose bounds, and every cable
         within its length limits (raised to `min_cable_m` when given), shape (N,)."""
         poses = as_poses(poses)
-        anchors = self.anchor_xy(as_configs(configs, len(poses)))
-        lengths, jx, jy, jp = length_jacobian(*self.cable_vectors(poses.T, anchors))
+        configs = as_configs(configs, len(poses))
+        out = np.empty(len(poses), dtype=bool)
+        for start in range(0, len(poses), WORKSPACE_BLOCK):
+            block = slice(start, start + WORKSPACE_BLOCK)
+            anchors = self.anchor_xy(configs[block])
+            out[block] = self.in_workspace_at(np.ascontiguousarray(poses[block].T), anchors, self.bounds_of_anchors(anchors),
+                                              min_tension_factor, min_cable_m)
+        return out
+
+    def in_workspace_at(self, poses: np.ndarray, anchors, bounds, min_tension_factor: float = 0.0,
+                        min_cable_m: float | None = None) -> np.ndarray:
+        """`in_workspace` for component-major poses (3, N) with anchors (`anchor_xy`) and
+        bounds (`bounds_of_anchors`) already at hand, as samplers that reuse them need."""
+        lengths, jx, jy, jp = length_jacobian(*self.cable_vectors(poses, anchors))
         shortest = self.length_limits[0] if min_cable_m is None else max(self.length_limits[0], min_cable_m)
-        lo, hi = self.bounds_of_anchors(anchors)
+        lo, hi = bounds
         with np.errstate(invalid="ignore"):
             return (
                 (tension_factor(jx, jy, jp) > max(min_tension_factor, 0.0))
                 & np.all((lengths >= shortest) & (lengths <= self.length_limits[1]), axis=0)
-                & np.all((poses.T >= lo) & (poses.T <= hi), axis=0)
+                & np.all((poses >= lo) & (poses <= hi), axis=0)
             )
 
     def pose_bounds(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,6 +9,7 @@ import numpy as np
 from kinematics.robot import Robot, as_configs
 
 OVERSAMPLE = 16
+BLOCK_ROWS = 512
 MAX_ROUNDS = 400
 
 
@@ -83,21 +84,26 @@ def random_poses(
         configs = np.broadcast_to(configs, (count, 6))
     configs = as_configs(configs, None)
     rng = np.random.default_rng(seed)
-    lo, hi = robot.pose_bounds(configs)
-    poses = np.full((len(configs), 3), np.nan)
+    ax, ay = robot.anchor_xy(configs)
+    lo, hi = robot.bounds_of_anchors((ax, ay))
+    poses = np.full((3, len(configs)), np.nan)
     pending = np.arange(len(configs))
     for _ in range(MAX_ROUNDS):
         if not pending.size:
-            return poses
-        rows = np.repeat(pending, OVERSAMPLE)
-        candidates = rng.uniform(lo[rows], hi[rows])
-        inside = robot.in_workspace(candidates, configs[rows], min_tension_factor, min_cable_m)
-        hit = inside.reshape(-1, OVERSAMPLE)
-        found = hit.any(axis=1)
-        first = np.argmax(hit, axis=1)
-        chosen = candidates.reshape(-1, OVERSAMPLE, 3)[np.flatnonzero(found), first[found]]
-        poses[pending[found]] = chosen
-        pending = pending[~found]
+            return np.ascontiguousarray(poses.T)
+        # Candidates in cache-sized blocks: memory stays flat whatever the number of rows.
+        unfound = []
+        for block in np.array_split(pending, -(-pending.size // BLOCK_ROWS)):
+            rows = np.repeat(block, OVERSAMPLE)
+            low, high = lo[:, rows], hi[:, rows]
+            candidates = low + rng.random(low.shape) * (high - low)
+            inside = robot.in_workspace_at(candidates, (ax[:, rows], ay[:, rows]), (low, high), min_tension_factor, min_cable_m)
+            hit = inside.reshape(-1, OVERSAMPLE)
+            found = np.flatnonzero(hit.any(axis=1))
+            first = np.argmax(hit[found], axis=1)
+            poses[:, block[found]] = candidates[:, found * OVERSAMPLE + first]
+            unfound.append(np.delete(block, found))
+        pending = np.concatenate(unfound)
     raise ValueError(
         f"no pose found inside the workspace for {pending.size} configuration(s) after "
         f"{MAX_ROUNDS * OVERSAMPLE} draws each (first: row {pending[0]}); the workspace may be empty"

@@ -7,13 +7,18 @@ import time
 from pathlib import Path
 
 import click
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError
+from pipeline.calibrate import NAMES, POORLY_DETERMINED_M, parameters
+from pipeline.calibrate import calibrate as fit_geometry
+from pipeline.calibrate import robot_yaml as calibrated_yaml
 from pipeline.recipe import SPLITS, load_recipe
-from pipeline.sources import SourceError
+from pipeline.sources import SourceError, field_samples, paper_text_samples
 from pipeline.store import BuildOptions, Store, StoreError, diff
 from pipeline.synthetic import EmptyWorkspace
 
@@ -164,3 +169,42 @@ def export(dataset_id, fmt, split, out, store_dir) -> None:
     except StoreError as exc:
         raise click.ClickException(str(exc)) from None
     console.print(f"wrote {written:,} rows to {out}")
+
+
+@main.command()
+@click.argument("robot_yaml", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Log with reference poses, or a folder; repeatable.")
+@click.option("--paper-txt", "papers", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="13-column paper text file with reference poses; repeatable.")
+@click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a log sample may be interpolated across.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Calibrated robot file to write.")
+def calibrate(robot_yaml, logs, papers, max_gap, out) -> None:
+    """Fit the stay cables' base points, the attachment points and the winch length offsets of
+    ROBOT_YAML to samples with reference poses; write the calibrated robot file."""
+    if out.exists():
+        raise click.ClickException(f"{out} exists; choose another --out")
+    try:
+        robot = Robot.from_yaml(robot_yaml)
+        samples = [field_samples(p, robot, max_gap, strict=False) for p in _logs(logs)] + [paper_text_samples(p) for p in papers]
+    except (ConfigError, SourceError) as exc:
+        raise click.ClickException(str(exc)) from None
+    usable = [s for s in samples if len(s.poses)]
+    if not usable:
+        raise click.ClickException("no samples with reference poses: give --log runs with a tracker or --paper-txt files")
+    q, lengths, poses = (np.concatenate([getattr(s, k) for s in usable]) for k in ("q", "lengths", "poses"))
+    try:
+        result = fit_geometry(robot.config, q, lengths, poses)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    table = Table("parameter", "before", "after", "std", title=f"calibration of {robot.config.name} on {len(poses):,} samples")
+    for name, before, after, std in zip(NAMES, parameters(robot.config), result.parameters, result.std):
+        flag = " [red](poorly determined)[/red]" if not std <= POORLY_DETERMINED_M else ""
+        table.add_row(name, f"{before:+.6f}", f"{after:+.6f}", f"{std:.2e}{flag}")
+    console.print(table)
+    for label, residual in (("before", result.residual_before), ("after", result.residual_after)):
+        console.print(f"residual {label}: RMS {np.sqrt(np.mean(residual ** 2)):.3e} m, max {residual.max():.3e} m per sample")
+    if result.poorly_determined:
+        console.print(f"[yellow]poorly determined by these samples[/yellow]: {', '.join(result.poorly_determined)}; "
+                      "add runs with other configurations")
+    out.write_text(calibrated_yaml(result.robot))
+    click.echo(f"wrote {out}")

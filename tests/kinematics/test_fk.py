@@ -9,6 +9,7 @@ from scipy.optimize import least_squares
 
 from kinematics import Robot, Verdict
 from kinematics.fk import refine
+from kinematics.lm import STEP_TOL
 from tests.conftest import PAPER_YAML, perturb, random_samples
 
 POSE_TOL = 1e-9  # metres and radians: what exact data and a converged refinement must reach
@@ -60,21 +61,31 @@ def test_one_sample_path_matches_the_batch(robot, samples):
 
 
 def test_noisy_lengths_converge_to_the_least_squares_pose(robot, samples):
-    """With inconsistent (noisy) lengths the refinement stops at the least-squares pose, the one
-    scipy's MINPACK finds with tight tolerances; the residual decides the verdict."""
+    """With inconsistent (noisy) lengths the refinement stops at the least-squares pose within
+    the pose bounds, the one scipy finds with tight tolerances (MINPACK inside the bounds, the
+    bounded solver on them); the residual decides the verdict."""
     poses, configs, lengths = (a[:300] for a in samples)
     noisy = lengths + np.random.default_rng(15).normal(0.0, 1e-4, lengths.shape)
     result = robot.forward(noisy, configs, poses, residual_tol=1e-3)
     assert result.counts()["converged"] == len(poses)
-    for pose, measured, config, found in zip(poses, noisy, configs, result.poses):
-        fit = least_squares(
-            lambda k: robot.inverse(k[None], config)[0] - measured, pose,
-            jac=lambda k: robot.jacobian(k[None], config)[0], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-        )
-        # Rounding of the cost (~1e-20 m^2 at these residuals) hides steps below ~1e-9.
-        assert np.max(np.abs(found - fit.x)) < 1e-8
+    lo, hi = robot.pose_bounds(configs)
+    for pose, measured, config, found, low, high in zip(poses, noisy, configs, result.poses, lo, hi):
+        residual = lambda k: robot.inverse(k[None], config)[0] - measured  # noqa: E731
+        jacobian = lambda k: robot.jacobian(k[None], config)[0]  # noqa: E731
+        inside = np.all((found > low) & (found < high))
+        fit = least_squares(residual, pose, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15) if inside else \
+            least_squares(residual, np.clip(pose, low, high), bounds=(low, high), jac=jacobian, method="trf",
+                          xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        # Rounding of the cost (eps times its value) hides steps below sqrt(eps cost / lambda_min),
+        # how well the minimiser is defined in floating point at this pose; and stopping at a
+        # 1e-12 step under linear convergence (rate up to 0.99) leaves up to 100 times that.
+        j = jacobian(found)
+        resolvable = np.sqrt(np.finfo(float).eps * residual(found) @ residual(found) / np.linalg.eigvalsh(j.T @ j)[0])
+        assert np.max(np.abs(found - fit.x)) < 100 * resolvable + 100 * STEP_TOL
     strict = robot.forward(noisy, configs, poses, residual_tol=5e-5)
-    assert np.array_equal(strict.converged, result.residual <= 5e-5)
+    assert np.array_equal(strict.converged, strict.residual <= 5e-5)
+    # Noise makes wrong poses fit too: what a stricter tolerance still accepts stays near the guess.
+    assert np.all(np.abs(strict.poses[strict.converged] - poses[strict.converged]) <= [0.04, 0.04, np.radians(10)])
     assert np.all(np.isnan(strict.poses[~strict.converged]))
 
 

@@ -1,0 +1,46 @@
+"""Dataset builds: the paper recipe on all cores against the same build on one core, and a
+10-million-sample build with its time and peak memory."""
+
+from __future__ import annotations
+
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from bench.common import Row
+from pipeline.recipe import load_recipe
+from pipeline.store import BuildOptions, Store
+
+ROOT = Path(__file__).resolve().parent.parent
+TEN_MILLION_CONFIGS = 55_556  # x 180 poses each = 10,000,080 samples
+
+
+def timed_build(recipe_path: Path, workers: int | None) -> tuple[float, dict]:
+    with tempfile.TemporaryDirectory() as store:
+        start = time.perf_counter()
+        manifest, _ = Store(Path(store)).build(load_recipe(recipe_path), BuildOptions(workers=workers))
+        return time.perf_counter() - start, manifest
+
+
+def run() -> list[Row]:
+    paper = ROOT / "configs" / "dataset" / "paper.yaml"
+    parallel, manifest = timed_build(paper, None)
+    serial, _ = timed_build(paper, 1)
+    rows = [Row(f"paper recipe build ({manifest['rows']:,} samples)", f"{parallel:.1f} s, all cores", f"{serial:.1f} s, one core",
+                serial / parallel, "< 10 s", parallel < 10)]
+    with tempfile.TemporaryDirectory() as folder:
+        recipe = yaml.safe_load((ROOT / "configs" / "dataset" / "envelope.yaml").read_text())
+        recipe["robot"] = str(ROOT / "configs" / "robot" / "paper-table3.yaml")
+        recipe["configurations"]["count"] = TEN_MILLION_CONFIGS
+        path = Path(folder) / "ten-million.yaml"
+        path.write_text(yaml.safe_dump(recipe))
+        seconds, big = timed_build(path, None)
+    peak_parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_worker = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    rows.append(Row(f"envelope recipe, {big['rows']:,} samples", f"{seconds:.0f} s; peak RSS {peak_parent:.0f} MB main, "
+                    f"{peak_worker:.0f} MB per worker", "-", 180.0 / seconds, "< 180 s, flat memory",
+                    seconds < 180 and peak_worker < 1024))
+    return rows
