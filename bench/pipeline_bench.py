@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
+import json
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -15,6 +18,7 @@ from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
 
 ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
 TEN_MILLION_CONFIGS = 55_556  # x 180 poses each = 10,000,080 samples
 
 
@@ -37,10 +41,15 @@ def run() -> list[Row]:
         recipe["configurations"]["count"] = TEN_MILLION_CONFIGS
         path = Path(folder) / "ten-million.yaml"
         path.write_text(yaml.safe_dump(recipe))
-        seconds, big = timed_build(path, None)
-    peak_parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    peak_worker = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    rows.append(Row(f"envelope recipe, {big['rows']:,} samples", f"{seconds:.0f} s; peak RSS {peak_parent:.0f} MB main, "
-                    f"{peak_worker:.0f} MB per worker", "-", 180.0 / seconds, "< 180 s, flat memory",
-                    seconds < 180 and peak_worker < 1024))
+        # A fresh process, so its peak memory is the build's alone (ru_maxrss of children is
+        # the largest of the build's main process and its workers).
+        start = time.perf_counter()
+        run = subprocess.run([str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
+                             capture_output=True, text=True, check=True)
+        seconds = time.perf_counter() - start
+        manifest = json.loads(next((Path(folder) / "store").glob("*/manifest.json")).read_text())
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    rows.append(Row(f"envelope recipe, {manifest['rows']:,} samples ({run.stdout.strip()[:12]})",
+                    f"{seconds:.0f} s; peak RSS {peak:.0f} MB", "-", 180.0 / seconds, "< 180 s, flat memory",
+                    seconds < 180 and peak < 1024))
     return rows
