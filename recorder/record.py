@@ -34,7 +34,7 @@ class Recorder:
     def __init__(self, listen: Listen, ingest: Ingest, series: LogSeries) -> None:
         self.ingest, self.series = ingest, series
         self.selector = selectors.DefaultSelector()
-        self.streams: dict[socket.socket, tuple[StreamDecoder, str]] = {}
+        self.streams: dict[socket.socket, StreamDecoder] = {}
         self.addresses: list[str] = []
         self.running = False
         if listen.udp_port is not None:
@@ -102,13 +102,17 @@ class Recorder:
                 self._write(record)
 
     def _accept(self, server: socket.socket) -> None:
-        conn, peer = server.accept()
+        conn, _ = server.accept()
+        if len(self.streams) >= MAX_TCP_CLIENTS:
+            conn.close()  # a squad has a handful of senders; more is a fault or a flood
+            self.ingest.rejected["tcp_connection_refused"] += 1
+            return
         conn.setblocking(False)
-        self.streams[conn] = (StreamDecoder(), f"tcp {peer[0]}:{peer[1]}")
+        self.streams[conn] = StreamDecoder()
         self.selector.register(conn, selectors.EVENT_READ, self._read_tcp)
 
     def _read_tcp(self, conn: socket.socket) -> None:
-        decoder, _ = self.streams[conn]
+        decoder = self.streams[conn]
         try:
             chunk = conn.recv(65536)
         except (BlockingIOError, InterruptedError):
