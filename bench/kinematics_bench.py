@@ -72,24 +72,31 @@ def bench_batch_refine(robot: Robot) -> Row:
                f"{base:.1f} s (scipy per sample, {subset} timed)", base / ours, "< 100 ms", ours < 0.1)
 
 
-def bench_one_sample(robot: Robot) -> list[Row]:
+def bench_one_sample(robot: Robot, passes: int = 3) -> list[Row]:
+    """Per-call latency, ours and scipy interleaved sample by sample so both see the same
+    machine; of `passes` passes the one with the median ratio is reported (this VM's speed
+    drifts by tens of percent over seconds)."""
     n = 2000
     poses, configs, lengths, guesses = samples(robot, n, seed=3)
-    ours, base = [], []
-    for i in range(n):
-        l, q, g = lengths[i : i + 1], configs[i], guesses[i : i + 1]
-        start = time.perf_counter_ns()
-        result = robot.forward(l, q, g)
-        ours.append(time.perf_counter_ns() - start)
-        assert result.converged[0] and np.abs(result.poses[0] - poses[i]).max() < 1e-9
-        if i < n // 4:
+    results = []
+    for _ in range(passes):
+        ours, base = [], []
+        for i in range(n):
+            l, q, g = lengths[i : i + 1], configs[i], guesses[i : i + 1]
             start = time.perf_counter_ns()
-            scipy_refine(robot, lengths[i], q, guesses[i])
-            base.append(time.perf_counter_ns() - start)
-    p50, p99 = np.percentile(ours, [50, 99]) / 1e3
-    b50, b99 = np.percentile(base, [50, 99]) / 1e3
+            result = robot.forward(l, q, g)
+            ours.append(time.perf_counter_ns() - start)
+            assert result.converged[0] and np.abs(result.poses[0] - poses[i]).max() < 1e-9
+            if i % 4 == 0:
+                start = time.perf_counter_ns()
+                scipy_refine(robot, lengths[i], q, guesses[i])
+                base.append(time.perf_counter_ns() - start)
+        p50, p99 = np.percentile(ours, [50, 99]) / 1e3
+        b50, b99 = np.percentile(base, [50, 99]) / 1e3
+        results.append((b50 / p50, p50, p99, b50, b99))
+    ratio, p50, p99, b50, b99 = sorted(results)[len(results) // 2]
     return [
-        Row("FK refinement, one sample, p50", f"{p50:.0f} us", f"{b50:.0f} us (scipy)", b50 / p50, ">= 10x faster than scipy", b50 / p50 >= 10),
+        Row("FK refinement, one sample, p50", f"{p50:.0f} us", f"{b50:.0f} us (scipy)", ratio, ">= 10x faster than scipy", ratio >= 10),
         Row("FK refinement, one sample, p99", f"{p99:.0f} us", f"{b99:.0f} us (scipy)", b99 / p99, "(reported)", True),
     ]
 

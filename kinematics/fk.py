@@ -41,7 +41,7 @@ RETRIED = (Verdict.NOT_CONVERGED, Verdict.LEFT_WORKSPACE)
 SCALAR_RETRIES_BELOW = 64
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class FKResult:
     """Per-sample solver output; `poses` is NaN wherever `verdict` is not CONVERGED."""
 

@@ -29,18 +29,20 @@ def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol
     lam = LAMBDA_START
     stationary = False
     iterations = 0
+    (x_lo, y_lo, p_lo), (x_hi, y_hi, p_hi) = lo, hi
     while iterations < max_iter:
         iterations += 1
-        free = free_variables(x, lo, hi, normal[6:]) if on_bound(x, lo, hi) else ALL_FREE
-        s0, s1, s2 = solve(normal, lam, free)
-        if math.isfinite(s0) and math.isfinite(s1) and math.isfinite(s2):
-            candidate = [x[0] - s0, x[1] - s1, x[2] - s2]
-            if on_bound(candidate, lo, hi):
-                candidate = [min(max(v, p), u) for v, p, u in zip(candidate, lo, hi)]
+        x0, x1, x2 = x
+        inside = x_lo < x0 < x_hi and y_lo < x1 < y_hi and p_lo < x2 < p_hi
+        s0, s1, s2 = solve(normal, lam, ALL_FREE if inside else free_variables(x, lo, hi, normal[6:]))
+        if s0 - s0 == 0.0 and s1 - s1 == 0.0 and s2 - s2 == 0.0:  # all finite
+            c0, c1, c2 = x0 - s0, x1 - s1, x2 - s2
+            if not (x_lo < c0 < x_hi and y_lo < c1 < y_hi and p_lo < c2 < p_hi):
+                c0, c1, c2 = min(max(c0, x_lo), x_hi), min(max(c1, y_lo), y_hi), min(max(c2, p_lo), p_hi)
+            candidate = [c0, c1, c2]
             cost_c, normal_c = geometry.normal_equations(candidate)
             better = cost_c < cost
-            small = (abs(candidate[0] - x[0]) <= STEP_TOL and abs(candidate[1] - x[1]) <= STEP_TOL
-                     and abs(candidate[2] - x[2]) <= STEP_TOL)
+            small = abs(c0 - x0) <= STEP_TOL and abs(c1 - x1) <= STEP_TOL and abs(c2 - x2) <= STEP_TOL
         else:
             better = small = False
             cost_c = math.inf

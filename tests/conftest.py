@@ -14,6 +14,19 @@ ROOT = Path(__file__).resolve().parent.parent
 PAPER_YAML = ROOT / "configs" / "robot" / "paper-table3.yaml"
 
 
+@pytest.fixture(autouse=True, scope="module")
+def no_recorder_left_running():
+    """A failing test must not leave a `recorder record` subprocess behind."""
+    from tests.recorder.helpers import RecorderProcess
+
+    yield
+    for recorder in RecorderProcess.running:
+        if recorder.process.poll() is None:
+            recorder.process.kill()
+            recorder.process.communicate(timeout=30)
+    RecorderProcess.running.clear()
+
+
 @pytest.fixture(scope="session")
 def robot() -> Robot:
     return Robot.from_yaml(PAPER_YAML)

@@ -12,13 +12,17 @@ BIN = Path(sys.executable).parent
 
 
 class RecorderProcess:
-    """`recorder record` on free loopback ports; `stop()` sends SIGINT and returns the log paths."""
+    """`recorder record` on free loopback ports; `stop()` sends SIGINT and returns the log paths.
+    Every one started is killed at the end of its test if still running (tests/conftest.py)."""
+
+    running: list["RecorderProcess"] = []
 
     def __init__(self, out: Path, *extra: str) -> None:
         self.process = subprocess.Popen(
             [str(BIN / "recorder"), "record", "--out", str(out), "--udp-port", "0", "--tcp-port", "0", "--no-status", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
+        RecorderProcess.running.append(self)
         self.addresses: dict[str, tuple[str, int]] = {}
         for line in self.process.stderr:
             match = re.match(r"listening on (udp|tcp)://([\d.]+):(\d+)", line)
