@@ -19,6 +19,7 @@ NAMES = (
     *(f"l{i} offset" for i in range(1, 5)),
 )
 POORLY_DETERMINED_M = 1e-3  # a parameter whose standard deviation exceeds this is reported
+SEARCH_M = 0.1  # drawings are wrong by millimetres to centimetres: search within this of them
 
 
 @dataclass(frozen=True)
@@ -63,12 +64,13 @@ def residuals(config: RobotConfig, theta: np.ndarray, q, lengths, poses) -> np.n
 
 def calibrate(config: RobotConfig, q: np.ndarray, lengths: np.ndarray, poses: np.ndarray) -> Calibration:
     """Fit the 16 parameters from samples (q (N, 6), recorded lengths (N, 4), reference poses
-    (N, 3)), starting at `config`'s values."""
+    (N, 3)), starting at `config`'s values and staying within SEARCH_M of them; a parameter
+    the samples do not pin down ends at that limit with an infinite standard deviation."""
     if len(poses) < 8:
         raise ValueError(f"calibration needs at least 8 samples with reference poses, got {len(poses)}")
     start = parameters(config)
-    fit = least_squares(lambda theta: residuals(config, theta, q, lengths, poses).ravel(), start, method="lm",
-                        x_scale=0.01, xtol=1e-12, ftol=1e-12)
+    fit = least_squares(lambda theta: residuals(config, theta, q, lengths, poses).ravel(), start, method="trf",
+                        bounds=(start - SEARCH_M, start + SEARCH_M), x_scale=0.01, xtol=1e-12, ftol=1e-12)
     dof = max(fit.fun.size - start.size, 1)
     sigma2 = float(fit.fun @ fit.fun) / dof
     _, singular, vt = np.linalg.svd(fit.jac, full_matrices=False)
@@ -77,6 +79,8 @@ def calibrate(config: RobotConfig, q: np.ndarray, lengths: np.ndarray, poses: np
     std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     before = np.sqrt(np.mean(residuals(config, start, q, lengths, poses) ** 2, axis=1))
     after = np.sqrt(np.mean(fit.fun.reshape(-1, 4) ** 2, axis=1))
+    at_limit = np.abs(fit.x - start) >= SEARCH_M * (1 - 1e-6)
+    std[at_limit] = np.inf  # pinned at the search limit: the data did not determine it
     return Calibration(with_parameters(config, fit.x), fit.x, std, before, after)
 
 

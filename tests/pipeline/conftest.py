@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from kinematics.robot import Robot
-from recorder.simulate import CLEAN, DEFAULT_RATES, Kind, make_truth, schedule, send
+from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, Kind, make_truth, schedule, send
 from tests.conftest import PAPER_YAML
 from tests.recorder.helpers import RecorderProcess
 
@@ -34,10 +34,14 @@ def write_recipe(folder: Path, name: str = "small", **changes) -> Path:
     return path
 
 
-def record_run(folder: Path, trajectory: str, seconds: float, seed: int, tracker: bool = True) -> Path:
-    robot = Robot.from_yaml(PAPER_YAML)
+def record_run(folder: Path, trajectory: str, seconds: float, seed: int, tracker: bool = True,
+               simulated_robot: Path = PAPER_YAML) -> Path:
+    """A run recorded with the drawing's robot file, played by `simulated_robot` (the real one)
+    with clean clocks and links and one tick of encoder noise."""
+    robot = Robot.from_yaml(simulated_robot)
     rates = {**DEFAULT_RATES, Kind.TRACKER: DEFAULT_RATES[Kind.TRACKER] if tracker else 0.0}
-    frames = schedule(robot, make_truth(robot, trajectory, seconds, seed), CLEAN, rates, seed, time.time_ns())
+    imperfect = Imperfections(**{**vars(CLEAN), "noise_ticks": 1.0})
+    frames = schedule(robot, make_truth(robot, trajectory, seconds, seed), imperfect, rates, seed, time.time_ns())
     recorder = RecorderProcess(folder)
     send(frames, recorder.addresses["udp"], "udp", speed=1.0)
     paths, _ = recorder.stop()

@@ -13,9 +13,10 @@ import pytest
 from kinematics.robot import Robot
 from kinematics.robot_config import load_robot_config
 from kinematics.workspace import random_poses
-from pipeline.calibrate import NAMES, calibrate, parameters, with_parameters
-from pipeline.sources import to_paper_text
+from pipeline.calibrate import NAMES, calibrate, parameters, robot_yaml, with_parameters
+from pipeline.sources import field_samples, to_paper_text
 from tests.conftest import PAPER_YAML, random_configs
+from tests.pipeline.conftest import record_run
 
 NOISE_M = 1e-5  # the encoders' resolution
 
@@ -79,3 +80,24 @@ def test_calibrate_command_writes_a_robot_file_that_fits(tmp_path):
     calibrated = load_robot_config(out)
     assert np.allclose(parameters(calibrated), parameters(truth), atol=3e-4)
     assert dataclasses.replace(calibrated, name=nominal.name).content_hash != nominal.content_hash
+
+
+def test_calibration_from_recorded_runs_of_a_perturbed_robot(tmp_path):
+    """The field journey: the robot on the bridge differs from the drawing; the simulator plays
+    the real geometry, the recorder logs with the drawing's calibration, and calibrating on the
+    logs gives back the real geometry."""
+    nominal, truth = perturbed_truth(7)
+    real = tmp_path / "real.yaml"
+    real.write_text(robot_yaml(truth))
+    logs = [record_run(tmp_path / name, name, 6.0, seed=20 + k, simulated_robot=real) for k, name in enumerate(("line", "zigzag"))]
+    robot = Robot.from_yaml(PAPER_YAML)
+    samples = [field_samples(log, robot, max_gap_s=0.25, strict=True) for log in logs]
+    q, lengths, poses = (np.concatenate([getattr(x, k) for x in samples]) for k in ("q", "lengths", "poses"))
+    result = calibrate(robot.config, q, lengths, poses)
+    error = result.parameters - parameters(truth)
+    # Two runs at the published configuration pin the geometry to millimetres; the fit's own
+    # standard deviations say how well, and the truth lies within them.
+    assert np.all(np.abs(error) <= 4.5 * result.std), dict(zip(NAMES, error / result.std))
+    assert np.max(np.abs(error)) < 0.01
+    assert np.sqrt(np.mean(result.residual_before**2)) > 1e-3
+    assert np.sqrt(np.mean(result.residual_after**2)) < 3 * NOISE_M
