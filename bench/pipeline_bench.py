@@ -30,26 +30,30 @@ def timed_build(recipe_path: Path, workers: int | None) -> tuple[float, dict]:
 
 
 def run() -> list[Row]:
+    rows = [ten_million()]  # first: the in-process builds below fork workers of this (large) process
     paper = ROOT / "configs" / "dataset" / "paper.yaml"
     parallel, manifest = timed_build(paper, None)
     serial, _ = timed_build(paper, 1)
-    rows = [Row(f"paper recipe build ({manifest['rows']:,} samples)", f"{parallel:.1f} s, all cores", f"{serial:.1f} s, one core",
-                serial / parallel, "< 10 s", parallel < 10)]
+    rows.insert(0, Row(f"paper recipe build ({manifest['rows']:,} samples)", f"{parallel:.1f} s, all cores",
+                       f"{serial:.1f} s, one core", serial / parallel, "< 10 s", parallel < 10))
+    return rows
+
+
+def ten_million() -> Row:
+    """The 10-million-sample build in a fresh process, so its peak memory is its own (ru_maxrss
+    of children: the largest of the build's main process and its workers)."""
     with tempfile.TemporaryDirectory() as folder:
         recipe = yaml.safe_load((ROOT / "configs" / "dataset" / "envelope.yaml").read_text())
         recipe["robot"] = str(ROOT / "configs" / "robot" / "paper-table3.yaml")
         recipe["configurations"]["count"] = TEN_MILLION_CONFIGS
         path = Path(folder) / "ten-million.yaml"
         path.write_text(yaml.safe_dump(recipe))
-        # A fresh process, so its peak memory is the build's alone (ru_maxrss of children is
-        # the largest of the build's main process and its workers).
         start = time.perf_counter()
         run = subprocess.run([str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
                              capture_output=True, text=True, check=True)
         seconds = time.perf_counter() - start
         manifest = json.loads(next((Path(folder) / "store").glob("*/manifest.json")).read_text())
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    rows.append(Row(f"envelope recipe, {manifest['rows']:,} samples ({run.stdout.strip()[:12]})",
-                    f"{seconds:.0f} s; peak RSS {peak:.0f} MB", "-", 180.0 / seconds, "< 180 s, flat memory",
-                    seconds < 180 and peak < 1024))
-    return rows
+    return Row(f"envelope recipe, {manifest['rows']:,} samples ({run.stdout.strip()[:12]})",
+               f"{seconds:.0f} s; peak RSS {peak:.0f} MB", "-", 180.0 / seconds, "< 180 s, flat memory",
+               seconds < 180 and peak < 1024)
