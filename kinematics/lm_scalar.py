@@ -19,7 +19,10 @@ def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol
     """One sample, arrays (4,), (6,), (3,): returns (final iterate [x, y, phi], RMS residual, iterations, verdict code)."""
     l, q, x = lengths.tolist(), config.tolist(), initial.tolist()
     lmin, lmax = robot.length_limits
-    if not (all(lmin <= v <= lmax for v in l) and valid_config(robot, q) and all(map(math.isfinite, x))):
+    finite = x[0] - x[0] == 0.0 and x[1] - x[1] == 0.0 and x[2] - x[2] == 0.0  # NaN and inf fail
+    l0, l1, l2, l3 = l
+    in_limits = lmin <= l0 <= lmax and lmin <= l1 <= lmax and lmin <= l2 <= lmax and lmin <= l3 <= lmax
+    if not (finite and in_limits and valid_config(robot, q)):
         return [math.nan, math.nan, math.nan], math.nan, 0, INVALID_INPUT
     geometry = Geometry(robot, q, l)
     lo, hi = geometry.lo, geometry.hi
@@ -121,13 +124,13 @@ class Geometry:
 
     def __init__(self, robot: Robot, q: list[float], lengths: list[float]) -> None:
         trig = ((math.cos(q[4]), math.sin(q[4])), (math.cos(q[5]), math.sin(q[5])))
-        anchors = []
-        for (sx, sy), column, u in zip(robot.base_list, robot.angle_column_list, q[:4]):
+        xs, ys = [], []
+        for (sx, sy), column, u in zip(robot.base_list, robot.angle_column_list, q):
             cos_t, sin_t = trig[column]
-            anchors.append((sx - u * cos_t, sy + u * sin_t))
-        self.cables = [(ax, ay, bx, by, m) for (ax, ay), (bx, by), m in zip(anchors, robot.attachments_list, lengths)]
+            xs.append(sx - u * cos_t)
+            ys.append(sy + u * sin_t)
+        self.cables = [(ax, ay, bx, by, m) for ax, ay, (bx, by), m in zip(xs, ys, robot.attachments_list, lengths)]
         r = robot.platform_radius
-        xs, ys = [a[0] for a in anchors], [a[1] for a in anchors]
         self.lo = [min(xs) - r, min(ys) - r, robot.phi_limits[0]]
         self.hi = [max(xs) + r, max(ys) + r, robot.phi_limits[1]]
 

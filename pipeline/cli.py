@@ -65,9 +65,12 @@ def main() -> None:
 @click.option("--field-weight", default=1.0, show_default=True, help="Training weight of each field sample.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a field sample may be interpolated across.")
 @click.option("--strict", is_flag=True, help="Refuse damaged logs instead of reading what is intact.")
+@click.option("--recalibrate", is_flag=True,
+              help="Convert logs recorded with another robot file using the recipe robot's calibration (else refused).")
 @click.option("--workers", type=int, help="Processes for synthetic generation [all cores].")
 @store_option
-def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, workers, store_dir) -> None:
+def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers,
+                  store_dir) -> None:
     """Build an immutable dataset version from RECIPE (default: the published data set), field
     logs and paper text files, and print its id."""
     try:
@@ -75,7 +78,7 @@ def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, m
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
     store = _store(store_dir)
-    options = BuildOptions(_logs(logs), papers, not no_synthetic, max_field, field_weight, max_gap, strict, workers)
+    options = BuildOptions(_logs(logs), papers, not no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers)
     started = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console, transient=True) as progress:

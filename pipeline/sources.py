@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,10 +33,12 @@ class Samples:
     lineage: dict
 
 
-def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool) -> Samples | None:
+def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, recalibrate: bool = False) -> Samples:
     """The log's configurations synchronised onto its reference-pose times, rows that would
-    need interpolating across a gap dropped. None (with the reason in `skipped`) when the log
-    has no reference pose."""
+    need interpolating across a gap dropped (lineage says `skipped` when the log has no
+    reference pose). A log recorded with another robot file is refused, or, with
+    `recalibrate`, read back to encoder counts with its recorded calibration and converted
+    with `robot`'s (the case of a robot calibrated after the run)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DamagedLogWarning)
         try:
@@ -46,17 +49,40 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool) -> S
     if damaged and strict:
         raise SourceError(f"{path}: log not closed properly (refused with --strict; `recorder recover` it first)")
     logged_hash = streams.run.get("robot_config_hash")
-    if logged_hash != robot.content_hash:
-        raise SourceError(f"{path}: recorded with robot config {str(logged_hash)[:12]}..., "
-                          f"the recipe's robot is {robot.content_hash[:12]}...")
-    lineage = {"kind": "log", "path": str(path), "sha256": file_sha256(path), "damaged": damaged}
+    converted = logged_hash != robot.content_hash
+    if converted and not recalibrate:
+        raise SourceError(f"{path}: recorded with robot config {str(logged_hash)[:12]}..., the recipe's robot is "
+                          f"{robot.content_hash[:12]}... (--recalibrate converts the log with the recipe's calibration)")
+    lineage = {"kind": "log", "path": str(path), "sha256": file_sha256(path), "damaged": damaged,
+               "recalibrated_from": logged_hash if converted else None}
     if not streams.has_reference:
         return Samples(*_empty(), {**lineage, "skipped": "no reference pose in the log"})
     q10, valid = synchronise(streams, streams.reference_times, max_gap_s)
     finite = valid & np.all(np.isfinite(streams.reference_poses), axis=1)
     q10, poses, times = q10[finite], streams.reference_poses[finite], streams.reference_times[finite]
+    if converted:
+        q10 = _recalibrated(q10, _recorded_calibration(streams.run, path), robot.config.encoders)
     lineage.update(samples=int(finite.sum()), dropped=int((~finite).sum()))
     return Samples(q10[:, 4:], q10[:, :4], poses, times, lineage)
+
+
+def _recorded_calibration(run: dict, path: Path) -> dict:
+    try:
+        return json.loads(run["calibration"])
+    except (KeyError, json.JSONDecodeError):
+        raise SourceError(f"{path}: the log does not record its calibration; it cannot be recalibrated") from None
+
+
+def _recalibrated(q10: np.ndarray, recorded: dict, encoders) -> np.ndarray:
+    """Columns l1..l4, u1..u4, alpha, beta converted from the recorded calibration to `encoders`."""
+    out = q10.copy()
+    for column, kind in ((slice(0, 4), "winch"), (slice(4, 8), "wheel")):
+        old, new = recorded[kind], getattr(encoders, kind)
+        ticks = q10[:, column] * np.array(old["ticks_per_m"]) + np.array(old["offset_ticks"])
+        out[:, column] = (ticks - np.array(new.offset_ticks)) / np.array(new.ticks_per_m)
+    shift = np.array(recorded["inclinometer_offset_deg"]) - np.array(encoders.inclinometer_offset_deg)
+    out[:, 8:10] = q10[:, 8:10] + np.radians(shift)
+    return out
 
 
 def paper_text_samples(path: Path) -> Samples:

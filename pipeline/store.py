@@ -45,6 +45,7 @@ class BuildOptions:
     field_weight: float = 1.0
     max_gap_s: float = 0.25
     strict: bool = False
+    recalibrate: bool = False
     workers: int | None = None
 
 
@@ -71,7 +72,7 @@ class Store:
         try:
             shards = generate(recipe, staging, options.workers, progress) if options.synthetic else []
             inputs = []
-            field = [field_samples(p, robot, options.max_gap_s, options.strict) for p in options.logs]
+            field = [field_samples(p, robot, options.max_gap_s, options.strict, options.recalibrate) for p in options.logs]
             inputs += [s.lineage for s in field]
             usable = [s for s in field if len(s.poses)]
             shards += self._field_shards(recipe, usable, options, staging)
@@ -204,7 +205,7 @@ def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards:
         "seed": recipe.seed,
         "code_version": version("cablesquad"),
         "options": {"synthetic": options.synthetic, "max_field": options.max_field, "field_weight": options.field_weight,
-                    "max_gap_s": options.max_gap_s, "strict": options.strict},
+                    "max_gap_s": options.max_gap_s, "strict": options.strict, "recalibrate": options.recalibrate},
         "inputs": inputs,
         "rows": sum(s["rows"] for s in shards),
         "counts": counts,

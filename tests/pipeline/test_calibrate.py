@@ -14,9 +14,11 @@ from kinematics.robot import Robot
 from kinematics.robot_config import load_robot_config
 from kinematics.workspace import random_poses
 from pipeline.calibrate import NAMES, calibrate, parameters, robot_yaml, with_parameters
-from pipeline.sources import field_samples, to_paper_text
+from pipeline.recipe import load_recipe
+from pipeline.sources import SourceError, field_samples, to_paper_text
+from pipeline.store import BuildOptions, Store
 from tests.conftest import PAPER_YAML, random_configs
-from tests.pipeline.conftest import record_run
+from tests.pipeline.conftest import record_run, write_recipe
 
 NOISE_M = 1e-5  # the encoders' resolution
 
@@ -101,3 +103,18 @@ def test_calibration_from_recorded_runs_of_a_perturbed_robot(tmp_path):
     assert np.max(np.abs(error)) < 0.01
     assert np.sqrt(np.mean(result.residual_before**2)) > 1e-3
     assert np.sqrt(np.mean(result.residual_after**2)) < 3 * NOISE_M
+    # The calibrated robot becomes the recipe's: the same logs are converted to its calibration.
+    calibrated = tmp_path / "calibrated.yaml"
+    calibrated.write_text(robot_yaml(result.robot))
+    recipe = load_recipe(write_recipe(tmp_path, "on-calibrated-robot", robot=str(calibrated)))
+    with pytest.raises(SourceError, match="--recalibrate converts"):
+        Store(tmp_path / "store").build(recipe, BuildOptions(logs=tuple(logs), synthetic=False))
+    manifest, _ = Store(tmp_path / "store").build(recipe, BuildOptions(logs=tuple(logs), synthetic=False, recalibrate=True))
+    table = Store(tmp_path / "store").table(manifest["id"])
+    columns = {name: table.column(name).to_numpy() for name in table.column_names}
+    q = np.column_stack([columns[c] for c in ("u1", "u2", "u3", "u4", "alpha", "beta")])
+    lengths = np.column_stack([columns[c] for c in ("l1", "l2", "l3", "l4")])
+    poses = np.column_stack([columns[c] for c in ("x", "y", "phi")])
+    fitted = Robot(result.robot).inverse(poses, q) - lengths
+    drawn = robot.inverse(poses, q) - lengths
+    assert np.sqrt(np.mean(fitted**2)) < 3 * NOISE_M < np.sqrt(np.mean(drawn**2)) / 30
