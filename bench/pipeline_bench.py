@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -40,8 +39,8 @@ def run() -> list[Row]:
 
 
 def ten_million() -> Row:
-    """The 10-million-sample build in a fresh process, so its peak memory is its own (ru_maxrss
-    of children: the largest of the build's main process and its workers)."""
+    """The 10-million-sample build as a user runs it (`pipeline build-dataset`), its resident
+    memory sampled twice a second: the main process and the largest worker."""
     with tempfile.TemporaryDirectory() as folder:
         recipe = yaml.safe_load((ROOT / "configs" / "dataset" / "envelope.yaml").read_text())
         recipe["robot"] = str(ROOT / "configs" / "robot" / "paper-table3.yaml")
@@ -49,11 +48,39 @@ def ten_million() -> Row:
         path = Path(folder) / "ten-million.yaml"
         path.write_text(yaml.safe_dump(recipe))
         start = time.perf_counter()
-        run = subprocess.run([str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
-                             capture_output=True, text=True, check=True)
+        build = subprocess.Popen([str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
+                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        main_peak = worker_peak = 0
+        first_worker = []
+        while build.poll() is None:
+            main_peak = max(main_peak, _rss_mb(build.pid))
+            workers = [_rss_mb(child) for child in _children(build.pid)]
+            if workers:
+                worker_peak = max(worker_peak, *workers)
+                first_worker = first_worker or [max(workers)]
+            time.sleep(0.5)
         seconds = time.perf_counter() - start
+        dataset = build.stdout.read().strip()
         manifest = json.loads(next((Path(folder) / "store").glob("*/manifest.json")).read_text())
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return Row(f"envelope recipe, {manifest['rows']:,} samples ({run.stdout.strip()[:12]})",
-               f"{seconds:.0f} s; peak RSS {peak:.0f} MB", "-", 180.0 / seconds, "< 180 s, flat memory",
-               seconds < 180 and peak < 1024)
+    flat = bool(first_worker) and worker_peak < 1.25 * first_worker[0]
+    return Row(f"envelope recipe, {manifest['rows']:,} samples ({dataset[:12]})",
+               f"{seconds:.0f} s; RSS main {main_peak:.0f} MB, worker {first_worker[0] if first_worker else 0:.0f} MB "
+               f"at start, {worker_peak:.0f} MB peak", "-", 180.0 / seconds, "< 180 s, flat memory", seconds < 180 and flat)
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0.0
+    for line in text.splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
