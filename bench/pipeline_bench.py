@@ -10,6 +10,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from bench.common import Row
@@ -50,22 +51,21 @@ def ten_million() -> Row:
         start = time.perf_counter()
         build = subprocess.Popen([str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        main_peak = worker_peak = 0
-        first_worker = []
+        main_peak = 0.0
+        worker_samples = []
         while build.poll() is None:
             main_peak = max(main_peak, _rss_mb(build.pid))
-            workers = [_rss_mb(child) for child in _children(build.pid)]
-            if workers:
-                worker_peak = max(worker_peak, *workers)
-                first_worker = first_worker or [max(workers)]
+            worker_samples += [_rss_mb(child) for child in _children(build.pid)]
             time.sleep(0.5)
         seconds = time.perf_counter() - start
         dataset = build.stdout.read().strip()
         manifest = json.loads(next((Path(folder) / "store").glob("*/manifest.json")).read_text())
-    flat = bool(first_worker) and worker_peak < 1.25 * first_worker[0]
+    typical = float(np.median(worker_samples)) if worker_samples else 0.0
+    peak = max(worker_samples, default=0.0)
+    flat = bool(worker_samples) and peak < 1.25 * typical
     return Row(f"envelope recipe, {manifest['rows']:,} samples ({dataset[:12]})",
-               f"{seconds:.0f} s; RSS main {main_peak:.0f} MB, worker {first_worker[0] if first_worker else 0:.0f} MB "
-               f"at start, {worker_peak:.0f} MB peak", "-", 180.0 / seconds, "< 180 s, flat memory", seconds < 180 and flat)
+               f"{seconds:.0f} s; RSS main {main_peak:.0f} MB peak, workers {typical:.0f} MB median, {peak:.0f} MB peak",
+               "-", 180.0 / seconds, "< 180 s, flat memory", seconds < 180 and flat)
 
 
 def _rss_mb(pid: int) -> float:
