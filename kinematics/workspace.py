@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Iterator
-
 import numpy as np
 
 from kinematics.robot import Robot, as_configs
@@ -22,23 +20,11 @@ def grid_poses(
     min_cable_m: float | None = None,
 ) -> np.ndarray:
     """Every pose of a regular grid (multiples of the steps) inside the workspace of one
-    configuration (6,), as in the published data set (0.5 cm, 0.5 deg). Shape (M, 3)."""
-    return np.concatenate(
-        list(iter_grid_poses(robot, config, step_m, step_deg, min_tension_factor, min_cable_m)) or [np.empty((0, 3))]
-    )
-
-
-def iter_grid_poses(
-    robot: Robot,
-    config: np.ndarray,
-    step_m: float = 0.005,
-    step_deg: float = 0.5,
-    min_tension_factor: float = 0.0,
-    min_cable_m: float | None = None,
-) -> Iterator[np.ndarray]:
-    """`grid_poses` one phi slice at a time, so memory stays flat for fine grids."""
-    for phi in grid_angles(robot, config, step_deg):
-        yield grid_slice(robot, config, phi, step_m, min_tension_factor, min_cable_m)
+    configuration (6,), as in the published data set (0.5 cm, 0.5 deg). Shape (M, 3). Built
+    one phi slice at a time (`grid_slice`), so memory holds the result and one slice."""
+    slices = [grid_slice(robot, config, phi, step_m, min_tension_factor, min_cable_m)
+              for phi in grid_angles(robot, config, step_deg)]
+    return np.concatenate(slices) if slices else np.empty((0, 3))
 
 
 def grid_angles(robot: Robot, config: np.ndarray, step_deg: float) -> np.ndarray:
