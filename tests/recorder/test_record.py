@@ -178,3 +178,14 @@ def test_user_mistakes_get_clear_errors(tmp_path):
     run = subprocess.run([str(BIN / "recorder"), "simulate", "--to", "localhost", "--duration", "0.1"],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "expected HOST:PORT" in run.stderr
+
+
+def test_runs_split_by_size(tmp_path, robot):
+    frames = schedule(robot, make_truth(robot, "line", 4.0, 11), CLEAN, DEFAULT_RATES, 11, time.time_ns())
+    recorder = RecorderProcess(tmp_path, "--split-size-mb", "0.02")
+    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
+    paths, _ = recorder.stop()
+    assert len(paths) >= 2
+    assert sum(len(raw_frames(p)) for p in paths) == len(frames)
+    # A file is closed at the first flush past the size, so none is far beyond it.
+    assert all(p.stat().st_size < 0.02e6 + 64e3 for p in paths[:-1])
