@@ -16,16 +16,13 @@ EXAMPLES = [(path.name, block) for path in sorted((ROOT / "docs").glob("*.md"))
 @pytest.fixture(scope="module")
 def recorded_log(tmp_path_factory):
     from kinematics.robot import Robot
-    from recorder.simulate import CLEAN, DEFAULT_RATES, make_truth, schedule, send
+    from recorder.simulate import CLEAN, DEFAULT_RATES, make_truth, schedule
     from tests.conftest import PAPER_YAML
-    from tests.recorder.helpers import RecorderProcess
+    from tests.recorder.helpers import record
 
     robot = Robot.from_yaml(PAPER_YAML)
-    recorder = RecorderProcess(tmp_path_factory.mktemp("docs"))
     frames = schedule(robot, make_truth(robot, "line", 1.0, 0), CLEAN, DEFAULT_RATES, 0, time.time_ns())
-    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
-    paths, _ = recorder.stop()
-    return paths[0]
+    return record(tmp_path_factory.mktemp("docs"), frames)[0]
 
 
 @pytest.mark.parametrize("name, code", EXAMPLES, ids=[e[0] for e in EXAMPLES])

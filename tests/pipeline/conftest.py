@@ -9,9 +9,9 @@ import pytest
 import yaml
 
 from kinematics.robot import Robot
-from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, Kind, make_truth, schedule, send
+from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, Kind, make_truth, schedule
 from tests.conftest import PAPER_YAML
-from tests.recorder.helpers import RecorderProcess
+from tests.recorder.helpers import record
 
 
 def write_recipe(folder: Path, name: str = "small", **changes) -> Path:
@@ -42,10 +42,7 @@ def record_run(folder: Path, trajectory: str, seconds: float, seed: int, tracker
     rates = {**DEFAULT_RATES, Kind.TRACKER: DEFAULT_RATES[Kind.TRACKER] if tracker else 0.0}
     imperfect = Imperfections(**{**vars(CLEAN), "noise_ticks": 1.0})
     frames = schedule(robot, make_truth(robot, trajectory, seconds, seed), imperfect, rates, seed, time.time_ns())
-    recorder = RecorderProcess(folder)
-    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
-    paths, _ = recorder.stop()
-    return paths[0]
+    return record(folder, frames)[0]
 
 
 @pytest.fixture(scope="session")

@@ -6,6 +6,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
@@ -43,3 +44,14 @@ class RecorderProcess:
     def kill(self) -> None:
         self.process.kill()
         self.process.communicate(timeout=30)
+
+
+def record(folder: Path, frames, *options: str, transport: str = "udp", speed: float = 1.0) -> list[Path]:
+    """Start a recorder, send `frames` (from `recorder.simulate.schedule`) to it, stop it with
+    SIGINT; returns the log paths."""
+    from recorder.simulate import send
+
+    recorder = RecorderProcess(folder, *options)
+    send(frames, recorder.addresses[transport], transport, speed)
+    time.sleep(0.3)  # let the last datagrams arrive
+    return recorder.stop()[0]

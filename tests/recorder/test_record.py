@@ -17,7 +17,7 @@ from recorder.salvage import salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, make_truth, schedule, send
 from recorder.wire import SOURCES, Frame, decode
 from tests.conftest import PAPER_YAML
-from tests.recorder.helpers import BIN, RecorderProcess
+from tests.recorder.helpers import BIN, RecorderProcess, record
 
 
 @pytest.fixture(scope="module")
@@ -91,10 +91,7 @@ def test_reader_synchronises_without_inventing_samples(tmp_path, robot):
     truth = make_truth(robot, "line", 2.0, seed=5)
     frames = schedule(robot, truth, CLEAN, DEFAULT_RATES, seed=6, epoch_ns=time.time_ns())
     dropped = [f for f in frames if not (decode(f.frame).source.id == 3 and 100 <= decode(f.frame).sequence < 130)]
-    recorder = RecorderProcess(tmp_path)
-    send(dropped, recorder.addresses["udp"], "udp", speed=1.0)
-    time.sleep(0.3)
-    paths, _ = recorder.stop()
+    paths = record(tmp_path, dropped)
     streams = read_log(paths[0])
     q, valid = synchronise(streams, streams.reference_times, max_gap_s=0.15)  # inclinometers: 10 Hz
     assert valid.sum() > 0.6 * len(valid)
@@ -125,9 +122,7 @@ def test_clock_offsets_are_removed_from_the_stamps(tmp_path, robot):
     truth = make_truth(robot, "line", 2.0, seed=7)
     frames = schedule(robot, truth, Imperfections(**{**vars(CLEAN), "clock_offset_ms": 500.0}), DEFAULT_RATES,
                       seed=8, epoch_ns=time.time_ns())
-    recorder = RecorderProcess(tmp_path)
-    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
-    paths, _ = recorder.stop()
+    paths = record(tmp_path, frames)
     raw = [(receive_ns, decode(blob)) for receive_ns, blob in raw_frames(paths[0])]
     joints = decode_topics(salvage(paths[0]), ("/squad/joint_states",))["/squad/joint_states"]
     skews, offsets = [], []
@@ -143,9 +138,7 @@ def test_clock_offsets_are_removed_from_the_stamps(tmp_path, robot):
 
 def test_runs_split_by_duration_into_self_describing_files(tmp_path, robot):
     frames = schedule(robot, make_truth(robot, "line", 3.0, 9), CLEAN, DEFAULT_RATES, 9, time.time_ns())
-    recorder = RecorderProcess(tmp_path, "--split-duration", "1")
-    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
-    paths, _ = recorder.stop()
+    paths = record(tmp_path, frames, "--split-duration", "1")
     assert len(paths) >= 3
     total = 0
     for index, path in enumerate(paths):
@@ -182,9 +175,7 @@ def test_user_mistakes_get_clear_errors(tmp_path):
 
 def test_runs_split_by_size(tmp_path, robot):
     frames = schedule(robot, make_truth(robot, "line", 4.0, 11), CLEAN, DEFAULT_RATES, 11, time.time_ns())
-    recorder = RecorderProcess(tmp_path, "--split-size-mb", "0.02")
-    send(frames, recorder.addresses["udp"], "udp", speed=1.0)
-    paths, _ = recorder.stop()
+    paths = record(tmp_path, frames, "--split-size-mb", "0.02")
     assert len(paths) >= 2
     assert sum(len(raw_frames(p)) for p in paths) == len(frames)
     # A file is closed at the first flush past the size, so none is far beyond it.
