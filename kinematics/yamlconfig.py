@@ -87,6 +87,20 @@ class Section:
             raise self.error(key, f"expected a non-empty string, got {_describe(value)}")
         return value
 
+    def choice(self, key: str, allowed: tuple[str, ...]) -> str:
+        """A string that must be one of `allowed`."""
+        value = self.string(key)
+        if value not in allowed:
+            raise self.error(key, f"expected one of {', '.join(allowed)}, got {value!r}")
+        return value
+
+    def count(self, key: str, *, minimum: int = 1) -> int:
+        """A whole number of at least `minimum`."""
+        value = self.number(key)
+        if value != int(value) or value < minimum:
+            raise self.error(key, f"expected a whole number >= {minimum}, got {value}")
+        return int(value)
+
     def number(self, key: str, *, positive: bool = False, nonzero: bool = False) -> float:
         value = self.data[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):

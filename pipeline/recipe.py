@@ -89,22 +89,8 @@ def load_recipe(path: str | Path) -> Recipe:
     return recipe
 
 
-def _choice(section: Section, key: str, allowed: tuple[str, ...]) -> str:
-    value = section.string(key)
-    if value not in allowed:
-        raise section.error(key, f"expected one of {', '.join(allowed)}, got {value!r}")
-    return value
-
-
-def _count(section: Section, key: str) -> int:
-    value = section.number(key, positive=True)
-    if value != int(value):
-        raise section.error(key, f"expected a whole number, got {value}")
-    return int(value)
-
-
 def _configurations(section: Section) -> Configurations:
-    kind = _choice(section, "kind", ("nominal", "random"))
+    kind = section.choice("kind", ("nominal", "random"))
     if kind == "nominal":
         section.check_keys({"kind"})
         return Configurations(kind)
@@ -112,20 +98,20 @@ def _configurations(section: Section) -> Configurations:
     u = tuple(section.array("u_offset_m", (2,)).tolist())
     if u[0] > u[1]:
         raise section.error("u_offset_m", f"expected [min, max] with min <= max, got {list(u)}")
-    return Configurations(kind, _count(section, "count"), u,
+    return Configurations(kind, section.count("count"), u,
                           section.interval("alpha_deg", low=0.0, high=90.0), section.interval("beta_deg", low=0.0, high=90.0))
 
 
 def _poses(section: Section) -> Poses:
-    kind = _choice(section, "kind", ("grid", "random"))
+    kind = section.choice("kind", ("grid", "random"))
     common = {"kind", "min_tension_factor", "min_cable_m"}
     if kind == "grid":
         section.check_keys(common | {"step_m", "step_deg"}, {"limit"})
         extra = {"step_m": section.number("step_m", positive=True), "step_deg": section.number("step_deg", positive=True),
-                 "limit": _count(section, "limit") if section.has("limit") else 0}
+                 "limit": section.count("limit") if section.has("limit") else 0}
     else:
         section.check_keys(common | {"per_configuration"})
-        extra = {"per_configuration": _count(section, "per_configuration")}
+        extra = {"per_configuration": section.count("per_configuration")}
     tf = section.number("min_tension_factor")
     if not 0.0 <= tf < 1.0:
         raise section.error("min_tension_factor", f"expected a value in [0, 1), got {tf}")
@@ -140,7 +126,7 @@ def _split(section: Section) -> Split:
     fractions = section.array("fractions", (3,))
     if (fractions < 0).any() or abs(fractions.sum() - 1.0) > 1e-9:
         raise section.error("fractions", f"expected three non-negative fractions summing to 1, got {fractions.tolist()}")
-    return Split(tuple(fractions.tolist()), _choice(section, "group", ("sample", "configuration")))
+    return Split(tuple(fractions.tolist()), section.choice("group", ("sample", "configuration")))
 
 
 __all__ = ["ConfigError", "Recipe", "SPLITS", "load_recipe"]
