@@ -1,8 +1,204 @@
-"""`training` console command; its subcommands arrive with the issue that builds this package."""
+"""`training`: fit the pose network on a dataset version, and manage the model registry."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
 
 import click
+from rich.console import Console
+from rich.table import Table
+
+from kinematics.accuracy import AXES, UNITS
+from kinematics.cascade import CascadeEstimator
+from kinematics.network import ArtifactError, PoseNetwork
+from kinematics.robot import Robot
+from kinematics.yamlconfig import ConfigError
+from pipeline.store import Store, StoreError
+from training.config import load_train_config
+from training.data import DataError
+from training.evaluate import dataset_samples, measure, text_samples
+from training.fit import fit as run_fit
+from training.registry import RegistryBusy, WritableRegistry
+from training.retrain import load_retrain_config
+from training.retrain import retrain as run_retrain
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = ROOT / "configs" / "train" / "default.yaml"
+DEFAULT_RETRAIN = ROOT / "configs" / "retrain" / "nightly.yaml"
+DEFAULT_ROBOT = ROOT / "configs" / "robot" / "paper-table3.yaml"
+DEFAULT_STORE = ROOT / "datasets"
+DEFAULT_REGISTRY = ROOT / "models"
+console = Console(stderr=True)
+USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, RegistryBusy)
+
+registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
+                               default=DEFAULT_REGISTRY, show_default=True, help="Model registry folder.")
+store_option = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_STORE,
+                            show_default=True, help="Dataset store folder.")
+robot_option = click.option("--robot", "robot_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_ROBOT,
+                            show_default=True, help="Robot config the model serves (must be the dataset's).")
+
+
+def user_errors(command):
+    """Report a user's mistake as one clear line and exit 1, never a traceback."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except USER_ERRORS as exc:
+            raise click.ClickException(str(exc)) from None
+    return wrapper
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
     """Lightning training of the pose network, model artifacts, registry and scheduled retraining."""
+
+
+@main.command()
+@click.option("--dataset", required=True, help="Dataset version id (or unique prefix) from `pipeline list`.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_CONFIG,
+              show_default=True, help="Training config (configs/train/*.yaml).")
+@click.option("--max-epochs", type=int, help="Override the config's epoch count.")
+@click.option("--max-minutes", type=float, help="Override the config's wall-clock cap (0: none).")
+@click.option("--devices", type=int, help="Override the number of devices (processes on CPU).")
+@click.option("--num-nodes", type=int, help="Override the number of nodes (torchrun / SLURM).")
+@click.option("--strategy", type=click.Choice(["auto", "ddp", "ddp_spawn"]), help="Override the strategy.")
+@click.option("--logger", type=click.Choice(["csv", "tensorboard", "mlflow", "none"]), help="Override the logger.")
+@click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "logs" / "training",
+              show_default=True, help="Where the logger writes.")
+@click.option("--fine-tune", "fine_tune", help="Start from this registered version's weights instead of from scratch.")
+@click.option("--promote", is_flag=True, help="Make the new version the champion.")
+@click.option("--no-progress", is_flag=True, help="No progress bar (for logs and schedulers).")
+@robot_option
+@store_option
+@registry_option
+@user_errors
+def fit(dataset, config_path, max_epochs, max_minutes, devices, num_nodes, strategy, logger, log_dir, fine_tune, promote,
+        no_progress, robot_path, store_dir, registry_dir) -> None:
+    """Train the pose network on DATASET, export the artifact, register it and print its version."""
+    config = load_train_config(config_path).with_trainer(max_epochs=max_epochs, max_minutes=max_minutes, devices=devices,
+                                                         num_nodes=num_nodes, strategy=strategy, logger=logger)
+    registry = WritableRegistry(registry_dir)
+    start = registry.resolve(fine_tune) if fine_tune else None
+    result = run_fit(config, Robot.from_yaml(robot_path), store_dir, dataset, registry, log_dir=log_dir,
+                     progress=not no_progress, init_from=start)
+    if result is None:
+        return
+    if promote:
+        with registry.locked():
+            registry.set_alias("champion", result.version)
+    _print_metrics(result.metrics, f"model {result.version} ({result.epochs} epochs, {result.seconds:.0f} s)")
+    state = "registered" if result.new else "already registered (identical weights)"
+    console.print(f"{state}: {result.folder}" + (" [bold](champion)[/bold]" if promote else ""))
+    click.echo(result.version)
+
+
+@main.command("list")
+@registry_option
+@user_errors
+def list_models(registry_dir) -> None:
+    """The registered model versions, oldest first, with their validation accuracy."""
+    registry = WritableRegistry(registry_dir)
+    cards = registry.versions()
+    if not cards:
+        console.print(f"no models in {registry_dir}")
+        return
+    aliases = {v: k for k, v in registry.aliases().items()}
+    table = Table("version", "alias", "created", "dataset", "config", "val R^2", "cascade")
+    for card in cards:
+        val = card.get("metrics", {}).get("validation", {})
+        table.add_row(card["version"], aliases.get(card["version"], ""), card["created"], card["dataset"]["id"][:12],
+                      card["config"]["name"], f"{val.get('r2', float('nan')):.6f}", f"{val.get('cascade_convergence', 0):.2%}")
+    Console().print(table)
+
+
+@main.command()
+@click.argument("version")
+@click.option("--json", "as_json", is_flag=True, help="The whole model card as JSON.")
+@registry_option
+@user_errors
+def show(version, as_json, registry_dir) -> None:
+    """The model card of VERSION (a version, unique prefix or alias such as `champion`)."""
+    card = PoseNetwork.load(WritableRegistry(registry_dir).resolve(version)).card
+    if as_json:
+        click.echo(json.dumps(card, indent=2, sort_keys=True))
+        return
+    arch = card["architecture"]
+    Console().print(f"[bold]{card['version']}[/bold]  created {card['created']}, code {card['code_version']}\n"
+                    f"network 10-{'-'.join(map(str, arch['hidden']))}-3, {arch['activation']}, {arch['normalisation']}; "
+                    f"robot {card['robot']['name']} ({card['robot']['content_hash'][:12]}); dataset {card['dataset']['id'][:16]} "
+                    f"({card['dataset']['recipe']}); config {card['config']['name']}")
+    _print_metrics(card["metrics"], "metrics", Console())
+
+
+@main.command()
+@click.argument("version")
+@registry_option
+@user_errors
+def promote(version, registry_dir) -> None:
+    """Make VERSION the champion (the alias moves atomically)."""
+    registry = WritableRegistry(registry_dir)
+    PoseNetwork.load(registry.resolve(version))
+    with registry.locked(wait=False):
+        chosen = registry.set_alias("champion", version)
+    console.print(f"champion is now {chosen}")
+
+
+@main.command()
+@click.argument("version")
+@click.option("--dataset", help="Dataset version id to evaluate on.")
+@click.option("--split", type=click.Choice(["train", "validation", "test"]), default="test", show_default=True)
+@click.option("--paper-txt", "paper_txt", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A 13-column paper text file to evaluate on instead.")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
+@robot_option
+@store_option
+@registry_option
+@user_errors
+def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir, registry_dir) -> None:
+    """Network alone and cascade of VERSION on a dataset split or a paper text file."""
+    if (dataset is None) == (paper_txt is None):
+        raise click.UsageError("give exactly one of --dataset or --paper-txt")
+    network = PoseNetwork.load(WritableRegistry(registry_dir).resolve(version))
+    estimator = CascadeEstimator(Robot.from_yaml(robot_path), network)
+    samples = text_samples(paper_txt) if paper_txt else dataset_samples(Store(store_dir), dataset, split, network.robot_hash)
+    report = measure(estimator, samples)
+    if as_json:
+        click.echo(json.dumps(report, indent=2, sort_keys=True))
+        return
+    source = paper_txt.name if paper_txt else f"{dataset[:12]} {split}"
+    _print_metrics({source: report}, f"model {network.version}", Console())
+
+
+@main.command()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_RETRAIN,
+              show_default=True, help="Retraining config (configs/retrain/*.yaml).")
+@click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "logs" / "training",
+              show_default=True, help="Where the training logger writes.")
+@click.option("--progress/--no-progress", default=False, show_default=True, help="Progress bar (off for schedulers).")
+@store_option
+@registry_option
+@user_errors
+def retrain(config_path, log_dir, progress, store_dir, registry_dir) -> None:
+    """The scheduled job: new field logs -> new dataset -> challenger -> gates -> promotion.
+
+    Exits 0 with one line when there is nothing new, 0 after a run (promoted or not; the
+    report says which), 1 on an error or while another run holds the registry."""
+    outcome = run_retrain(load_retrain_config(config_path), store_dir, registry_dir, progress=progress, log_dir=log_dir)
+    click.echo(outcome.message)
+    for path in outcome.paths:
+        click.echo(f"report: {path}")
+
+
+def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
+    table = Table("split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade",
+                  title=title)
+    for split, m in metrics.items():
+        axes = [f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}"
+                for a in AXES]
+        cascade = "-" if m.get("cascade_convergence") is None else f"{m['cascade_convergence']:.2%}"
+        table.add_row(split, f"{m['samples']:,}", f"{m['smae']:.4f}", f"{m['smse']:.5f}", f"{m['r2']:.6f}", *axes, cascade)
+    out.print(table)

@@ -1,0 +1,13 @@
+# The nightly retraining job (`training retrain`; deploy/ has the systemd units and a cron line).
+# Paths are relative to this file.
+name: nightly
+logs: ../../logs/field          # folder the recorder writes field runs into; searched recursively for *.mcap
+recipe: ../dataset/paper.yaml   # synthetic part of every new dataset; all logs of the folder are mixed in
+train: ../train/default.yaml
+robot: ../robot/paper-table3.yaml
+start: scratch                  # scratch | fine-tune (from the champion's weights)
+benchmark:                      # frozen: the same recipe always builds the same dataset id
+  recipe: ../dataset/paper.yaml
+  split: test
+gates:
+  r2_tolerance: 0.0005          # challenger's benchmark R^2 may be at most this much below the champion's

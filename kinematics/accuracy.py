@@ -1,0 +1,57 @@
+"""Accuracy of pose estimates against reference poses, as the paper reports it.
+
+SMAE = MAE / std of the targets, SMSE = MSE / variance of the targets, R^2 = 1 - SSE / SST,
+each per output and averaged over (x, y, phi) (design brief, section 3); per-axis error
+statistics in mm and degrees, the units a crew reads.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+AXES = ("x", "y", "phi")
+UNITS = {"x": "mm", "y": "mm", "phi": "deg"}
+_SCALE = np.array([1000.0, 1000.0, 180.0 / np.pi])
+
+
+def regression_metrics(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """SMAE, SMSE and R^2 averaged over the three outputs; a NaN prediction makes them NaN, never hidden."""
+    predicted, truth = _checked(predicted, truth)
+    error = predicted - truth
+    variance = truth.var(axis=0)
+    variance = np.where(variance > 0, variance, np.nan)
+    smae = np.abs(error).mean(axis=0) / np.sqrt(variance)
+    smse = (error**2).mean(axis=0) / variance
+    return {"smae": float(np.mean(smae)), "smse": float(np.mean(smse)), "r2": float(np.mean(1.0 - smse))}
+
+
+def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per axis: error (prediction - truth) mean, std and max |error|, in mm or degrees."""
+    predicted, truth = _checked(predicted, truth)
+    error = (predicted - truth) * _SCALE
+    out = {}
+    for k, axis in enumerate(AXES):
+        e = error[:, k]
+        out[axis] = {"unit": UNITS[axis], "error_mean": float(e.mean()), "error_std": float(e.std()),
+                     "error_max": float(np.abs(e).max())}
+    return out
+
+
+def _checked(predicted: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    predicted = np.asarray(predicted, dtype=float).reshape(-1, 3)
+    truth = np.asarray(truth, dtype=float).reshape(-1, 3)
+    if predicted.shape != truth.shape:
+        raise ValueError(f"predicted {predicted.shape} and truth {truth.shape} differ in shape")
+    if not len(truth):
+        raise ValueError("no samples to measure")
+    return predicted, truth
+
+
+def split_report(guesses: np.ndarray, refined: np.ndarray, converged: np.ndarray, truth: np.ndarray) -> dict:
+    """Metrics of one split: the network alone, the cascade's convergence rate, and the error
+    of the cascade over the samples it converged on (the others have no pose to measure)."""
+    report = {**regression_metrics(guesses, truth), "axes": axis_errors(guesses, truth),
+              "samples": int(len(truth)), "cascade_convergence": float(np.mean(converged))}
+    if converged.any():
+        report["cascade_axes"] = axis_errors(refined[converged], truth[converged])
+    return report

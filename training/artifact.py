@@ -1,0 +1,59 @@
+"""Export of a trained network as a model artifact (docs/model-artifact.md): safetensors
+weights, a `.pth` state dict and a model card that records hashes of both."""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import subprocess
+from importlib.metadata import version as package_version
+from pathlib import Path
+
+import torch
+from safetensors.torch import save_file
+
+from kinematics.network import FORMAT
+from pipeline.table import INPUTS, TARGETS
+from training.model import PoseNet
+
+WEIGHTS, CARD, STATE_DICT = "model.safetensors", "card.json", "model.pth"
+
+
+def write_artifact(folder: Path, net: PoseNet, card: dict) -> str:
+    """Write the three files into `folder` (which must exist); returns the version, the first
+    12 hex digits of the weights' sha256. `card` supplies everything but format, version,
+    architecture, normalisation, files and times."""
+    state = net.export_state()
+    save_file(state, folder / WEIGHTS, metadata={"format": FORMAT})
+    torch.save(state, folder / STATE_DICT)
+    hashes = {name: sha256(folder / name) for name in (WEIGHTS, STATE_DICT)}
+    version = hashes[WEIGHTS][:12]
+    architecture = {"inputs": list(INPUTS), "outputs": list(TARGETS), "hidden": [layer.out_features for layer in net.layers[:-1]],
+                    "activation": type(net.activation).__name__.lower(),
+                    "normalisation": "batchnorm" if net.input_norm is not None else "standard"}
+    full = {"format": FORMAT, "version": version, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "code_version": code_version(), "architecture": architecture,
+            "normalisation": {k: state[k].double().tolist() for k in ("input_mean", "input_std", "output_mean", "output_std")},
+            **card, "files": hashes}
+    (folder / CARD).write_text(json.dumps(full, indent=2, sort_keys=True))
+    return version
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def code_version() -> str:
+    """The package version plus the git commit it runs from, where there is one."""
+    base = package_version("cablesquad")
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                                text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return base
+    return f"{base}+git.{commit}"

@@ -1,0 +1,158 @@
+"""`training fit`: train the pose network on a dataset version and register the artifact.
+
+The metrics in the model card are measured on the exported artifact through the numpy
+runtime, i.e. on exactly what a control computer will run.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+
+from kinematics.cascade import CascadeEstimator
+from kinematics.network import PoseNetwork
+from kinematics.robot import Robot
+from pipeline.store import Store
+from training.artifact import CARD, write_artifact
+from training.config import TrainConfig
+from training.data import DataError, DatasetModule, dataset_robot, load_split
+from training.evaluate import measure
+from training.model import PoseRegressor
+from training.registry import WritableRegistry
+
+
+@dataclass(frozen=True)
+class Trained:
+    """A trained network with what its card needs, before export."""
+
+    module: PoseRegressor
+    data: DatasetModule
+    robot: Robot
+    card: dict
+    epochs: int
+
+
+@dataclass(frozen=True)
+class FitResult:
+    version: str
+    new: bool
+    folder: Path
+    metrics: dict
+    epochs: int
+    seconds: float
+
+
+def check_robot(robot: Robot, store: Store, dataset: str) -> None:
+    """Refuse a dataset built for another robot config than the one given."""
+    built_for = dataset_robot(store, dataset)
+    if built_for["hash"] != robot.content_hash:
+        raise DataError(f"dataset {dataset[:16]} was built for robot {built_for['name']!r} ({built_for['hash'][:12]}), "
+                        f"not for {robot.config.name!r} ({robot.content_hash[:12]})")
+
+
+def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, log_dir: Path, progress: bool = True,
+          init_from: Path | None = None) -> Trained | None:
+    """Seeded Lightning fit on the dataset's train split; None on the non-zero ranks of DDP."""
+    started = time.perf_counter()
+    L.seed_everything(config.seed, workers=True, verbose=False)
+    data = DatasetModule(store_dir, dataset, config.optim.batch_size, config.seed)
+    check_robot(robot, data.store, data.dataset)
+    module = PoseRegressor(config.model, config.optim)
+    module.net.set_statistics(data.train.q, data.train.poses)
+    if init_from is not None:
+        module.net.load_state_dict(_fine_tune_start(init_from, module))
+    trainer = L.Trainer(**_trainer_options(config, log_dir, progress))
+    trainer.fit(module, datamodule=data)
+    if not trainer.is_global_zero:
+        return None
+    module.net.eval()
+    card = {"robot": {"name": robot.config.name, "content_hash": robot.content_hash},
+            "dataset": {"id": data.dataset, "recipe": data.store.manifest(data.dataset)["recipe"]["name"]},
+            "config": config.to_dict(), "metrics": {},
+            "training": {"epochs": trainer.current_epoch, "seconds": round(time.perf_counter() - started, 1),
+                         "fine_tuned_from": init_from.name if init_from else None}}
+    return Trained(module, data, robot, card, trainer.current_epoch)
+
+
+def export(trained: Trained, folder: Path) -> tuple[str, dict]:
+    """Write the artifact into `folder`, measure it through the numpy runtime on every split,
+    and store the metrics in its card; returns the version and the metrics."""
+    version = write_artifact(folder, trained.module.net, trained.card)
+    estimator = CascadeEstimator(trained.robot, PoseNetwork.load(folder))
+    data = trained.data
+    splits = {"train": data.train, "validation": data.validation, "test": load_split(data.store, data.dataset, "test")}
+    metrics = {name: measure(estimator, samples, cascade=name != "train") for name, samples in splits.items()}
+    _check_finite(metrics)
+    stored = json.loads((folder / CARD).read_text())
+    (folder / CARD).write_text(json.dumps(stored | {"metrics": metrics}, indent=2, sort_keys=True))
+    return version, metrics
+
+
+def fit(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, registry: WritableRegistry, *,
+        log_dir: Path, progress: bool = True, init_from: Path | None = None) -> FitResult | None:
+    """Train, export, measure and register; None on the non-zero ranks of a DDP run."""
+    started = time.perf_counter()
+    trained = train(config, robot, store_dir, dataset, log_dir=log_dir, progress=progress, init_from=init_from)
+    if trained is None:
+        return None
+    metrics: dict = {}
+
+    def write(folder: Path) -> str:
+        version, measured = export(trained, folder)
+        metrics.update(measured)
+        return version
+
+    with registry.locked():
+        version, new = registry.add(write)
+    return FitResult(version, new, registry.resolve(version), metrics, trained.epochs, time.perf_counter() - started)
+
+
+def _check_finite(metrics: dict) -> None:
+    for split, values in metrics.items():
+        if not np.isfinite(values["r2"]):
+            raise DataError(f"the trained network gives non-finite predictions on the {split} split; nothing registered")
+
+
+def _trainer_options(config: TrainConfig, log_dir: Path, progress: bool) -> dict:
+    t = config.trainer
+    options = {"max_epochs": t.max_epochs, "accelerator": t.accelerator, "devices": t.devices, "num_nodes": t.num_nodes,
+               "strategy": t.strategy, "logger": _logger(t.logger, log_dir, config.name), "enable_progress_bar": progress,
+               "enable_model_summary": progress, "enable_checkpointing": False, "deterministic": True,
+               "use_distributed_sampler": False, "num_sanity_val_steps": 0, "log_every_n_steps": 50}
+    if t.max_minutes:
+        options["max_time"] = datetime.timedelta(minutes=t.max_minutes)
+    return options
+
+
+def _logger(kind: str, log_dir: Path, name: str):
+    if kind == "none":
+        return False
+    if kind == "csv":
+        return L.pytorch.loggers.CSVLogger(log_dir, name=name)
+    package = {"tensorboard": "tensorboard", "mlflow": "mlflow"}[kind]
+    try:
+        __import__(package)
+    except ImportError:
+        raise DataError(f"logger {kind!r} needs the {package!r} package: .venv/bin/pip install {package}") from None
+    if kind == "tensorboard":
+        return L.pytorch.loggers.TensorBoardLogger(log_dir, name=name)
+    return L.pytorch.loggers.MLFlowLogger(experiment_name=name, tracking_uri=f"file:{log_dir / 'mlruns'}")
+
+
+def _fine_tune_start(folder: Path, module: PoseRegressor) -> dict[str, torch.Tensor]:
+    """The champion's layer weights as the starting point (its normalisation is kept too, so
+    the weights mean what they meant); refused when the architectures differ."""
+    network = PoseNetwork.load(folder)
+    state = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in network.tensors.items()}
+    own = module.net.export_state()
+    if set(state) != set(own) or any(state[k].shape != own[k].shape for k in own) or module.net.input_norm is not None:
+        raise DataError(f"cannot fine-tune from {folder.name}: its architecture differs from the config's "
+                        "(or the config uses batch normalisation, which the artifact has folded away)")
+    return state

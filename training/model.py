@@ -1,0 +1,117 @@
+"""The pose network (torch) and the LightningModule that trains it.
+
+`PoseNet` maps q (SI units) to the pose; standardisation of inputs and outputs lives inside it
+as buffers, so the exported artifact is self-contained (docs/model-artifact.md).
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+from torch import nn
+
+from kinematics.accuracy import regression_metrics
+from training.config import ModelConfig, OptimConfig
+
+ACTIVATION = {"sigmoid": nn.Sigmoid, "tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
+N_INPUTS, N_OUTPUTS = 10, 3
+
+
+class PoseNet(nn.Module):
+    """MLP q -> (x, y, phi) with fixed standardisation and optional input batch normalisation."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        widths = [N_INPUTS, *config.hidden, N_OUTPUTS]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.activation = ACTIVATION[config.activation]()
+        self.input_norm = nn.BatchNorm1d(N_INPUTS) if config.normalisation == "batchnorm" else None
+        for name, size in (("input_mean", N_INPUTS), ("input_std", N_INPUTS), ("output_mean", N_OUTPUTS), ("output_std", N_OUTPUTS)):
+            self.register_buffer(name, torch.zeros(size) if name.endswith("mean") else torch.ones(size))
+        for layer in self.layers:
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.constant_(layer.bias, config.bias_init)
+
+    def set_statistics(self, inputs: np.ndarray, targets: np.ndarray) -> None:
+        """Standardisation from the training split; a constant input (one fixed configuration)
+        gets std 1, since it carries no information to scale."""
+        std = inputs.std(axis=0)
+        self.input_mean.copy_(torch.as_tensor(inputs.mean(axis=0)))
+        self.input_std.copy_(torch.as_tensor(np.where(std > 1e-12, std, 1.0)))
+        self.output_mean.copy_(torch.as_tensor(targets.mean(axis=0)))
+        self.output_std.copy_(torch.as_tensor(targets.std(axis=0)))
+
+    def standardised(self, q: torch.Tensor) -> torch.Tensor:
+        """The network in standardised output units (what the loss sees)."""
+        h = (q - self.input_mean) / self.input_std
+        if self.input_norm is not None:
+            h = self.input_norm(h)
+        for layer in self.layers[:-1]:
+            h = self.activation(layer(h))
+        return self.layers[-1](h)
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return self.standardised(q) * self.output_std + self.output_mean
+
+    def export_state(self) -> dict[str, torch.Tensor]:
+        """The artifact's tensors: batch normalisation (inference mode) folded into the input
+        standardisation, which is exact because both are affine."""
+        mean, std = self.input_mean.double(), self.input_std.double()
+        if self.input_norm is not None:
+            bn = self.input_norm
+            gain = bn.weight.detach().double() / (std * torch.sqrt(bn.running_var.double() + bn.eps))
+            if torch.any(gain == 0):
+                raise ValueError("batch normalisation has a zero gain; the network ignores an input and cannot be exported")
+            mean = mean + std * bn.running_mean.double() - bn.bias.detach().double() / gain
+            std = 1.0 / gain
+        state = {f"layers.{i}.{p}": getattr(layer, p).detach().float().contiguous()
+                 for i, layer in enumerate(self.layers) for p in ("weight", "bias")}
+        state |= {"input_mean": mean.float(), "input_std": std.float(),
+                  "output_mean": self.output_mean.float().clone(), "output_std": self.output_std.float().clone()}
+        return state
+
+
+class PoseRegressor(L.LightningModule):
+    """Trains `PoseNet` on standardised targets; validation R^2 per epoch in the logs."""
+
+    def __init__(self, model: ModelConfig, optim: OptimConfig) -> None:
+        super().__init__()
+        self.save_hyperparameters({"model": model.__dict__, "optim": optim.__dict__})
+        self.optim = optim
+        self.net = PoseNet(model)
+        self._val: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def _loss(self, batch) -> torch.Tensor:
+        q, pose = batch
+        target = (pose - self.net.output_mean) / self.net.output_std
+        squared = (self.net.standardised(q) - target) ** 2
+        return 0.5 * squared.sum() if self.optim.loss == "half_sse" else squared.mean()
+
+    def training_step(self, batch, batch_idx: int) -> torch.Tensor:
+        loss = self._loss(batch)
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, sync_dist=True)
+        return loss
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        q, pose = batch
+        self._val.append((self.net(q).double(), pose.double()))
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val:
+            return
+        predicted = torch.cat([p for p, _ in self._val]).cpu().numpy()
+        truth = torch.cat([t for _, t in self._val]).cpu().numpy()
+        self._val.clear()
+        self.log("val_r2", regression_metrics(predicted, truth)["r2"], prog_bar=True, sync_dist=True)
+
+    def configure_optimizers(self):
+        optimiser = torch.optim.Adam(self.parameters(), lr=self.optim.lr, weight_decay=self.optim.weight_decay)
+        if self.optim.schedule == "constant":
+            return optimiser
+        steps = self.trainer.estimated_stepping_batches
+        if self.optim.schedule == "onecycle":
+            schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=self.optim.lr, total_steps=steps)
+        else:
+            schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=steps)
+        return {"optimizer": optimiser, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}

@@ -1,0 +1,181 @@
+"""`training retrain`: the nightly job. New field logs since the champion's dataset -> a new
+dataset version -> a challenger -> gates on a frozen benchmark -> promotion or not, with a
+report either way. The registry lock is held throughout; the champion alias moves last."""
+
+from __future__ import annotations
+
+import datetime
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+
+from kinematics.cascade import CascadeEstimator
+from kinematics.network import PoseNetwork
+from kinematics.robot import Robot
+from kinematics.yamlconfig import load_yaml
+from pipeline.recipe import load_recipe
+from pipeline.store import BuildOptions, Store
+from pipeline.table import file_sha256
+from training.config import load_train_config
+from training.data import DataError, Samples, load_split, table_samples
+from training.evaluate import measure
+from training.fit import export, train
+from training.registry import WritableRegistry
+
+REPORTS = "reports"
+
+
+@dataclass(frozen=True)
+class RetrainConfig:
+    """What the job watches and how it trains and judges (`configs/retrain/*.yaml`; paths
+    relative to the file)."""
+
+    name: str
+    logs: Path
+    recipe: Path
+    train: Path
+    robot: Path
+    start: str
+    benchmark_recipe: Path
+    benchmark_split: str
+    r2_tolerance: float
+
+
+def load_retrain_config(path: str | Path) -> RetrainConfig:
+    """Read and validate a retraining config."""
+    path = Path(path)
+    root = load_yaml(path)
+    root.check_keys({"name", "logs", "recipe", "train", "robot", "start", "benchmark", "gates"})
+    bench, gates = root.section("benchmark"), root.section("gates")
+    bench.check_keys({"recipe", "split"})
+    gates.check_keys({"r2_tolerance"})
+    tolerance = gates.number("r2_tolerance")
+    if not 0 <= tolerance < 1:
+        raise gates.error("r2_tolerance", f"expected a value in [0, 1), got {tolerance}")
+
+    def resolve(section, key: str) -> Path:
+        return (path.parent / section.string(key)).resolve()
+
+    return RetrainConfig(root.string("name"), resolve(root, "logs"), resolve(root, "recipe"), resolve(root, "train"),
+                         resolve(root, "robot"), root.choice("start", ("scratch", "fine-tune")),
+                         resolve(bench, "recipe"), bench.choice("split", ("validation", "test")), tolerance)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a run did: `report` is None when there was nothing new."""
+
+    message: str
+    report: dict | None = None
+    paths: tuple[Path, ...] = ()
+
+
+def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progress: bool = True,
+            log_dir: Path) -> Outcome:
+    """One scheduled run; refuses at once (RegistryBusy) while another run holds the registry."""
+    registry, store = WritableRegistry(registry_dir), Store(store_dir)
+    with registry.locked(wait=False):
+        champion = registry.aliases().get("champion")
+        known = _champion_inputs(registry, store, champion)
+        if not config.logs.is_dir():
+            raise DataError(f"log folder {config.logs} does not exist")
+        logs = sorted(config.logs.glob("**/*.mcap"))
+        fresh = [p for p in logs if file_sha256(p) not in known]
+        if not fresh:
+            return Outcome(f"nothing new: {len(logs)} logs in {config.logs}, all in the champion's dataset")
+        robot = Robot.from_yaml(config.robot)
+        dataset, _ = store.build(load_recipe(config.recipe), BuildOptions(logs=tuple(logs)))
+        benchmark, _ = store.build(load_recipe(config.benchmark_recipe), BuildOptions())
+        start = registry.resolve(champion) if champion and config.start == "fine-tune" else None
+        trained = train(load_train_config(config.train), robot, store_dir, dataset["id"], log_dir=log_dir,
+                        progress=progress, init_from=start)
+        evaluation = {"benchmark": load_split(store, benchmark["id"], config.benchmark_split),
+                      "new logs": _new_log_samples(store, dataset["id"], fresh)}
+        report: dict = {}
+
+        def write(folder: Path) -> str:
+            version, metrics = export(trained, folder)
+            challenger = CascadeEstimator(robot, PoseNetwork.load(folder))
+            report.update(_judge(config, challenger, _estimator(registry, champion, robot), evaluation))
+            report.update({"challenger": version, "challenger_metrics": metrics})
+            return version
+
+        registry.add(write)
+        report.update({"run": config.name, "created": _now(), "champion_before": champion, "dataset": dataset["id"],
+                       "benchmark": {"dataset": benchmark["id"], "split": config.benchmark_split},
+                       "new_logs": [str(p) for p in fresh], "start": config.start if start else "scratch"})
+        if report["promoted"]:
+            registry.set_alias("champion", report["challenger"])
+        paths = _write_report(registry.root / REPORTS, report)
+    verdict = "promoted" if report["promoted"] else "not promoted"
+    return Outcome(f"challenger {report['challenger']} {verdict} ({len(fresh)} new logs)", report, paths)
+
+
+def _champion_inputs(registry: WritableRegistry, store: Store, champion: str | None) -> set[str]:
+    """sha256 of every log in the champion's dataset (none without a champion)."""
+    if champion is None:
+        return set()
+    dataset = PoseNetwork.load(registry.resolve(champion)).card["dataset"]["id"]
+    return {entry["sha256"] for entry in store.manifest(dataset)["inputs"] if entry.get("kind") == "log"}
+
+
+def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Samples:
+    """Every sample of the new logs in the new dataset (all splits: each log sits in one)."""
+    groups = [f"log-{file_sha256(p)[:16]}" for p in fresh]
+    table = store.table(dataset)
+    return table_samples(table.filter(pc.is_in(table.column("group"), value_set=pc.cast(groups, "string"))),
+                         "the samples of the new logs")
+
+
+def _estimator(registry: WritableRegistry, version: str | None, robot: Robot) -> CascadeEstimator | None:
+    return CascadeEstimator(robot, PoseNetwork.load(registry.resolve(version))) if version else None
+
+
+def _judge(config: RetrainConfig, challenger: CascadeEstimator, champion: CascadeEstimator | None,
+           evaluation: dict[str, Samples]) -> dict:
+    """Metrics of both models on the benchmark and the new logs, and the gates."""
+    results = {name: {"challenger": measure(challenger, samples),
+                      "champion": measure(champion, samples) if champion else None}
+               for name, samples in evaluation.items()}
+    bench = results["benchmark"]
+    finite = all(np.isfinite(r["challenger"]["r2"]) for r in results.values())
+    gates = {"no_nans": {"passed": bool(finite), "value": "finite" if finite else "non-finite predictions"},
+             "cascade_convergence_100": {"passed": bench["challenger"]["cascade_convergence"] == 1.0,
+                                         "value": bench["challenger"]["cascade_convergence"]}}
+    if bench["champion"] is not None:
+        floor = bench["champion"]["r2"] - config.r2_tolerance
+        gates["r2_not_worse"] = {"passed": bench["challenger"]["r2"] >= floor, "value": bench["challenger"]["r2"],
+                                 "threshold": floor, "tolerance": config.r2_tolerance}
+    return {"evaluation": results, "gates": gates, "promoted": all(g["passed"] for g in gates.values())}
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _write_report(folder: Path, report: dict) -> tuple[Path, Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = folder / f"retrain-{report['created'].replace(':', '')}-{report['challenger']}"
+    stem.with_suffix(".json").write_text(json.dumps(report, indent=2, sort_keys=True))
+    stem.with_suffix(".md").write_text(_markdown(report))
+    return stem.with_suffix(".md"), stem.with_suffix(".json")
+
+
+def _markdown(report: dict) -> str:
+    lines = [f"# Retraining run {report['run']}, {report['created']}", "",
+             f"Challenger **{report['challenger']}** ({report['start']}) trained on dataset `{report['dataset'][:16]}`; "
+             f"champion before: {report['champion_before'] or 'none'}. "
+             f"**{'Promoted' if report['promoted'] else 'Not promoted'}.**", "",
+             f"New logs ({len(report['new_logs'])}):", *[f"- `{p}`" for p in report["new_logs"]], "",
+             "| evaluated on | model | samples | R^2 | SMAE | cascade convergence |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, models in report["evaluation"].items():
+        for model, m in models.items():
+            if m is not None:
+                lines.append(f"| {name} | {model} | {m['samples']:,} | {m['r2']:.6f} | {m['smae']:.4f} | "
+                             f"{m['cascade_convergence']:.2%} |")
+    lines += ["", "| gate | passed | value |", "| --- | --- | --- |"]
+    lines += [f"| {name} | {'yes' if g['passed'] else 'NO'} | {g['value']} |" for name, g in report["gates"].items()]
+    return "\n".join(lines) + "\n"
