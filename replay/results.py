@@ -1,0 +1,40 @@
+"""What a replay produces per sample, the one structure every output (Rerun, MCAP, Parquet,
+summary, figure) is written from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """Per-sample estimates over one timeline (N samples; SI units, radians).
+
+    `cascade` is NaN wherever `verdict` is not CONVERGED: an untrusted pose is never replaced.
+    `reference` is None for a log without a reference tracker. `baseline` (random-start
+    Newton-Raphson) is None unless it was asked for.
+    """
+
+    name: str
+    time_ns: np.ndarray
+    q: np.ndarray
+    network: np.ndarray
+    cascade: np.ndarray
+    verdict: np.ndarray
+    residual: np.ndarray
+    iterations: np.ndarray
+    solve_seconds: np.ndarray
+    start: np.ndarray
+    reference: np.ndarray | None = None
+    baseline: np.ndarray | None = None
+    baseline_verdict: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.time_ns)
+
+    @property
+    def seconds(self) -> np.ndarray:
+        """Time since the first sample, in seconds."""
+        return (self.time_ns - self.time_ns[0]) * 1e-9 if len(self) else np.empty(0)
