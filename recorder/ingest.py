@@ -8,7 +8,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from recorder.calibration import Calibration
-from recorder.log_format import TOPIC_DIAGNOSTICS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, stamp
+from recorder.log_format import TOPIC_DIAGNOSTICS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, pose_message, stamp
 from recorder.wire import Frame, Kind, Rejection, Source, SOURCES, decode
 
 SEQUENCE_WINDOW = 4096
@@ -121,10 +121,7 @@ class Ingest:
         source: Source = frame.source
         header = {"stamp": stamp(published_ns), "frame_id": source.name}
         if source.kind is Kind.TRACKER:
-            x, y, phi = frame.values
-            pose = {"position": {"x": x, "y": y, "z": 0.0},
-                    "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(phi / 2), "w": math.cos(phi / 2)}}
-            return TOPIC_REFERENCE, {"header": header, "pose": pose}, receive_ns, published_ns
+            return TOPIC_REFERENCE, pose_message(published_ns, source.name, *frame.values), receive_ns, published_ns
         if source.kind is Kind.ANCHOR:
             u, l = self.calibration.anchor(source.index, *frame.values)
             names, positions = [f"l{source.index}", f"u{source.index}"], [l, u]

@@ -6,6 +6,8 @@ them; the message definitions travel inside each file.
 
 from __future__ import annotations
 
+import math
+
 FORMAT_VERSION = "1"
 
 TOPIC_RAW = "/squad/raw"
@@ -13,6 +15,8 @@ TOPIC_REJECTED = "/squad/rejected"
 TOPIC_JOINTS = "/squad/joint_states"
 TOPIC_REFERENCE = "/squad/reference_pose"
 TOPIC_DIAGNOSTICS = "/diagnostics"
+TOPIC_ESTIMATED = "/squad/estimated_pose"
+TOPIC_NETWORK = "/squad/network_pose"
 
 JOINT_NAMES = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
 
@@ -69,6 +73,18 @@ TOPIC_SCHEMAS = {
     TOPIC_REFERENCE: "geometry_msgs/msg/PoseStamped",
     TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
 }
+
+
+# Replay output (`replay run`): the cascade's pose where it converged, the network's guess, and
+# the reference copied over, so one file overlays all three in Foxglove.
+ESTIMATE_TOPIC_SCHEMAS = {topic: "geometry_msgs/msg/PoseStamped" for topic in (TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE)}
+
+
+def pose_message(stamp_ns_: int, frame_id: str, x: float, y: float, phi: float) -> dict:
+    """geometry_msgs/PoseStamped of a planar pose: position (x, y, 0), rotation by phi about z."""
+    return {"header": {"stamp": stamp(stamp_ns_), "frame_id": frame_id},
+            "pose": {"position": {"x": x, "y": y, "z": 0.0},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(phi / 2), "w": math.cos(phi / 2)}}}
 
 
 def stamp(ns: int) -> dict:

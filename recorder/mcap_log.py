@@ -23,7 +23,8 @@ class LogWriter:
     """One MCAP file (ros2 profile, CDR messages). `flush()` closes the open chunk and fsyncs,
     bounding what a crash or power loss can take to what arrived since."""
 
-    def __init__(self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int) -> None:
+    def __init__(self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int,
+                 topics: dict[str, str] = TOPIC_SCHEMAS) -> None:
         self.path = path
         self.file = open(path, "xb")
         self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
@@ -31,7 +32,7 @@ class LogWriter:
         schema_ids = {name: self.mcap.register_schema(name, SchemaEncoding.ROS2, text.encode()) for name, text in SCHEMAS.items()}
         self.channels = {
             topic: (self.mcap.register_channel(topic, MessageEncoding.CDR, schema_ids[schema]), ENCODERS[schema])
-            for topic, schema in TOPIC_SCHEMAS.items()
+            for topic, schema in topics.items()
         }
         self.mcap.add_attachment(start_ns, start_ns, ATTACHMENT_ROBOT, "application/yaml", robot_yaml)
         self.mcap.add_metadata(METADATA_RUN, run)
