@@ -7,7 +7,12 @@ statistics in mm and degrees, the units a crew reads.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from kinematics.cascade import CascadeEstimator
 
 AXES = ("x", "y", "phi")
 UNITS = {"x": "mm", "y": "mm", "phi": "deg"}
@@ -55,3 +60,13 @@ def split_report(guesses: np.ndarray, refined: np.ndarray, converged: np.ndarray
     if converged.any():
         report["cascade_axes"] = axis_errors(refined[converged], truth[converged])
     return report
+
+
+def evaluate_estimator(estimator: "CascadeEstimator", q: np.ndarray, truth: np.ndarray, *, cascade: bool = True) -> dict:
+    """`split_report` of an estimator on samples q (N, 10) with known poses; without `cascade`
+    the network alone (the cheap measure for a large training split)."""
+    if not cascade:
+        guesses = estimator.network.predict(q)
+        return split_report(guesses, guesses, np.zeros(len(guesses), bool), truth) | {"cascade_convergence": None}
+    result = estimator.estimate(q)
+    return split_report(result.guesses, result.poses, result.converged, truth)

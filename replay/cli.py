@@ -1,8 +1,216 @@
-"""`replay` console command; its subcommands arrive with the issue that builds this package."""
+"""`replay`: the cascaded estimator over logs and datasets, audited in Rerun and in reports."""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+import time
+import uuid
+from pathlib import Path
 
 import click
+import numpy as np
+from kinematics.cascade import CascadeEstimator
+from kinematics.registry import ModelRegistry
+from rich.console import Console
+from rich.table import Table
+
+from kinematics.accuracy import AXES, UNITS
+from kinematics.artifact import ArtifactError
+from kinematics.network import PoseNetwork
+from kinematics.robot import Robot
+from kinematics.yamlconfig import ConfigError
+from pipeline.arrays import DataError, split_for_robot, text_arrays
+from pipeline.store import Store, StoreError
+from replay.figure import error_figure
+from replay.outputs import summary, write_mcap, write_parquet, write_summary
+from replay.paper import paper_experiment
+from replay.run import ReplayError, estimate, replay_log
+from replay.view import open_viewer, write_recording
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_ROBOT = ROOT / "configs" / "robot" / "paper-table3.yaml"
+console = Console(stderr=True)
+USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, ReplayError)
+
+model_option = click.option("--model", "model", default="champion", show_default=True,
+                            help="Model version, unique prefix or alias in the registry.")
+registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
+                               default=ROOT / "models", show_default=True, help="Model registry folder.")
+robot_option = click.option("--robot", "robot_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_ROBOT,
+                            show_default=True, help="Robot config (the log's and the model's).")
+tolerance_option = click.option("--residual-tol-mm", default=1.0, show_default=True,
+                                help="RMS cable-length residual (mm) below which a refined pose is trusted; "
+                                     "at least the encoders' noise.")
+
+
+def user_errors(command):
+    """Report a user's mistake as one clear line and exit 1, never a traceback."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except USER_ERRORS as exc:
+            raise click.ClickException(str(exc)) from None
+    return wrapper
+
+
+def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm: float) -> CascadeEstimator:
+    network = PoseNetwork(ModelRegistry(registry_dir).resolve(model))
+    try:
+        return CascadeEstimator(Robot.from_yaml(robot_path), network, residual_tol=residual_tol_mm * 1e-3)
+    except ValueError as exc:
+        raise ReplayError(str(exc)) from None
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
     """The cascaded estimator over logs, audited in Rerun."""
+
+
+@main.command()
+@click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@model_option
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder [replays/<log name>].")
+@click.option("--warm-start/--no-warm-start", default=True, show_default=True,
+              help="Start each solve from the previous pose (the network's guess when that fails).")
+@click.option("--baseline", is_flag=True, help="Also run the random-start Newton-Raphson baseline.")
+@click.option("--max-gap", default=0.25, show_default=True, help="Longest encoder gap (s) interpolated across.")
+@click.option("--spawn", is_flag=True, help="Open the Rerun viewer on the recording.")
+@click.option("--serve", is_flag=True, help="Serve the recording in the web viewer on 127.0.0.1 until Ctrl-C.")
+@tolerance_option
+@robot_option
+@registry_option
+@user_errors
+def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residual_tol_mm, robot_path, registry_dir) -> None:
+    """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure."""
+    estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm)
+    started = time.perf_counter()
+    with console.status(f"replaying {log.name}"):
+        replayed = replay_log(log, estimator.robot, estimator, warm_start=warm_start, baseline=baseline, max_gap_s=max_gap)
+    for note in replayed.warnings:
+        console.print(f"[yellow]warning[/yellow]: {note}")
+    result = replayed.result
+    report = summary(result) | {"log": str(log), "model": estimator.network.version}
+    out_dir = out_dir or ROOT / "replays" / log.stem
+    with console.status("writing outputs"):
+        paths = _write_outputs(out_dir, lambda folder: {
+            "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
+            "estimates": write_mcap(folder / "estimates.mcap", result, replayed.streams.robot_yaml,
+                                    {"log": str(log), "model": estimator.network.version}),
+            "samples": write_parquet(folder / "samples.parquet", result),
+            "figure": error_figure(folder / "errors.png", result),
+            "summary": write_summary(folder / "summary.json", report | {"warnings": replayed.warnings}),
+        })
+    _print_summary(report, f"{log.name}: model {estimator.network.version}, {len(result):,} samples in "
+                           f"{time.perf_counter() - started:.1f} s")
+    for label, path in paths.items():
+        console.print(f"{label:>10}: {path}")
+    console.print(f"open the recording with: rerun {paths['recording']}")
+    _view(paths["recording"], spawn, serve)
+
+
+@main.command()
+@model_option
+@click.option("--data", required=True, help="A paper-format text file, or a dataset id (with --store and --split).")
+@click.option("--split", type=click.Choice(["train", "validation", "test"]), default="test", show_default=True)
+@click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "datasets",
+              show_default=True, help="Dataset store folder.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@tolerance_option
+@robot_option
+@registry_option
+@user_errors
+def evaluate(model, data, split, store_dir, as_json, residual_tol_mm, robot_path, registry_dir) -> None:
+    """The replay's evaluation on a paper text file or a dataset split, with the same summary."""
+    estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm)
+    path = Path(data)
+    if path.is_file():
+        samples, name = text_arrays(path), path.name
+    else:
+        samples, name = split_for_robot(Store(store_dir), data, split, estimator.network.robot_hash), f"{data[:12]}-{split}"
+    result = estimate(name, np.arange(len(samples.q)), samples.q, estimator, samples.poses, warm_start=False, baseline=False)
+    report = summary(result) | {"data": data, "model": estimator.network.version}
+    if as_json:
+        click.echo(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        _print_summary(report, f"{result.name}: model {estimator.network.version}, {len(result):,} samples")
+
+
+@main.command("paper-experiment")
+@model_option
+@click.option("--dataset", help="Dataset id whose validation split is the second test set [none].")
+@click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "datasets",
+              show_default=True, help="Dataset store folder.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "replays" / "paper",
+              show_default=True, help="Output folder for the report and figures.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the random starts of the baseline.")
+@robot_option
+@registry_option
+@user_errors
+def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_path, registry_dir) -> None:
+    """The published evaluation with our code: 50-point trajectory (and a validation split),
+    random-start Newton-Raphson vs network alone vs cascade, next to the paper's table 4."""
+    estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm=1e-6)
+    validation = split_for_robot(Store(store_dir), dataset, "validation", estimator.network.robot_hash) if dataset else None
+    with console.status("running the published experiment"):
+        paths = _write_outputs(out_dir, lambda folder: paper_experiment(folder, estimator, validation, seed=seed))
+    for label, path in paths.items():
+        console.print(f"{label:>10}: {path}")
+    click.echo(paths["report"])
+
+
+def _write_outputs(out_dir: Path, write) -> dict[str, Path]:
+    """Write into a hidden sibling folder and swap it into place, so a folder that exists is complete."""
+    out_dir = out_dir.resolve()
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = out_dir.parent / f".{out_dir.name}.{uuid.uuid4().hex[:8]}"
+    staging.mkdir()
+    try:
+        written = write(staging)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        staging.rename(out_dir)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging)
+    return {label: out_dir / path.name for label, path in written.items()}
+
+
+def _view(recording: Path, spawn: bool, serve: bool) -> None:
+    if not (spawn or serve):
+        return
+    url = open_viewer(recording, spawn=spawn, serve=serve)
+    if serve:
+        console.print(f"web viewer: {url}  (Ctrl-C to stop)")
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+
+
+def _print_summary(report: dict, title: str) -> None:
+    table = Table("estimator", "converged", *(f"{a} mean +- std ({UNITS[a]})" for a in AXES), *(f"{a} max" for a in AXES),
+                  title=title)
+    rows = [("network", report.get("network"), None), ("cascade", report.get("cascade"), report["cascade_convergence"])]
+    if "baseline" in report:
+        rows.append(("random-start NR", report["baseline"], report["baseline_convergence"]))
+    for name, errors, rate in rows:
+        converged = "-" if rate is None else f"{rate:.2%}"
+        if errors is None:
+            table.add_row(name, converged, *["-"] * 6)
+            continue
+        table.add_row(name, converged, *(f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" for a in AXES),
+                      *(f"{errors[a]['error_max']:.3g}" for a in AXES))
+    out = Console()
+    if report["has_reference"]:
+        out.print(table)
+    else:
+        out.print(f"[bold]{title}[/bold]\nno reference pose in this log: estimates, residuals and verdicts only; "
+                  f"cascade converged on {report['cascade_convergence']:.2%}")
+    latency = report["latency_us"]
+    out.print(f"cascade solve time per sample: p50 {latency['p50']:.0f} us, p99 {latency['p99']:.0f} us; "
+              f"verdicts: {', '.join(f'{k} {v}' for k, v in report['verdicts'].items() if v)}")

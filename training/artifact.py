@@ -13,11 +13,11 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from kinematics.network import FORMAT
+from kinematics.artifact import CARD, FORMAT, WEIGHTS
 from pipeline.table import INPUTS, TARGETS
 from training.model import PoseNet
 
-WEIGHTS, CARD, STATE_DICT = "model.safetensors", "card.json", "model.pth"
+STATE_DICT = "model.pth"
 
 
 def write_artifact(folder: Path, net: PoseNet, card: dict) -> str:

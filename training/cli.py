@@ -7,18 +7,18 @@ import json
 from pathlib import Path
 
 import click
+from kinematics.cascade import CascadeEstimator
 from rich.console import Console
 from rich.table import Table
 
-from kinematics.accuracy import AXES, UNITS
-from kinematics.cascade import CascadeEstimator
-from kinematics.network import ArtifactError, PoseNetwork
+from kinematics.accuracy import AXES, UNITS, evaluate_estimator
+from kinematics.artifact import ArtifactError
+from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError
+from pipeline.arrays import DataError, split_for_robot, text_arrays
 from pipeline.store import Store, StoreError
 from training.config import load_train_config
-from training.data import DataError
-from training.evaluate import dataset_samples, measure, text_samples
 from training.fit import fit as run_fit
 from training.registry import RegistryBusy, WritableRegistry
 from training.retrain import load_retrain_config
@@ -122,7 +122,7 @@ def list_models(registry_dir) -> None:
 @user_errors
 def show(version, as_json, registry_dir) -> None:
     """The model card of VERSION (a version, unique prefix or alias such as `champion`)."""
-    card = PoseNetwork.load(WritableRegistry(registry_dir).resolve(version)).card
+    card = PoseNetwork(WritableRegistry(registry_dir).resolve(version)).card
     if as_json:
         click.echo(json.dumps(card, indent=2, sort_keys=True))
         return
@@ -141,7 +141,7 @@ def show(version, as_json, registry_dir) -> None:
 def promote(version, registry_dir) -> None:
     """Make VERSION the champion (the alias moves atomically)."""
     registry = WritableRegistry(registry_dir)
-    PoseNetwork.load(registry.resolve(version))
+    PoseNetwork(registry.resolve(version))
     with registry.locked(wait=False):
         chosen = registry.set_alias("champion", version)
     console.print(f"champion is now {chosen}")
@@ -162,10 +162,10 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
     """Network alone and cascade of VERSION on a dataset split or a paper text file."""
     if (dataset is None) == (paper_txt is None):
         raise click.UsageError("give exactly one of --dataset or --paper-txt")
-    network = PoseNetwork.load(WritableRegistry(registry_dir).resolve(version))
+    network = PoseNetwork(WritableRegistry(registry_dir).resolve(version))
     estimator = CascadeEstimator(Robot.from_yaml(robot_path), network)
-    samples = text_samples(paper_txt) if paper_txt else dataset_samples(Store(store_dir), dataset, split, network.robot_hash)
-    report = measure(estimator, samples)
+    samples = text_arrays(paper_txt) if paper_txt else split_for_robot(Store(store_dir), dataset, split, network.robot_hash)
+    report = evaluate_estimator(estimator, samples.q, samples.poses)
     if as_json:
         click.echo(json.dumps(report, indent=2, sort_keys=True))
         return

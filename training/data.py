@@ -6,67 +6,13 @@ seeded permutation each epoch; under DDP each rank takes its share of that permu
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
-import numpy as np
-import pyarrow as pa
 import torch
 
-from pipeline.store import Store, StoreError
-from pipeline.table import INPUTS, TARGETS
-
-SPLITS = {"train": "train", "validation": "val", "test": "test"}
-
-
-class DataError(ValueError):
-    """A dataset that cannot be trained or evaluated on, with what is wrong."""
-
-
-@dataclass(frozen=True)
-class Samples:
-    """One split as arrays: q (N, 10) in INPUTS order and poses (N, 3)."""
-
-    q: np.ndarray
-    poses: np.ndarray
-
-
-def load_split(store: Store, dataset: str, split: str) -> Samples:
-    """One split of a dataset version, refusing empty splits and non-finite values."""
-    try:
-        table = store.table(dataset, SPLITS.get(split, split))
-    except StoreError as exc:
-        raise DataError(str(exc)) from None
-    return table_samples(table, f"dataset {dataset[:16]}: the {split} split")
-
-
-def table_samples(table: pa.Table, what: str) -> Samples:
-    """Rows of a dataset table as arrays, refusing an empty table and non-finite values."""
-    if not table.num_rows:
-        raise DataError(f"{what} is empty")
-    values = np.column_stack([table.column(c).to_numpy() for c in INPUTS + TARGETS]).astype(float)
-    bad = ~np.isfinite(values)
-    if bad.any():
-        column = (INPUTS + TARGETS)[int(np.flatnonzero(bad.any(axis=0))[0])]
-        raise DataError(f"{what}: {int(bad.any(axis=1).sum())} rows have non-finite values (first in column {column!r})")
-    return Samples(values[:, :10], values[:, 10:])
-
-
-def dataset_id(store: Store, prefix: str) -> str:
-    """The full id of a dataset version given by id or unique prefix."""
-    try:
-        return store.manifest(prefix)["id"]
-    except StoreError as exc:
-        raise DataError(str(exc)) from None
-
-
-def dataset_robot(store: Store, dataset: str) -> dict:
-    """The robot a dataset version was built for (name and content hash)."""
-    try:
-        return store.manifest(dataset)["robot"]
-    except StoreError as exc:
-        raise DataError(str(exc)) from None
+from pipeline.arrays import Arrays, dataset_id, load_split
+from pipeline.store import Store
 
 
 class ShuffledBatches:
@@ -109,7 +55,7 @@ class DatasetModule(L.LightningDataModule):
         self.train = load_split(self.store, self.dataset, "train")
         self.validation = load_split(self.store, self.dataset, "validation")
 
-    def _tensors(self, samples: Samples) -> tuple[torch.Tensor, torch.Tensor]:
+    def _tensors(self, samples: Arrays) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.as_tensor(samples.q, dtype=torch.float32), torch.as_tensor(samples.poses, dtype=torch.float32)
 
     def _rank(self) -> tuple[int, int]:

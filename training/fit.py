@@ -15,15 +15,17 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-
 from kinematics.cascade import CascadeEstimator
+from safetensors.torch import load_file
+
+from kinematics.accuracy import evaluate_estimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
+from pipeline.arrays import DataError, dataset_robot, load_split
 from pipeline.store import Store
-from training.artifact import CARD, write_artifact
+from training.artifact import CARD, WEIGHTS, write_artifact
 from training.config import TrainConfig
-from training.data import DataError, DatasetModule, dataset_robot, load_split
-from training.evaluate import measure
+from training.data import DatasetModule
 from training.model import PoseRegressor
 from training.registry import WritableRegistry
 
@@ -85,10 +87,10 @@ def export(trained: Trained, folder: Path) -> tuple[str, dict]:
     """Write the artifact into `folder`, measure it through the numpy runtime on every split,
     and store the metrics in its card; returns the version and the metrics."""
     version = write_artifact(folder, trained.module.net, trained.card)
-    estimator = CascadeEstimator(trained.robot, PoseNetwork.load(folder))
+    estimator = CascadeEstimator(trained.robot, PoseNetwork(folder))
     data = trained.data
     splits = {"train": data.train, "validation": data.validation, "test": load_split(data.store, data.dataset, "test")}
-    metrics = {name: measure(estimator, samples, cascade=name != "train") for name, samples in splits.items()}
+    metrics = {name: evaluate_estimator(estimator, s.q, s.poses, cascade=name != "train") for name, s in splits.items()}
     _check_finite(metrics)
     stored = json.loads((folder / CARD).read_text())
     (folder / CARD).write_text(json.dumps(stored | {"metrics": metrics}, indent=2, sort_keys=True))
@@ -147,10 +149,10 @@ def _logger(kind: str, log_dir: Path, name: str):
 
 
 def _fine_tune_start(folder: Path, module: PoseRegressor) -> dict[str, torch.Tensor]:
-    """The champion's layer weights as the starting point (its normalisation is kept too, so
-    the weights mean what they meant); refused when the architectures differ."""
-    network = PoseNetwork.load(folder)
-    state = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in network.tensors.items()}
+    """The champion's weights and normalisation as the starting point (its statistics are
+    kept, so the weights mean what they meant); refused when the architectures differ."""
+    PoseNetwork(folder)  # verifies format and hashes before the weights are read
+    state = load_file(folder / WEIGHTS)
     own = module.net.export_state()
     if set(state) != set(own) or any(state[k].shape != own[k].shape for k in own) or module.net.input_norm is not None:
         raise DataError(f"cannot fine-tune from {folder.name}: its architecture differs from the config's "

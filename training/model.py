@@ -27,8 +27,9 @@ class PoseNet(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
         self.activation = ACTIVATION[config.activation]()
         self.input_norm = nn.BatchNorm1d(N_INPUTS) if config.normalisation == "batchnorm" else None
-        for name, size in (("input_mean", N_INPUTS), ("input_std", N_INPUTS), ("output_mean", N_OUTPUTS), ("output_std", N_OUTPUTS)):
-            self.register_buffer(name, torch.zeros(size) if name.endswith("mean") else torch.ones(size))
+        for side, size in (("input", N_INPUTS), ("output", N_OUTPUTS)):
+            self.register_buffer(f"{side}_mean", torch.zeros(size))
+            self.register_buffer(f"{side}_std", torch.ones(size))
         for layer in self.layers:
             nn.init.xavier_uniform_(layer.weight)
             nn.init.constant_(layer.bias, config.bias_init)

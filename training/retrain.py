@@ -11,17 +11,17 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.compute as pc
-
 from kinematics.cascade import CascadeEstimator
+
+from kinematics.accuracy import evaluate_estimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import load_yaml
+from pipeline.arrays import Arrays, DataError, load_split, table_arrays
 from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
 from training.config import load_train_config
-from training.data import DataError, Samples, load_split, table_samples
-from training.evaluate import measure
 from training.fit import export, train
 from training.registry import WritableRegistry
 
@@ -98,7 +98,7 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
 
         def write(folder: Path) -> str:
             version, metrics = export(trained, folder)
-            challenger = CascadeEstimator(robot, PoseNetwork.load(folder))
+            challenger = CascadeEstimator(robot, PoseNetwork(folder))
             report.update(_judge(config, challenger, _estimator(registry, champion, robot), evaluation))
             report.update({"challenger": version, "challenger_metrics": metrics})
             return version
@@ -118,27 +118,27 @@ def _champion_inputs(registry: WritableRegistry, store: Store, champion: str | N
     """sha256 of every log in the champion's dataset (none without a champion)."""
     if champion is None:
         return set()
-    dataset = PoseNetwork.load(registry.resolve(champion)).card["dataset"]["id"]
+    dataset = PoseNetwork(registry.resolve(champion)).card["dataset"]["id"]
     return {entry["sha256"] for entry in store.manifest(dataset)["inputs"] if entry.get("kind") == "log"}
 
 
-def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Samples:
+def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Arrays:
     """Every sample of the new logs in the new dataset (all splits: each log sits in one)."""
     groups = [f"log-{file_sha256(p)[:16]}" for p in fresh]
     table = store.table(dataset)
-    return table_samples(table.filter(pc.is_in(table.column("group"), value_set=pc.cast(groups, "string"))),
+    return table_arrays(table.filter(pc.is_in(table.column("group"), value_set=pc.cast(groups, "string"))),
                          "the samples of the new logs")
 
 
 def _estimator(registry: WritableRegistry, version: str | None, robot: Robot) -> CascadeEstimator | None:
-    return CascadeEstimator(robot, PoseNetwork.load(registry.resolve(version))) if version else None
+    return CascadeEstimator(robot, PoseNetwork(registry.resolve(version))) if version else None
 
 
 def _judge(config: RetrainConfig, challenger: CascadeEstimator, champion: CascadeEstimator | None,
-           evaluation: dict[str, Samples]) -> dict:
+           evaluation: dict[str, Arrays]) -> dict:
     """Metrics of both models on the benchmark and the new logs, and the gates."""
-    results = {name: {"challenger": measure(challenger, samples),
-                      "champion": measure(champion, samples) if champion else None}
+    results = {name: {"challenger": evaluate_estimator(challenger, samples.q, samples.poses),
+                      "champion": evaluate_estimator(champion, samples.q, samples.poses) if champion else None}
                for name, samples in evaluation.items()}
     bench = results["benchmark"]
     finite = all(np.isfinite(r["challenger"]["r2"]) for r in results.values())

@@ -1,0 +1,85 @@
+"""Dataset splits and paper text files as plain arrays (q, poses), the form training and
+evaluation consume; everything non-finite or empty is refused here, once for both."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.sources import SourceError, paper_text_samples
+from pipeline.store import Store, StoreError
+from pipeline.table import INPUTS, TARGETS
+
+SPLIT_NAMES = {"train": "train", "validation": "val", "test": "test"}
+
+
+class DataError(ValueError):
+    """Data that cannot be trained or evaluated on, with what is wrong."""
+
+
+@dataclass(frozen=True)
+class Arrays:
+    """Samples as q (N, 10) in INPUTS order (l1..l4, u1..u4, alpha, beta) and poses (N, 3)."""
+
+    q: np.ndarray
+    poses: np.ndarray
+
+
+def load_split(store: Store, dataset: str, split: str) -> Arrays:
+    """One split (`train`, `validation` or `test`) of a dataset version."""
+    try:
+        table = store.table(dataset, SPLIT_NAMES.get(split, split))
+    except StoreError as exc:
+        raise DataError(str(exc)) from None
+    return table_arrays(table, f"dataset {dataset[:16]}: the {split} split")
+
+
+def table_arrays(table: pa.Table, what: str) -> Arrays:
+    """Rows of a dataset table as arrays, refusing an empty table and non-finite values."""
+    if not table.num_rows:
+        raise DataError(f"{what} is empty")
+    values = np.column_stack([table.column(c).to_numpy() for c in INPUTS + TARGETS]).astype(float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        column = (INPUTS + TARGETS)[int(np.flatnonzero(bad.any(axis=0))[0])]
+        raise DataError(f"{what}: {int(bad.any(axis=1).sum())} rows have non-finite values (first in column {column!r})")
+    return Arrays(values[:, :10], values[:, 10:])
+
+
+def text_arrays(path: Path) -> Arrays:
+    """A paper-format text file (13 columns, cm and degrees) in SI units."""
+    try:
+        found = paper_text_samples(path)
+    except SourceError as exc:
+        raise DataError(str(exc)) from None
+    if not len(found.poses):
+        raise DataError(f"{path}: no samples")
+    return Arrays(np.column_stack([found.lengths, found.q]), found.poses)
+
+
+def dataset_id(store: Store, prefix: str) -> str:
+    """The full id of a dataset version given by id or unique prefix."""
+    try:
+        return store.manifest(prefix)["id"]
+    except StoreError as exc:
+        raise DataError(str(exc)) from None
+
+
+def dataset_robot(store: Store, dataset: str) -> dict:
+    """The robot a dataset version was built for (name and content hash)."""
+    try:
+        return store.manifest(dataset)["robot"]
+    except StoreError as exc:
+        raise DataError(str(exc)) from None
+
+
+def split_for_robot(store: Store, dataset: str, split: str, robot_hash: str) -> Arrays:
+    """A split, refused when the dataset was built for another robot than `robot_hash`."""
+    built_for = dataset_robot(store, dataset)
+    if built_for["hash"] != robot_hash:
+        raise DataError(f"dataset {dataset[:16]} was built for robot {built_for['name']!r} ({built_for['hash'][:12]}), "
+                        f"not for robot {robot_hash[:12]}")
+    return load_split(store, dataset, split)

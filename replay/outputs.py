@@ -1,0 +1,82 @@
+"""What a replay leaves behind besides the Rerun recording: the estimated poses as MCAP (to
+overlay in Foxglove), a Parquet row per sample, and the summary a crew reads first."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from kinematics.accuracy import AXES, axis_errors
+from kinematics.fk import Verdict
+from recorder.log_format import ESTIMATE_TOPIC_SCHEMAS, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE, pose_message
+from recorder.mcap_log import LogWriter
+from replay.results import ReplayResult
+
+
+def summary(result: ReplayResult) -> dict:
+    """Convergence, verdict counts, latency, and with a reference the per-axis errors of the
+    network alone and of the cascade (over the samples it converged on)."""
+    converged = result.verdict == Verdict.CONVERGED
+    out: dict = {"name": result.name, "samples": len(result), "has_reference": result.reference is not None,
+                 "cascade_convergence": float(converged.mean()) if len(result) else 0.0,
+                 "verdicts": {v.name.lower(): int(np.sum(result.verdict == v)) for v in Verdict},
+                 "warm_starts": int(np.sum(result.start == 1)),
+                 "latency_us": {"p50": _percentile(result.solve_seconds, 50), "p99": _percentile(result.solve_seconds, 99),
+                                "max": _percentile(result.solve_seconds, 100)}}
+    if result.reference is not None:
+        usable = np.all(np.isfinite(result.network), axis=1)
+        out["network"] = axis_errors(result.network[usable], result.reference[usable]) if usable.any() else None
+        out["cascade"] = axis_errors(result.cascade[converged], result.reference[converged]) if converged.any() else None
+        if result.baseline is not None:
+            ok = result.baseline_verdict == Verdict.CONVERGED
+            out["baseline_convergence"] = float(ok.mean())
+            out["baseline"] = axis_errors(result.baseline[ok], result.reference[ok]) if ok.any() else None
+    return out
+
+
+def _percentile(seconds: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(seconds, q) * 1e6) if len(seconds) else None
+
+
+def write_summary(path: Path, report: dict) -> Path:
+    path.write_text(json.dumps(report, indent=2, sort_keys=True))
+    return path
+
+
+def write_parquet(path: Path, result: ReplayResult) -> Path:
+    """One row per sample: time, q, network and cascade poses, verdict, residual, iterations,
+    solve time, start used, and reference and baseline where present."""
+    columns: dict[str, np.ndarray] = {"time_ns": result.time_ns}
+    names = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
+    columns |= {name: result.q[:, k] for k, name in enumerate(names)}
+    estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference,
+                 "baseline": result.baseline}
+    for label, poses in estimates.items():
+        if poses is not None:
+            columns |= {f"{label}_{axis}": poses[:, k] for k, axis in enumerate(AXES)}
+    columns |= {"verdict": np.array([Verdict(v).name.lower() for v in result.verdict], dtype=object),
+                "residual_m": result.residual, "iterations": result.iterations,
+                "solve_us": result.solve_seconds * 1e6, "start": np.where(result.start == 1, "warm", "network").astype(object)}
+    pq.write_table(pa.table(columns), path, compression="zstd")
+    return path
+
+
+def write_mcap(path: Path, result: ReplayResult, robot_yaml: bytes, run: dict[str, str]) -> Path:
+    """The poses as PoseStamped: the cascade's on /squad/estimated_pose only where it
+    converged, the network's guess on /squad/network_pose, and the reference copied over."""
+    start = int(result.time_ns[0]) if len(result) else 0
+    writer = LogWriter(path, robot_yaml, run, start, topics=ESTIMATE_TOPIC_SCHEMAS)
+    converged = result.verdict == Verdict.CONVERGED
+    for k, t in enumerate(result.time_ns.tolist()):
+        if np.all(np.isfinite(result.network[k])):
+            writer.write(TOPIC_NETWORK, pose_message(t, "network", *result.network[k].tolist()), t, t)
+        if converged[k]:
+            writer.write(TOPIC_ESTIMATED, pose_message(t, "cascade", *result.cascade[k].tolist()), t, t)
+        if result.reference is not None:
+            writer.write(TOPIC_REFERENCE, pose_message(t, "tracker", *result.reference[k].tolist()), t, t)
+    writer.close({"samples": str(len(result)), "converged": str(int(converged.sum()))})
+    return path

@@ -1,0 +1,112 @@
+"""`replay paper-experiment`: the published evaluation (design brief, section 3) run with our
+code — the 50-point trajectory of the published configuration, and optionally a whole
+validation split — comparing random-start Newton-Raphson, the network alone and the cascade
+(the paper's table 4: convergence, uniqueness, accuracy), next to the published numbers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from kinematics.cascade import CascadeEstimator
+
+from kinematics.accuracy import AXES, UNITS, axis_errors
+from kinematics.fk import Verdict
+from kinematics.paper import published_trajectory
+from pipeline.arrays import Arrays
+from replay.figure import error_figure
+from replay.results import ReplayResult
+
+RIGHT_ROOT_M = 1e-6  # a converged pose this close to the truth (m, and rad for phi) is the right root
+PUBLISHED = {
+    "random-start NR": {"converged": "<= 49 / 50", "axes": None},
+    "network alone": {"converged": "-", "axes": {"x": (1.43, 1.88), "y": (-2.72, 4.05), "phi": (2.32, 2.51)}},
+    "cascade": {"converged": "50 / 50", "axes": {"x": (0.16, 0.73), "y": (-0.46, 0.85), "phi": (-0.65, 0.6)}},
+}
+
+
+def trajectory_samples(estimator: CascadeEstimator) -> Arrays:
+    """The published trajectory at the published configuration, lengths from exact IK."""
+    robot = estimator.robot
+    poses = published_trajectory()
+    config = robot.nominal_configuration()
+    return Arrays(np.column_stack([robot.inverse(poses, config), np.tile(config, (len(poses), 1))]), poses)
+
+
+def compare(estimator: CascadeEstimator, samples: Arrays, seed: int) -> dict:
+    """Table 4 for one sample set: convergence, right-root rate and accuracy of each method."""
+    truth = samples.poses
+    cascade = estimator.estimate(samples.q)
+    baseline = estimator.robot.forward_random_start(samples.q[:, :4], samples.q[:, 4:], seed=seed)
+    methods = {"random-start NR": (baseline.poses, baseline.verdict == Verdict.CONVERGED),
+               "network alone": (cascade.guesses, np.ones(len(truth), bool)),
+               "cascade": (cascade.poses, cascade.verdict == Verdict.CONVERGED)}
+    rows = {}
+    for name, (poses, converged) in methods.items():
+        right = converged & np.all(np.abs(poses - truth) <= RIGHT_ROOT_M, axis=1)
+        rows[name] = {"samples": len(truth), "converged": int(converged.sum()),
+                      "right_root": None if name == "network alone" else int(right.sum()),
+                      "axes": axis_errors(poses[converged], truth[converged]) if converged.any() else None}
+    return {"methods": rows, "cascade_result": cascade}
+
+
+def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arrays | None, *, seed: int = 0) -> dict[str, Path]:
+    """Run the comparison, write report.md, results.json and the figures into `folder`."""
+    trajectory = trajectory_samples(estimator)
+    sets = {"published trajectory (50 points)": trajectory}
+    if validation is not None:
+        sets[f"validation split ({len(validation.q):,} samples)"] = validation
+    results = {name: compare(estimator, samples, seed) for name, samples in sets.items()}
+    traj = results["published trajectory (50 points)"]["cascade_result"]
+    n = len(trajectory.q)
+    replay = ReplayResult("paper-trajectory", np.arange(n) * 1_000_000_000, trajectory.q, traj.guesses, traj.poses,
+                          traj.verdict, traj.residual, traj.iterations, traj.seconds, np.zeros(n, int), trajectory.poses)
+    paths = {"figure": error_figure(folder / "errors.png", replay),
+             "trajectory": _trajectory_figure(folder / "trajectory.png", replay)}
+    tables = {name: r["methods"] for name, r in results.items()}
+    record = {"model": estimator.network.version, "seed": seed, "results": tables}
+    (folder / "results.json").write_text(json.dumps(record, indent=2, sort_keys=True))
+    (folder / "report.md").write_text(_report(estimator, tables))
+    return {"report": folder / "report.md", "results": folder / "results.json", **paths}
+
+
+def _report(estimator: CascadeEstimator, tables: dict[str, dict]) -> str:
+    lines = ["# The published experiment, reproduced", "",
+             f"Model `{estimator.network.version}` (trained on dataset `{estimator.network.card['dataset']['id'][:16]}`), robot "
+             f"`{estimator.robot.config.name}`. Noise-free lengths from exact inverse kinematics; a converged pose counts as "
+             f"the right root when it is within {RIGHT_ROOT_M:g} m (and rad) of the truth. Errors are prediction - truth, "
+             "mean +- std, over the samples each method converged on.", ""]
+    for name, rows in tables.items():
+        lines += [f"## {name}", "", "| method | converged | right root | " + " | ".join(f"{a} ({UNITS[a]})" for a in AXES) +
+                  " | published converged | published " + " / ".join(AXES) + " |",
+                  "| --- | --- | --- | " + " | ".join("---" for _ in AXES) + " | --- | --- |"]
+        for method, row in rows.items():
+            errors = row["axes"]
+            cells = [f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" if errors else "-" for a in AXES]
+            published = PUBLISHED[method]
+            pub_axes = " / ".join(f"{m:+g} +- {s:g}" for m, s in published["axes"].values()) if published["axes"] else "-"
+            right = "-" if row["right_root"] is None else f"{row['right_root']} / {row['samples']}"
+            lines.append(f"| {method} | {row['converged']} / {row['samples']} | {right} | " + " | ".join(cells) +
+                         f" | {published['converged']} | {pub_axes} |")
+        lines.append("")
+    lines += ["Figures: `errors.png` (error distributions on the trajectory, as the paper's figure 9), "
+              "`trajectory.png` (reference blue, network black, cascade red).", ""]
+    return "\n".join(lines)
+
+
+def _trajectory_figure(path: Path, result: ReplayResult) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 6))
+    for poses, colour, label in ((result.reference, "tab:blue", "reference"), (result.network, "black", "network"),
+                                 (result.cascade, "tab:red", "cascade")):
+        axis.plot(poses[:, 0] * 100, poses[:, 1] * 100, ".-" if label != "cascade" else "x", color=colour, label=label)
+    axis.set(xlabel="x (cm)", ylabel="y (cm)", title="published trajectory", aspect="equal")
+    axis.legend()
+    figure.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(figure)
+    return path

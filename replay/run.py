@@ -1,0 +1,80 @@
+"""Replay of one log: synchronise its streams, run the network alone and the cascade (and
+optionally the random-start baseline) on every sample, in the order a control loop sees them."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from kinematics.cascade import CascadeEstimator
+
+from kinematics.robot import Robot
+from recorder.reader import DamagedLogWarning, LogStreams, read_log, synchronise
+from replay.results import ReplayResult
+
+
+class ReplayError(ValueError):
+    """A log that cannot be replayed with the given model and robot, and why."""
+
+
+@dataclass(frozen=True)
+class LogReplay:
+    """A replay and what the crew must know about the log it came from."""
+
+    result: ReplayResult
+    streams: LogStreams
+    warnings: list[str] = field(default_factory=list)
+
+
+def open_log(path: Path, robot: Robot) -> tuple[LogStreams, list[str]]:
+    """Read a log (a damaged one as far as it is intact, with a warning) recorded with `robot`."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DamagedLogWarning)
+        try:
+            streams = read_log(path)
+        except (OSError, ValueError) as exc:
+            raise ReplayError(f"{path}: cannot read the log ({exc})") from None
+    notes = [str(w.message) for w in caught if issubclass(w.category, DamagedLogWarning)]
+    logged = streams.run.get("robot_config_hash")
+    if logged != robot.content_hash:
+        raise ReplayError(f"{path}: recorded with robot config {str(logged)[:12]}, but the robot given is "
+                          f"{robot.config.name!r} ({robot.content_hash[:12]})")
+    return streams, notes
+
+
+def timeline(streams: LogStreams) -> np.ndarray:
+    """The sample times: the reference tracker's where there is one (so every estimate has a
+    truth to meet), else those of the first winch encoder stream (l1)."""
+    times = streams.reference_times if streams.has_reference else streams.joints["l1"][0]
+    return np.unique(times)
+
+
+def replay_log(path: Path, robot: Robot, estimator: CascadeEstimator, *, warm_start: bool = True,
+               baseline: bool = False, max_gap_s: float = 0.25, seed: int = 0) -> LogReplay:
+    """Every sample of the log through the estimator, one at a time."""
+    streams, notes = open_log(path, robot)
+    times = timeline(streams)
+    if not len(times):
+        raise ReplayError(f"{path}: no encoder samples to replay")
+    q, valid = synchronise(streams, times, max_gap_s)
+    if not valid.all():
+        notes.append(f"{int((~valid).sum())} of {len(times)} samples fall in gaps of the encoder streams (> {max_gap_s} s) "
+                     "and are reported as invalid input")
+    reference = None
+    if streams.has_reference:
+        _, first = np.unique(streams.reference_times, return_index=True)
+        reference = streams.reference_poses[first]
+    return LogReplay(estimate(path.stem, times, q, estimator, reference, warm_start=warm_start, baseline=baseline,
+                              seed=seed), streams, notes)
+
+
+def estimate(name: str, times: np.ndarray, q: np.ndarray, estimator: CascadeEstimator, reference: np.ndarray | None, *,
+             warm_start: bool, baseline: bool, seed: int = 0) -> ReplayResult:
+    """Network alone, streaming cascade and optionally the baseline on samples q (N, 10)."""
+    cascade = estimator.stream(q, warm_start=warm_start)
+    base = estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed) if baseline else None
+    return ReplayResult(name, np.asarray(times, dtype=np.int64), q, cascade.guesses, cascade.poses, cascade.verdict,
+                        cascade.residual, cascade.iterations, cascade.seconds, cascade.start, reference,
+                        None if base is None else base.poses, None if base is None else base.verdict)

@@ -1,0 +1,95 @@
+"""`training fit`: a real (small) Lightning run ends in a complete, verifiable artifact."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+
+import numpy as np
+import torch
+
+from kinematics.network import PoseNetwork
+from pipeline.store import Store
+from tests.training.conftest import training
+from training.config import ModelConfig
+from training.data import load_split
+from training.model import PoseNet
+
+
+def _card(trained) -> dict:
+    return json.loads((trained["registry"] / trained["version"] / "card.json").read_text())
+
+
+def test_fit_registers_a_complete_artifact(trained):
+    folder = trained["registry"] / trained["version"]
+    assert sorted(p.name for p in folder.iterdir()) == ["card.json", "model.pth", "model.safetensors"]
+    card = _card(trained)
+    for name, digest in card["files"].items():
+        assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest
+    assert trained["version"] == card["files"]["model.safetensors"][:12] == card["version"]
+    assert card["dataset"]["id"] == trained["dataset"]
+    assert card["architecture"]["hidden"] == [32, 32] and card["config"]["name"] == "small"
+    assert set(card["metrics"]) == {"train", "validation", "test"}
+    validation = card["metrics"]["validation"]
+    assert validation["cascade_convergence"] == 1.0
+    assert validation["r2"] > 0.9 and set(validation["axes"]) == {"x", "y", "phi"}
+    assert validation["cascade_axes"]["x"]["error_max"] < 1e-6  # mm: converged on exact lengths
+
+
+def test_training_curve_is_logged_as_csv(trained):
+    rows = list(csv.DictReader(next(trained["logs"].glob("small/version_*/metrics.csv")).open()))
+    r2 = [float(r["val_r2"]) for r in rows if r.get("val_r2")]
+    assert len(r2) == 20 and r2[-1] > r2[0]
+
+
+def test_numpy_runtime_matches_torch(trained):
+    folder = trained["registry"] / trained["version"]
+    card = _card(trained)
+    net = PoseNet(ModelConfig(tuple(card["architecture"]["hidden"]), "silu", "standard", 0.0))
+    net.load_state_dict(torch.load(folder / "model.pth", weights_only=True))
+    q = load_split(Store(trained["store"]), trained["dataset"], "validation").q
+    ours = PoseNetwork(folder).predict(q)
+    with torch.no_grad():
+        single = net(torch.as_tensor(q, dtype=torch.float32)).double().numpy()
+        double = net.double()(torch.as_tensor(q)).numpy()
+    scale = np.asarray(card["normalisation"]["output_std"])
+    np.testing.assert_allclose(ours, double, rtol=1e-12, atol=1e-12 * scale.max())
+    assert np.all(np.abs(ours - single) <= 1e-6 * (np.abs(single) + scale))
+
+
+def test_same_config_and_dataset_give_the_same_weights(trained, tmp_path):
+    again = training("fit", "--dataset", trained["dataset"], "--config", trained["config"], "--store", trained["store"],
+                     "--registry", tmp_path / "models", "--logs", tmp_path / "logs", "--no-progress")
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.split()[-1] == trained["version"]
+    assert json.loads((tmp_path / "models" / trained["version"] / "card.json").read_text())["metrics"] == _card(trained)["metrics"]
+
+
+def test_batch_normalisation_folds_exactly_into_the_standardisation():
+    torch.manual_seed(0)
+    with_bn = PoseNet(ModelConfig((16, 8), "sigmoid", "batchnorm", 0.1)).double()
+    bn = with_bn.input_norm
+    bn.running_mean.uniform_(-1, 1), bn.running_var.uniform_(0.5, 2), bn.weight.data.uniform_(0.5, 2), bn.bias.data.uniform_(-1, 1)
+    with_bn.set_statistics(np.random.default_rng(0).normal(size=(100, 10)), np.random.default_rng(1).normal(size=(100, 3)))
+    with_bn.eval()
+    folded = PoseNet(ModelConfig((16, 8), "sigmoid", "standard", 0.1)).double()
+    folded.load_state_dict({k: v.double() for k, v in with_bn.double().export_state().items()})
+    q = torch.as_tensor(np.random.default_rng(2).normal(size=(50, 10)))
+    with torch.no_grad():
+        np.testing.assert_allclose(folded(q).numpy(), with_bn(q).numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_ddp_with_two_cpu_processes_gives_a_valid_model(small_store, tmp_path):
+    store, dataset = small_store
+    from tests.training.conftest import write_train_config
+
+    config = write_train_config(tmp_path, trainer__max_epochs=3)
+    done = training("fit", "--dataset", dataset, "--config", config, "--store", store, "--registry", tmp_path / "models",
+                    "--logs", tmp_path / "logs", "--no-progress", "--devices", "2", "--strategy", "ddp", timeout=600)
+    assert done.returncode == 0, done.stderr
+    version = done.stdout.split()[-1]
+    network = PoseNetwork(tmp_path / "models" / version)
+    assert network.card["config"]["trainer"]["devices"] == 2
+    assert np.isfinite(network.card["metrics"]["validation"]["r2"])
+    assert [p.name for p in (tmp_path / "models").iterdir() if not p.name.startswith(".")] == [version]

@@ -1,0 +1,121 @@
+"""Registry commands, evaluation, and refusal of bad input with nothing half-written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from pipeline.recipe import load_recipe
+from pipeline.store import BuildOptions, Store
+from tests.conftest import PAPER_YAML
+from tests.pipeline.conftest import write_recipe
+from tests.training.conftest import training, write_train_config
+
+
+def _registry_copy(trained, tmp_path):
+    target = tmp_path / "models"
+    shutil.copytree(trained["registry"], target)
+    return target
+
+
+def test_list_show_and_promote(trained, tmp_path):
+    registry, version = _registry_copy(trained, tmp_path), trained["version"]
+    listed = training("list", "--registry", registry)
+    assert listed.returncode == 0 and version in listed.stdout
+    assert training("show", "champion", "--registry", registry).returncode == 1
+    promoted = training("promote", version[:6], "--registry", registry)
+    assert promoted.returncode == 0, promoted.stderr
+    assert json.loads((registry / "aliases.json").read_text()) == {"champion": version}
+    shown = training("show", "champion", "--json", "--registry", registry)
+    assert json.loads(shown.stdout)["version"] == version
+    assert "champion" in training("list", "--registry", registry).stdout
+    assert not list(registry.glob(".aliases.json.*"))
+
+
+def test_unknown_version_is_refused_with_what_exists(trained):
+    done = training("show", "ffff", "--registry", trained["registry"])
+    assert done.returncode == 1 and "ffff" in done.stderr and trained["version"] in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("name", ["model.safetensors", "model.pth"])
+def test_tampered_artifact_is_refused(trained, tmp_path, name):
+    registry = _registry_copy(trained, tmp_path)
+    path = registry / trained["version"] / name
+    data = bytearray(path.read_bytes())
+    data[-5] ^= 0xFF
+    path.write_bytes(bytes(data))
+    done = training("show", trained["version"], "--registry", registry)
+    assert done.returncode == 1 and name in done.stderr and "hash" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_evaluate_on_a_split_and_on_paper_text(trained, tmp_path):
+    card = json.loads((trained["registry"] / trained["version"] / "card.json").read_text())
+    on_split = training("evaluate", trained["version"], "--dataset", trained["dataset"], "--split", "test", "--json",
+                        "--store", trained["store"], "--registry", trained["registry"])
+    assert on_split.returncode == 0, on_split.stderr
+    assert json.loads(on_split.stdout) == card["metrics"]["test"]
+    text = tmp_path / "test.txt"
+    Store(trained["store"]).export(trained["dataset"], "paper-txt", text, "test")
+    on_text = training("evaluate", trained["version"], "--paper-txt", text, "--json", "--registry", trained["registry"])
+    assert on_text.returncode == 0, on_text.stderr
+    report = json.loads(on_text.stdout)
+    assert report["samples"] == card["metrics"]["test"]["samples"] and report["cascade_convergence"] == 1.0
+    assert report["r2"] == pytest.approx(card["metrics"]["test"]["r2"], abs=1e-6)  # text keeps 6+ significant digits
+
+
+def _fit(store, dataset, tmp_path, config=None):
+    return training("fit", "--dataset", dataset, "--config", config or write_train_config(tmp_path), "--store", store,
+                    "--registry", tmp_path / "models", "--logs", tmp_path / "logs", "--no-progress")
+
+
+def _refused(done, *words):
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    for word in words:
+        assert word in done.stderr
+
+
+def test_unknown_dataset_is_refused(small_store, tmp_path):
+    _refused(_fit(small_store[0], "abcdef", tmp_path), "no dataset 'abcdef'")
+    assert not (tmp_path / "models").exists()
+
+
+def test_dataset_of_another_robot_is_refused(tmp_path):
+    other = yaml.safe_load(PAPER_YAML.read_text())
+    other["name"], other["platform_mass_kg"] = "heavier", other["platform_mass_kg"] * 2
+    (tmp_path / "heavier.yaml").write_text(yaml.safe_dump(other))
+    recipe = write_recipe(tmp_path, "other", robot=str(tmp_path / "heavier.yaml"), configurations__count=4)
+    manifest, _ = Store(tmp_path / "store").build(load_recipe(recipe), BuildOptions(workers=1))
+    _refused(_fit(tmp_path / "store", manifest["id"], tmp_path), "built for robot 'heavier'", "paper-table3")
+    assert not (tmp_path / "models").exists()
+
+
+def test_empty_split_is_refused(tmp_path):
+    recipe = write_recipe(tmp_path, "noval", configurations__count=4, split__fractions=[1.0, 0.0, 0.0])
+    manifest, _ = Store(tmp_path / "store").build(load_recipe(recipe), BuildOptions(workers=1))
+    _refused(_fit(tmp_path / "store", manifest["id"], tmp_path), "validation split is empty")
+
+
+def test_nan_in_data_is_refused(small_store, tmp_path):
+    shutil.copytree(small_store[0], tmp_path / "store")
+    dataset = small_store[1]
+    shard = next((tmp_path / "store" / dataset).glob("*.parquet"))
+    table = pq.read_table(shard)
+    x = table.column("x").to_numpy().copy()
+    x[3] = np.nan
+    pq.write_table(table.set_column(table.schema.get_field_index("x"), "x", [x]), shard)
+    _refused(_fit(tmp_path / "store", dataset, tmp_path), "non-finite", "'x'")
+    assert not (tmp_path / "models").exists()
+
+
+def test_config_with_unknown_key_is_refused(small_store, tmp_path):
+    config = write_train_config(tmp_path, optim__momentum=0.9)
+    _refused(_fit(*small_store, tmp_path, config), "optim.momentum", "unknown key")
+    assert not (tmp_path / "models").exists()

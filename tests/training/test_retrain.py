@@ -1,0 +1,98 @@
+"""`training retrain`: nothing new, bootstrap, challenger against champion, the lock, and a
+run killed halfway, each with real logs, real fits and a real registry."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+import yaml
+
+from tests.conftest import PAPER_YAML
+from tests.pipeline.conftest import record_run, write_recipe
+from tests.training.conftest import BIN, training, write_train_config
+from training.registry import WritableRegistry
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    """A retraining config watching an empty log folder, with small recipes and a small net."""
+    folder = tmp_path_factory.mktemp("retrain")
+    (folder / "field").mkdir()
+    config = {"name": "test", "logs": "field", "recipe": write_recipe(folder, "mix", configurations__count=20).name,
+              "train": write_train_config(folder, trainer__max_epochs=8).name, "robot": str(PAPER_YAML),
+              "start": "fine-tune", "benchmark": {"recipe": write_recipe(folder, "bench", seed=7).name, "split": "test"},
+              "gates": {"r2_tolerance": 0.5}}
+    (folder / "nightly.yaml").write_text(yaml.safe_dump(config))
+    return folder
+
+
+def _retrain(job):
+    return training("retrain", "--config", job / "nightly.yaml", "--store", job / "store", "--registry", job / "models",
+                    "--logs", job / "logs", timeout=600)
+
+
+def _state(job) -> tuple[list[str], dict]:
+    registry = WritableRegistry(job / "models")
+    return sorted(c["version"] for c in registry.versions()), registry.aliases()
+
+
+def test_retraining_lifecycle(job):
+    nothing = _retrain(job)
+    assert nothing.returncode == 0 and nothing.stdout.strip() == "nothing new: 0 logs in " + str(job / "field") + ", all in the champion's dataset"
+
+    record_run(job / "field" / "day1", "walk", 2.0, 11)
+    first = _retrain(job)
+    assert first.returncode == 0, first.stderr
+    assert "promoted (1 new logs)" in first.stdout
+    versions, aliases = _state(job)
+    assert len(versions) == 1 and aliases["champion"] == versions[0]
+    report = json.loads(next((job / "models" / "reports").glob("*.json")).read_text())
+    assert report["start"] == "scratch" and report["gates"]["cascade_convergence_100"]["passed"]
+    assert "r2_not_worse" not in report["gates"]  # no champion to compare against yet
+
+    again = _retrain(job)
+    assert again.returncode == 0 and again.stdout.startswith("nothing new: 1 logs")
+
+    record_run(job / "field" / "day2", "zigzag", 2.0, 12)
+    second = _retrain(job)
+    assert second.returncode == 0, second.stderr
+    reports = sorted((job / "models" / "reports").glob("*.json"))
+    report = json.loads(reports[-1].read_text())
+    assert report["start"] == "fine-tune" and report["champion_before"] == aliases["champion"]
+    assert report["evaluation"]["benchmark"]["champion"]["samples"] == report["evaluation"]["benchmark"]["challenger"]["samples"]
+    assert set(report["gates"]) == {"no_nans", "cascade_convergence_100", "r2_not_worse"}
+    assert (reports[-1].with_suffix(".md")).read_text().startswith("# Retraining run test")
+    versions, after = _state(job)
+    assert len(versions) == 2
+    assert after["champion"] == (report["challenger"] if report["promoted"] else aliases["champion"])
+
+
+def test_a_second_run_refuses_while_one_holds_the_registry(job):
+    with WritableRegistry(job / "models").locked():
+        busy = _retrain(job)
+    assert busy.returncode == 1 and "in use by another run" in busy.stderr
+
+
+def test_a_run_killed_halfway_leaves_the_registry_as_it_was(job):
+    before = _state(job)
+    record_run(job / "field" / "day3", "line", 2.0, 13)
+    process = subprocess.Popen([str(BIN / "training"), "retrain", "--config", job / "nightly.yaml", "--store", job / "store",
+                                "--registry", job / "models", "--logs", job / "logs"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    datasets = set((job / "store").iterdir())
+    deadline = time.monotonic() + 120
+    while set((job / "store").iterdir()) == datasets and time.monotonic() < deadline:
+        time.sleep(0.02)  # the new dataset is built: training starts now
+    time.sleep(1.0)
+    assert process.poll() is None, "the run finished before it could be killed"
+    process.send_signal(signal.SIGKILL)
+    process.communicate(timeout=30)
+    assert _state(job) == before
+    (job / "models" / ".staging-left-by-a-crash").mkdir()
+    finished = _retrain(job)
+    assert finished.returncode == 0, finished.stderr
+    assert not list((job / "models").glob(".staging-*"))
