@@ -1,0 +1,73 @@
+"""Read-only view of a model registry folder (docs/model-artifact.md, "Registry").
+
+One sub-folder per version, named by its version, and `aliases.json` mapping names such as
+"champion" to versions. A version counts once its folder holds a card whose version is the
+folder's name, so a version still being written under a temporary name is not seen.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from kinematics.artifact import CARD, ArtifactError
+
+ALIASES = "aliases.json"
+
+
+class ModelRegistry:
+    """Lists the versions of a registry and resolves a version, a unique prefix or an alias."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    def versions(self) -> list[dict]:
+        """The cards of every complete version, oldest first (by `created`, then version)."""
+        cards = []
+        folders = sorted(p for p in self.root.iterdir() if p.is_dir()) if self.root.is_dir() else []
+        for folder in folders:
+            try:
+                card = json.loads((folder / CARD).read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                continue
+            if isinstance(card, dict) and card.get("version") == folder.name:
+                cards.append(card)
+        return sorted(cards, key=lambda c: (str(c.get("created", "")), c["version"]))
+
+    def aliases(self) -> dict[str, str]:
+        """Alias -> version, from aliases.json ({} when there is none)."""
+        path = self.root / ALIASES
+        try:
+            aliases = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return {}
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ArtifactError(f"{path}: cannot be read as JSON ({exc})") from None
+        if not (isinstance(aliases, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in aliases.items())):
+            raise ArtifactError(f"{path}: expected a JSON object of alias -> version strings")
+        return aliases
+
+    def resolve(self, name: str) -> Path:
+        """The folder of a version given in full, as an alias, or as a unique prefix."""
+        versions = [card["version"] for card in self.versions()]
+        aliases = self.aliases()
+        if name in versions:
+            return self.root / name
+        if name in aliases:
+            if aliases[name] not in versions:
+                raise LookupError(f"{self.root / ALIASES}: alias {name!r} points to version {aliases[name]!r}, "
+                                  f"which is not in the registry ({_listing(versions, {})})")
+            return self.root / aliases[name]
+        matches = [v for v in versions if name and v.startswith(name)]
+        if len(matches) == 1:
+            return self.root / matches[0]
+        if matches:
+            raise LookupError(f"{self.root}: {name!r} is a prefix of several versions: {', '.join(matches)}")
+        raise LookupError(f"{self.root}: no version or alias {name!r} ({_listing(versions, aliases)})")
+
+
+def _listing(versions: list[str], aliases: dict[str, str]) -> str:
+    if not versions:
+        return "the registry has no versions"
+    known = f"versions: {', '.join(versions)}"
+    return known + (f"; aliases: {', '.join(f'{k} -> {v}' for k, v in sorted(aliases.items()))}" if aliases else "")
