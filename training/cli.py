@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 from kinematics.cascade import CascadeEstimator
 from rich.console import Console
-from rich.table import Table
+from rich.table import Column, Table
 
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError
@@ -107,10 +107,10 @@ def list_models(registry_dir) -> None:
         console.print(f"no models in {registry_dir}")
         return
     aliases = {v: k for k, v in registry.aliases().items()}
-    table = Table("version", "alias", "created", "dataset", "config", "val R^2", "cascade")
+    table = Table(Column("version", no_wrap=True, min_width=12), "alias", "created", "dataset", "config", "val R^2", "cascade")
     for card in cards:
         val = card.get("metrics", {}).get("validation", {})
-        table.add_row(card["version"], aliases.get(card["version"], ""), card["created"], card["dataset"]["id"][:12],
+        table.add_row(card["version"], aliases.get(card["version"], ""), card["created"][:16], card["dataset"]["id"][:8],
                       card["config"]["name"], f"{val.get('r2', float('nan')):.6f}", f"{val.get('cascade_convergence', 0):.2%}")
     Console().print(table)
 

@@ -66,8 +66,9 @@ def test_evaluate_on_a_split_and_on_paper_text(trained, tmp_path):
     on_text = training("evaluate", trained["version"], "--paper-txt", text, "--json", "--registry", trained["registry"])
     assert on_text.returncode == 0, on_text.stderr
     report = json.loads(on_text.stdout)
-    assert report["samples"] == card["metrics"]["test"]["samples"] and report["cascade_convergence"] == 1.0
-    assert report["r2"] == pytest.approx(card["metrics"]["test"]["r2"], abs=1e-6)  # text keeps 6+ significant digits
+    assert report["samples"] == card["metrics"]["test"]["samples"]
+    assert report["cascade_convergence"] == card["metrics"]["test"]["cascade_convergence"]
+    assert report["r2"] == pytest.approx(card["metrics"]["test"]["r2"], abs=1e-9)  # the text keeps 12 significant digits
 
 
 def _fit(store, dataset, tmp_path, config=None):
