@@ -1,0 +1,37 @@
+"""A trained pose network for the estimator tests (trained once per session, a few seconds)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from kinematics.cascade import CascadeEstimator
+from kinematics.network import PoseNetwork
+from tests.kinematics.quick_model import train, write_artifact
+
+
+@pytest.fixture(scope="session")
+def trained_state(robot) -> dict[str, torch.Tensor]:
+    """10 -> 64 -> 64 -> 3 tanh on 40,000 IK samples of the nominal configuration."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return train(robot, hidden=(64, 64), activation="tanh")
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def artifact(trained_state, robot, tmp_path_factory):
+    """The trained network as a model artifact folder."""
+    return write_artifact(tmp_path_factory.mktemp("artifact") / "model", trained_state, "tanh", robot)
+
+
+@pytest.fixture(scope="session")
+def network(artifact) -> PoseNetwork:
+    return PoseNetwork(artifact)
+
+
+@pytest.fixture(scope="session")
+def estimator(robot, network) -> CascadeEstimator:
+    return CascadeEstimator(robot, network)
