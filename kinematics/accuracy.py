@@ -16,18 +16,26 @@ if TYPE_CHECKING:
 
 AXES = ("x", "y", "phi")
 UNITS = {"x": "mm", "y": "mm", "phi": "deg"}
+CONSTANT_STD = 1e-6  # m or rad: a target this steady has no variance to standardise by
 _SCALE = np.array([1000.0, 1000.0, 180.0 / np.pi])
 
 
 def regression_metrics(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """SMAE, SMSE and R^2 averaged over the three outputs; a NaN prediction makes them NaN, never hidden."""
+    """SMAE, SMSE and R^2 averaged over the three outputs; None (undefined, never hidden) when a
+    prediction is NaN or a target does not vary (std below CONSTANT_STD: nothing to standardise
+    by, e.g. a field run at constant phi)."""
     predicted, truth = _checked(predicted, truth)
     error = predicted - truth
     variance = truth.var(axis=0)
-    variance = np.where(variance > 0, variance, np.nan)
+    variance = np.where(variance > CONSTANT_STD**2, variance, np.nan)
     smae = np.abs(error).mean(axis=0) / np.sqrt(variance)
     smse = (error**2).mean(axis=0) / variance
-    return {"smae": float(np.mean(smae)), "smse": float(np.mean(smse)), "r2": float(np.mean(1.0 - smse))}
+    return {"smae": _finite(np.mean(smae)), "smse": _finite(np.mean(smse)), "r2": _finite(np.mean(1.0 - smse))}
+
+
+def _finite(value: float) -> float | None:
+    """JSON has no NaN: an undefined metric is None."""
+    return float(value) if np.isfinite(value) else None
 
 
 def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
@@ -55,8 +63,9 @@ def _checked(predicted: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.n
 def split_report(guesses: np.ndarray, refined: np.ndarray, converged: np.ndarray, truth: np.ndarray) -> dict:
     """Metrics of one split: the network alone, the cascade's convergence rate, and the error
     of the cascade over the samples it converged on (the others have no pose to measure)."""
-    report = {**regression_metrics(guesses, truth), "axes": axis_errors(guesses, truth),
-              "samples": int(len(truth)), "cascade_convergence": float(np.mean(converged))}
+    report = {**regression_metrics(guesses, truth), "axes": axis_errors(guesses, truth), "samples": int(len(truth)),
+              "nonfinite_predictions": int(np.sum(~np.all(np.isfinite(guesses), axis=1))),
+              "cascade_convergence": float(np.mean(converged))}
     if converged.any():
         report["cascade_axes"] = axis_errors(refined[converged], truth[converged])
     return report

@@ -7,12 +7,12 @@ import json
 from pathlib import Path
 
 import click
-from kinematics.cascade import CascadeEstimator
 from rich.console import Console
 from rich.table import Column, Table
 
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError
+from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError
@@ -111,7 +111,7 @@ def list_models(registry_dir) -> None:
     for card in cards:
         val = card.get("metrics", {}).get("validation", {})
         table.add_row(card["version"], aliases.get(card["version"], ""), card["created"][:16], card["dataset"]["id"][:8],
-                      card["config"]["name"], f"{val.get('r2', float('nan')):.6f}", f"{val.get('cascade_convergence', 0):.2%}")
+                      card["config"]["name"], _number(val.get("r2"), ".6f"), f"{val.get('cascade_convergence', 0):.2%}")
     Console().print(table)
 
 
@@ -193,6 +193,10 @@ def retrain(config_path, log_dir, progress, store_dir, registry_dir) -> None:
         click.echo(f"report: {path}")
 
 
+def _number(value: float | None, spec: str) -> str:
+    return "undefined" if value is None else format(value, spec)
+
+
 def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
     table = Table("split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade",
                   title=title)
@@ -200,5 +204,6 @@ def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
         axes = [f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}"
                 for a in AXES]
         cascade = "-" if m.get("cascade_convergence") is None else f"{m['cascade_convergence']:.2%}"
-        table.add_row(split, f"{m['samples']:,}", f"{m['smae']:.4f}", f"{m['smse']:.5f}", f"{m['r2']:.6f}", *axes, cascade)
+        scores = (_number(m["smae"], ".4f"), _number(m["smse"], ".5f"), _number(m["r2"], ".6f"))
+        table.add_row(split, f"{m['samples']:,}", *scores, *axes, cascade)
     out.print(table)

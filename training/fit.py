@@ -13,12 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
-import numpy as np
 import torch
-from kinematics.cascade import CascadeEstimator
 from safetensors.torch import load_file
 
 from kinematics.accuracy import evaluate_estimator
+from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from pipeline.arrays import DataError, dataset_robot, load_split
@@ -118,7 +117,7 @@ def fit(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, regist
 
 def _check_finite(metrics: dict) -> None:
     for split, values in metrics.items():
-        if not np.isfinite(values["r2"]):
+        if values["nonfinite_predictions"]:
             raise DataError(f"the trained network gives non-finite predictions on the {split} split; nothing registered")
 
 

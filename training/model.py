@@ -104,7 +104,8 @@ class PoseRegressor(L.LightningModule):
         predicted = torch.cat([p for p, _ in self._val]).cpu().numpy()
         truth = torch.cat([t for _, t in self._val]).cpu().numpy()
         self._val.clear()
-        self.log("val_r2", regression_metrics(predicted, truth)["r2"], prog_bar=True, sync_dist=True)
+        r2 = regression_metrics(predicted, truth)["r2"]
+        self.log("val_r2", float("nan") if r2 is None else r2, prog_bar=True, sync_dist=True)
 
     def configure_optimizers(self):
         optimiser = torch.optim.Adam(self.parameters(), lr=self.optim.lr, weight_decay=self.optim.weight_decay)

@@ -9,11 +9,11 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pyarrow.compute as pc
-from kinematics.cascade import CascadeEstimator
 
 from kinematics.accuracy import evaluate_estimator
+from kinematics.cascade import CascadeEstimator
+from kinematics.fk import RESIDUAL_TOL_M
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import load_yaml
@@ -42,13 +42,14 @@ class RetrainConfig:
     benchmark_recipe: Path
     benchmark_split: str
     r2_tolerance: float
+    field_residual_tol_m: float
 
 
 def load_retrain_config(path: str | Path) -> RetrainConfig:
     """Read and validate a retraining config."""
     path = Path(path)
     root = load_yaml(path)
-    root.check_keys({"name", "logs", "recipe", "train", "robot", "start", "benchmark", "gates"})
+    root.check_keys({"name", "logs", "recipe", "train", "robot", "start", "benchmark", "gates", "field_residual_tol_mm"})
     bench, gates = root.section("benchmark"), root.section("gates")
     bench.check_keys({"recipe", "split"})
     gates.check_keys({"r2_tolerance"})
@@ -61,7 +62,8 @@ def load_retrain_config(path: str | Path) -> RetrainConfig:
 
     return RetrainConfig(root.string("name"), resolve(root, "logs"), resolve(root, "recipe"), resolve(root, "train"),
                          resolve(root, "robot"), root.choice("start", ("scratch", "fine-tune")),
-                         resolve(bench, "recipe"), bench.choice("split", ("validation", "test")), tolerance)
+                         resolve(bench, "recipe"), bench.choice("split", ("validation", "test")), tolerance,
+                         root.number("field_residual_tol_mm", positive=True) * 1e-3)
 
 
 @dataclass(frozen=True)
@@ -98,8 +100,7 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
 
         def write(folder: Path) -> str:
             version, metrics = export(trained, folder)
-            challenger = CascadeEstimator(robot, PoseNetwork(folder))
-            report.update(_judge(config, challenger, _estimator(registry, champion, robot), evaluation))
+            report.update(_judge(config, robot, folder, registry.resolve(champion) if champion else None, evaluation))
             report.update({"challenger": version, "challenger_metrics": metrics})
             return version
 
@@ -130,24 +131,26 @@ def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Arrays:
                          "the samples of the new logs")
 
 
-def _estimator(registry: WritableRegistry, version: str | None, robot: Robot) -> CascadeEstimator | None:
-    return CascadeEstimator(robot, PoseNetwork(registry.resolve(version))) if version else None
-
-
-def _judge(config: RetrainConfig, challenger: CascadeEstimator, champion: CascadeEstimator | None,
-           evaluation: dict[str, Arrays]) -> dict:
-    """Metrics of both models on the benchmark and the new logs, and the gates."""
-    results = {name: {"challenger": evaluate_estimator(challenger, samples.q, samples.poses),
-                      "champion": evaluate_estimator(champion, samples.q, samples.poses) if champion else None}
-               for name, samples in evaluation.items()}
+def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path | None, evaluation: dict[str, Arrays]) -> dict:
+    """Metrics of both models on the benchmark (exact lengths) and on the new logs (measured
+    lengths: refined poses are trusted down to the encoders' noise), and the gates."""
+    tolerance = {"benchmark": RESIDUAL_TOL_M, "new logs": config.field_residual_tol_m}
+    results = {}
+    for name, samples in evaluation.items():
+        models = {"challenger": challenger, "champion": champion}
+        results[name] = {label: evaluate_estimator(CascadeEstimator(robot, PoseNetwork(folder), residual_tol=tolerance[name]),
+                                                   samples.q, samples.poses) if folder else None
+                         for label, folder in models.items()}
     bench = results["benchmark"]
-    finite = all(np.isfinite(r["challenger"]["r2"]) for r in results.values())
-    gates = {"no_nans": {"passed": bool(finite), "value": "finite" if finite else "non-finite predictions"},
+    nonfinite = sum(r["challenger"]["nonfinite_predictions"] for r in results.values())
+    gates = {"no_nans": {"passed": nonfinite == 0, "value": f"{nonfinite} non-finite predictions"},
              "cascade_convergence_100": {"passed": bench["challenger"]["cascade_convergence"] == 1.0,
                                          "value": bench["challenger"]["cascade_convergence"]}}
     if bench["champion"] is not None:
-        floor = bench["champion"]["r2"] - config.r2_tolerance
-        gates["r2_not_worse"] = {"passed": bench["challenger"]["r2"] >= floor, "value": bench["challenger"]["r2"],
+        ours, theirs = bench["challenger"]["r2"], bench["champion"]["r2"]
+        floor = None if theirs is None else theirs - config.r2_tolerance
+        passed = ours is not None and (floor is None or ours >= floor)
+        gates["r2_not_worse"] = {"passed": passed, "value": ours,
                                  "threshold": floor, "tolerance": config.r2_tolerance}
     return {"evaluation": results, "gates": gates, "promoted": all(g["passed"] for g in gates.values())}
 
@@ -170,12 +173,16 @@ def _markdown(report: dict) -> str:
              f"champion before: {report['champion_before'] or 'none'}. "
              f"**{'Promoted' if report['promoted'] else 'Not promoted'}.**", "",
              f"New logs ({len(report['new_logs'])}):", *[f"- `{p}`" for p in report["new_logs"]], "",
-             "| evaluated on | model | samples | R^2 | SMAE | cascade convergence |", "| --- | --- | --- | --- | --- | --- |"]
+             "Network alone: R^2 and max |error| per axis; cascade: convergence rate. R^2 is undefined where a pose "
+             "axis does not vary (a field run at constant phi); the errors are what count there.", "",
+             "| evaluated on | model | samples | R^2 | max x err (mm) | max y err (mm) | max phi err (deg) | cascade |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, models in report["evaluation"].items():
         for model, m in models.items():
             if m is not None:
-                lines.append(f"| {name} | {model} | {m['samples']:,} | {m['r2']:.6f} | {m['smae']:.4f} | "
-                             f"{m['cascade_convergence']:.2%} |")
+                axes = " | ".join(f"{m['axes'][a]['error_max']:.3g}" for a in ("x", "y", "phi"))
+                r2 = "undefined" if m["r2"] is None else f"{m['r2']:.6f}"
+                lines.append(f"| {name} | {model} | {m['samples']:,} | {r2} | {axes} | {m['cascade_convergence']:.2%} |")
     lines += ["", "| gate | passed | value |", "| --- | --- | --- |"]
     lines += [f"| {name} | {'yes' if g['passed'] else 'NO'} | {g['value']} |" for name, g in report["gates"].items()]
     return "\n".join(lines) + "\n"

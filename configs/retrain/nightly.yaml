@@ -9,5 +9,6 @@ start: scratch                  # scratch | fine-tune (from the champion's weigh
 benchmark:                      # frozen: the same recipe always builds the same dataset id
   recipe: ../dataset/paper.yaml
   split: test
+field_residual_tol_mm: 1.0      # on the new logs' measured lengths, a refined pose is trusted below this RMS residual
 gates:
   r2_tolerance: 0.0005          # challenger's benchmark R^2 may be at most this much below the champion's

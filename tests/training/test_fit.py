@@ -63,14 +63,17 @@ def test_same_config_and_dataset_give_the_same_weights(trained, tmp_path):
                      "--registry", tmp_path / "models", "--logs", tmp_path / "logs", "--no-progress")
     assert again.returncode == 0, again.stderr
     assert again.stdout.split()[-1] == trained["version"]
-    assert json.loads((tmp_path / "models" / trained["version"] / "card.json").read_text())["metrics"] == _card(trained)["metrics"]
+    card = json.loads((tmp_path / "models" / trained["version"] / "card.json").read_text())
+    assert card["metrics"] == _card(trained)["metrics"]
 
 
 def test_batch_normalisation_folds_exactly_into_the_standardisation():
     torch.manual_seed(0)
     with_bn = PoseNet(ModelConfig((16, 8), "sigmoid", "batchnorm", 0.1)).double()
     bn = with_bn.input_norm
-    bn.running_mean.uniform_(-1, 1), bn.running_var.uniform_(0.5, 2), bn.weight.data.uniform_(0.5, 2), bn.bias.data.uniform_(-1, 1)
+    ranges = ((bn.running_mean, -1, 1), (bn.running_var, 0.5, 2), (bn.weight.data, 0.5, 2), (bn.bias.data, -1, 1))
+    for tensor, low, high in ranges:
+        tensor.uniform_(low, high)
     with_bn.set_statistics(np.random.default_rng(0).normal(size=(100, 10)), np.random.default_rng(1).normal(size=(100, 3)))
     with_bn.eval()
     folded = PoseNet(ModelConfig((16, 8), "sigmoid", "standard", 0.1)).double()

@@ -22,10 +22,14 @@ def job(tmp_path_factory):
     """A retraining config watching an empty log folder, with small recipes and a small net."""
     folder = tmp_path_factory.mktemp("retrain")
     (folder / "field").mkdir()
-    config = {"name": "test", "logs": "field", "recipe": write_recipe(folder, "mix", configurations__count=20).name,
-              "train": write_train_config(folder, trainer__max_epochs=8).name, "robot": str(PAPER_YAML),
-              "start": "fine-tune", "benchmark": {"recipe": write_recipe(folder, "bench", seed=7).name, "split": "test"},
-              "gates": {"r2_tolerance": 0.5}}
+    narrow = {"configurations__u_offset_m": [-0.05, 0.05], "configurations__alpha_deg": [32.0, 34.0],
+              "configurations__beta_deg": [44.0, 46.0]}
+    config = {"name": "test", "logs": "field", "robot": str(PAPER_YAML), "start": "fine-tune",
+              "recipe": write_recipe(folder, "mix", configurations__count=20, poses__per_configuration=100, **narrow).name,
+              "train": write_train_config(folder, trainer__max_epochs=30).name,
+              "benchmark": {"recipe": write_recipe(folder, "bench", seed=7, configurations__count=10, **narrow).name,
+                            "split": "test"},
+              "field_residual_tol_mm": 1.0, "gates": {"r2_tolerance": 0.5}}
     (folder / "nightly.yaml").write_text(yaml.safe_dump(config))
     return folder
 
@@ -42,7 +46,8 @@ def _state(job) -> tuple[list[str], dict]:
 
 def test_retraining_lifecycle(job):
     nothing = _retrain(job)
-    assert nothing.returncode == 0 and nothing.stdout.strip() == "nothing new: 0 logs in " + str(job / "field") + ", all in the champion's dataset"
+    assert nothing.returncode == 0
+    assert nothing.stdout.strip() == f"nothing new: 0 logs in {job / 'field'}, all in the champion's dataset"
 
     record_run(job / "field" / "day1", "walk", 2.0, 11)
     first = _retrain(job)
