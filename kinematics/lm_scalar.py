@@ -18,7 +18,7 @@ from kinematics.robot import Robot
 def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol: float, max_iter: int):
     """One sample, arrays (4,), (6,), (3,): returns (final iterate [x, y, phi], RMS residual, iterations, verdict code)."""
     l, q, x = lengths.tolist(), config.tolist(), initial.tolist()
-    lmin, lmax = robot.length_limits
+    lmin, lmax = robot.accepted_lengths
     finite = x[0] - x[0] == 0.0 and x[1] - x[1] == 0.0 and x[2] - x[2] == 0.0  # NaN and inf fail
     l0, l1, l2, l3 = l
     in_limits = lmin <= l0 <= lmax and lmin <= l1 <= lmax and lmin <= l2 <= lmax and lmin <= l3 <= lmax
@@ -115,7 +115,7 @@ def min_eigenvalue(a, b, c, d, e, f) -> float:
 
 def valid_config(robot: Robot, q: list[float]) -> bool:
     """Scalar twin of `Robot.valid_configurations` (NaN fails every comparison)."""
-    (ulo, uhi), (alo, ahi), (blo, bhi) = robot.u_limits, robot.alpha_limits, robot.beta_limits
+    (ulo, uhi), (alo, ahi), (blo, bhi) = robot.accepted_u, robot.accepted_alpha, robot.accepted_beta
     return all(ulo <= u <= uhi for u in q[:4]) and alo <= q[4] <= ahi and blo <= q[5] <= bhi
 
 

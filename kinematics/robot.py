@@ -17,6 +17,10 @@ if TYPE_CHECKING:
     from kinematics.fk import FKResult
 
 SINGULAR_TENSION_SCALE = 1e-12
+# Measured inputs this far outside the configured limits are still accepted: encoder noise
+# around a limit (an anchor parked at u = 0) is not a broken sensor.
+INPUT_MARGIN_M = 0.005
+INPUT_MARGIN_RAD = float(np.radians(0.5))
 WORKSPACE_BLOCK = 8192  # poses per evaluation: small enough for the working set to stay in cache
 
 
@@ -40,6 +44,10 @@ class Robot:
         self.alpha_limits = _radians(config.alpha_deg)
         self.beta_limits = _radians(config.beta_deg)
         self.phi_limits = _radians(config.phi_deg)
+        self.accepted_lengths = _widened(self.length_limits, INPUT_MARGIN_M)
+        self.accepted_u = _widened(self.u_limits, INPUT_MARGIN_M)
+        self.accepted_alpha = _widened(self.alpha_limits, INPUT_MARGIN_RAD)
+        self.accepted_beta = _widened(self.beta_limits, INPUT_MARGIN_RAD)
         self.platform_radius = float(np.max(np.linalg.norm(self.attachments, axis=1)))
         self.base_list = [tuple(p) for p in base.tolist()]
         self.angle_column_list = angle.tolist()
@@ -163,23 +171,23 @@ class Robot:
         return length_jacobian(*self.cable_vectors(poses.T, self.anchor_xy(as_configs(configs, len(poses)))))
 
     def valid_configurations(self, configs: np.ndarray) -> np.ndarray:
-        """Finite and within the configured limits of u, alpha and beta, shape (N,)."""
+        """Finite and within the accepted range (limits plus the input margin) of u, alpha and
+        beta, shape (N,)."""
         configs = as_configs(configs, None)
         u, alpha, beta = configs[:, :4], configs[:, 4], configs[:, 5]
         with np.errstate(invalid="ignore"):
             return (
                 np.all(np.isfinite(configs), axis=1)
-                & np.all((u >= self.u_limits[0]) & (u <= self.u_limits[1]), axis=1)
-                & (alpha >= self.alpha_limits[0]) & (alpha <= self.alpha_limits[1])
-                & (beta >= self.beta_limits[0]) & (beta <= self.beta_limits[1])
+                & np.all((u >= self.accepted_u[0]) & (u <= self.accepted_u[1]), axis=1)
+                & (alpha >= self.accepted_alpha[0]) & (alpha <= self.accepted_alpha[1])
+                & (beta >= self.accepted_beta[0]) & (beta <= self.accepted_beta[1])
             )
 
     def valid_lengths(self, lengths: np.ndarray) -> np.ndarray:
-        """Finite and within the cable-length limits, shape (N,)."""
+        """Finite and within the accepted range (limits plus the input margin) of cable lengths, shape (N,)."""
+        lo, hi = self.accepted_lengths
         with np.errstate(invalid="ignore"):
-            return np.all(
-                np.isfinite(lengths) & (lengths >= self.length_limits[0]) & (lengths <= self.length_limits[1]), axis=1
-            )
+            return np.all(np.isfinite(lengths) & (lengths >= lo) & (lengths <= hi), axis=1)
 
     def forward(self, lengths: np.ndarray, configs: np.ndarray, initial: np.ndarray, **options) -> "FKResult":
         """FK refinement (Levenberg-Marquardt within the pose bounds) from initial guesses; see `kinematics.fk.refine`."""
@@ -247,6 +255,10 @@ def _as_batch(values: np.ndarray, width: int, what: str) -> np.ndarray:
     if values.ndim != 2 or values.shape[1] != width:
         raise ValueError(f"{what}: expected an array of shape (N, {width}), got shape {values.shape}")
     return values
+
+
+def _widened(interval: tuple[float, float], margin: float) -> tuple[float, float]:
+    return interval[0] - margin, interval[1] + margin
 
 
 def _radians(interval_deg: tuple[float, float]) -> tuple[float, float]:

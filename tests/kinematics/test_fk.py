@@ -163,3 +163,18 @@ def test_wrong_shapes_raise_clear_errors(robot, samples):
         robot.forward(lengths, configs, poses[:2])
     with pytest.raises(ValueError, match="configurations: expected 3 rows"):
         robot.forward_random_start(lengths, configs[:2])
+
+
+def test_encoder_noise_just_outside_a_limit_is_accepted(robot):
+    """An anchor parked at u = 0 reads slightly negative under noise; that is a measurement, not
+    a broken sensor, so it is solved (up to INPUT_MARGIN beyond the limits, refused after)."""
+    from kinematics.robot import INPUT_MARGIN_M
+
+    pose = np.array([[0.0, 0.3, np.radians(20.0)]])
+    for u1, verdict in ((-1e-5, Verdict.CONVERGED), (-INPUT_MARGIN_M * 0.99, Verdict.CONVERGED),
+                        (-INPUT_MARGIN_M * 1.01, Verdict.INVALID_INPUT)):
+        noisy = robot.nominal_configuration()
+        noisy[0] = u1
+        lengths = robot.inverse(pose, noisy)
+        for result in (robot.forward(lengths, noisy, pose), robot.forward(np.repeat(lengths, 2, 0), noisy, np.repeat(pose, 2, 0))):
+            assert np.all(result.verdict == verdict), (u1, result.verdict)
