@@ -19,6 +19,9 @@ from kinematics.network import INPUTS, PoseNetwork
 from kinematics.robot import Robot
 
 NETWORK, WARM = 0, 1  # which start a sample's solve came from (`start`)
+VERDICTS = tuple(Verdict)  # by code, quicker than Verdict(code) on the one-sample path
+NO_POSE = np.full(3, np.nan)
+NO_POSE.flags.writeable = False
 # A warm start is trusted within twice the refinement's retry radius of the previous pose, the
 # neighbourhood `fk.refine` trusts its retries in; beyond it the network's guess is used.
 WARM_REACH = (0.04, 0.04, math.radians(10.0))
@@ -93,7 +96,7 @@ class CascadeEstimator:
         q = np.asarray(q, dtype=float)
         if q.shape != (len(INPUTS),):
             raise ValueError(f"q ({', '.join(INPUTS)}): expected shape (10,), got shape {q.shape}")
-        guess = self.network.predict(q)
+        guess = self.network.predict_one(q)
         pose, residual, iterations, verdict = self._refine_one(q, guess)
         return CascadeSample(pose, guess, residual, iterations, verdict, time.perf_counter() - start)
 
@@ -120,7 +123,7 @@ class CascadeEstimator:
                     seconds[i] = time.perf_counter() - began
                     continue
                 spent = its
-            guesses[i] = self.network.predict(row)
+            guesses[i] = self.network.predict_one(row)
             pose, residual[i], its, verdict[i] = self._refine_one(row, guesses[i])
             iterations[i] = spent + its
             previous = pose if verdict[i] == Verdict.CONVERGED else None
@@ -136,9 +139,9 @@ class CascadeEstimator:
         if verdict in RETRIED and iterations < self.max_iter:
             fk = refine(self.robot, q[None, :4], q[None, 4:], initial[None],
                         residual_tol=self.residual_tol, max_iter=self.max_iter)
-            return fk.poses[0], float(fk.residual[0]), int(fk.iterations[0]), Verdict(fk.verdict[0])
-        pose = np.array(x) if verdict == Verdict.CONVERGED else np.full(3, np.nan)
-        return pose, residual, iterations, Verdict(verdict)
+            return fk.poses[0], float(fk.residual[0]), int(fk.iterations[0]), VERDICTS[fk.verdict[0]]
+        pose = np.array(x) if verdict == Verdict.CONVERGED else NO_POSE.copy()
+        return pose, residual, iterations, VERDICTS[verdict]
 
 
 def _within_reach(x, previous) -> bool:

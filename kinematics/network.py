@@ -5,6 +5,10 @@ finite values) and the network is folded once into float64 affine maps: the inpu
 standardisation into the first layer, the activations' constants (`kinematics.activations`)
 into their neighbours, the output de-standardisation into the last layer. What remains per
 layer is one matrix product and one in-place kernel.
+
+The arithmetic is float64 (the weights, float32 in the file, upcast once). `dtype=np.float32`
+is an opt-in for speed, about twice the batch throughput: the cascade's refinement takes any
+guess to the exact pose, so a guess with float32 rounding (about 1e-6 m) loses nothing there.
 """
 
 from __future__ import annotations
@@ -27,11 +31,15 @@ class PoseNetwork:
     """A model artifact's MLP, q = (l1..l4, u1..u4, alpha, beta) in SI units -> (x, y, phi).
 
     One-sample calls reuse preallocated buffers (the control loop's path), so one instance
-    must not serve one-sample calls from several threads at once.
+    must not serve one-sample calls from several threads at once. Results are float64 whatever
+    `dtype` the arithmetic runs in.
     """
 
-    def __init__(self, folder: str | Path) -> None:
+    def __init__(self, folder: str | Path, *, dtype: type = np.float64) -> None:
         folder = Path(folder)
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.float64, np.float32):
+            raise ValueError(f"dtype: expected float64 or float32, got {self.dtype}")
         card = read_card(folder)
         files = verified_files(folder, card)
         version = card_field(card, "version", str, folder)
@@ -49,6 +57,7 @@ class PoseNetwork:
         self._card = card
         self._activation = ACTIVATIONS[name]
         self._mean, folded = _fold(layers, norms, self._activation)
+        folded = [(a.astype(self.dtype), c.astype(self.dtype)) for a, c in folded]
         self._batch_layers = [(np.ascontiguousarray(a.T), c) for a, c in folded]
         self._kernel = self._activation.kernel
         self._build_one_sample_path(folded)
@@ -74,28 +83,29 @@ class PoseNetwork:
         return tuple(c.size for _, c in self._batch_layers[:-1])
 
     def __repr__(self) -> str:
-        return f"PoseNetwork({self.version}, {self.activation}, hidden={list(self.hidden)})"
+        return f"PoseNetwork({self.version}, {self.activation}, hidden={list(self.hidden)}, {self.dtype})"
 
     def predict(self, q: np.ndarray) -> np.ndarray:
         """Poses (N, 3) for q (N, 10), or one pose (3,) for one q (10,), in float64."""
         q = np.asarray(q, dtype=float)
         if q.shape == (len(INPUTS),):
-            return self._predict_one(q)
+            return self.predict_one(q)
         if q.ndim != 2 or q.shape[1] != len(INPUTS):
             raise ValueError(f"q ({', '.join(INPUTS)}): expected shape (N, 10) or (10,), got shape {q.shape}")
         return self._predict_batch(q)
 
     def _build_one_sample_path(self, folded) -> None:
         """Buffers with a trailing 1, so each layer is one `np.dot` with the bias as a last column."""
-        sources = [np.ones(a.shape[1] + 1) for a, _ in folded]
+        sources = [np.ones(a.shape[1] + 1, dtype=self.dtype) for a, _ in folded]
         self._centred = sources[0][:-1]
         self._steps = [(np.ascontiguousarray(np.column_stack([a, c])), source, target[:-1])
                        for (a, c), source, target in zip(folded[:-1], sources, sources[1:])]
         a, c = folded[-1]
         self._final = (np.ascontiguousarray(np.column_stack([a, c])), sources[-1])
-        self._pose = np.empty(len(OUTPUTS))
+        self._pose = np.empty(len(OUTPUTS), dtype=self.dtype)
 
-    def _predict_one(self, q: np.ndarray) -> np.ndarray:
+    def predict_one(self, q: np.ndarray) -> np.ndarray:
+        """One pose (3,) for one float64 q (10,), unchecked: the control loop's path."""
         np.subtract(q, self._mean, out=self._centred)
         kernel = self._kernel
         for matrix, source, target in self._steps:
@@ -103,15 +113,18 @@ class PoseNetwork:
             kernel(target)
         matrix, source = self._final
         np.dot(matrix, source, out=self._pose)
-        return self._pose.copy()
+        return self._pose.astype(np.float64)
 
     def _predict_batch(self, q: np.ndarray) -> np.ndarray:
         out = np.empty((len(q), len(OUTPUTS)))
         rows = min(len(q), BLOCK_ROWS)
-        buffers = [np.empty((rows, c.size)) for _, c in self._batch_layers]
+        centred = np.empty((rows, len(INPUTS)), dtype=self.dtype)
+        buffers = [np.empty((rows, c.size), dtype=self.dtype) for _, c in self._batch_layers]
         last = len(buffers) - 1
         for start in range(0, len(q), BLOCK_ROWS):
-            h = q[start : start + BLOCK_ROWS] - self._mean
+            block = q[start : start + BLOCK_ROWS]
+            h = centred[: len(block)]
+            np.subtract(block, self._mean, out=h)
             for k, ((matrix, bias), buffer) in enumerate(zip(self._batch_layers, buffers)):
                 target = buffer[: len(h)]
                 np.matmul(h, matrix, out=target)

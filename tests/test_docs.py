@@ -25,7 +25,28 @@ def recorded_log(tmp_path_factory):
     return record(tmp_path_factory.mktemp("docs"), frames)[0]
 
 
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    """A trained model artifact for the estimator examples (`model_dir`)."""
+    import torch
+
+    from kinematics.robot import Robot
+    from tests.conftest import PAPER_YAML
+    from tests.kinematics.quick_model import train, write_artifact
+
+    robot = Robot.from_yaml(PAPER_YAML)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return write_artifact(tmp_path_factory.mktemp("docs-model") / "model", train(robot), "tanh", robot)
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("name, code", EXAMPLES, ids=[e[0] for e in EXAMPLES])
-def test_python_example_runs(name, code, monkeypatch, recorded_log):
+def test_python_example_runs(name, code, monkeypatch, recorded_log, request):
     monkeypatch.chdir(ROOT)
-    exec(compile(code, name, "exec"), {"path": recorded_log})
+    names = {"path": recorded_log}
+    if "model_dir" in code:
+        names["model_dir"] = request.getfixturevalue("model_dir")
+    exec(compile(code, name, "exec"), names)

@@ -10,6 +10,7 @@ from scipy.optimize import least_squares
 
 from kinematics import Robot, Verdict
 from kinematics.cascade import NETWORK, WARM, CascadeEstimator
+from kinematics.network import PoseNetwork
 from kinematics.paper import published_trajectory
 from tests.conftest import PAPER_YAML
 from tests.kinematics.quick_model import nominal_samples
@@ -40,6 +41,16 @@ def test_every_validation_pose_is_recovered_exactly(estimator, robot):
     guess_error = np.abs(result.guesses - poses)
     print(f"network alone: mean |error| {guess_error[:, :2].mean() * 1e3:.2f} mm, {np.degrees(guess_error[:, 2].mean()):.2f} deg;"
           f" cascade: {result.iterations.mean():.2f} iterations a sample")
+
+
+def test_a_float32_network_gives_the_same_exact_poses(artifact, estimator, robot):
+    q, poses = nominal_samples(robot, 2000, seed=37)
+    fast = CascadeEstimator(robot, PoseNetwork(artifact, dtype=np.float32))
+    result = fast.estimate(q)
+    assert np.all(result.converged) and np.max(np.abs(result.poses - poses)) < POSE_TOL
+    assert np.max(np.abs(result.poses - estimator.estimate(q).poses)) < 1e-12
+    one = fast.estimate_one(q[0])
+    assert one.converged and np.max(np.abs(one.pose - poses[0])) < POSE_TOL
 
 
 def test_the_published_trajectory_is_recovered_exactly(estimator, robot):

@@ -61,6 +61,19 @@ def test_every_activation_matches_torch_on_the_published_architecture(activation
     assert relative_error(np.array([network.predict(row) for row in q[:200]]), double[:200]) < 1e-12
 
 
+def test_float32_arithmetic_is_an_opt_in_with_float64_results(artifact, network, trained_state, samples):
+    q, _ = samples
+    fast = PoseNetwork(artifact, dtype=np.float32)
+    with torch.no_grad():
+        single = forward(trained_state, "tanh", torch.tensor(q, dtype=torch.float32)).numpy()
+    batch, one = fast.predict(q), np.array([fast.predict(row) for row in q[:200]])
+    assert batch.dtype == one.dtype == np.float64 and "float32" in repr(fast)
+    assert relative_error(batch, network.predict(q)) < 1e-6 and relative_error(batch, single) < 1e-6
+    assert relative_error(one, batch[:200]) < 1e-6
+    with pytest.raises(ValueError, match="dtype: expected float64 or float32, got float16"):
+        PoseNetwork(artifact, dtype=np.float16)
+
+
 def test_one_sample_path_equals_the_batch(network, samples):
     q, _ = samples
     batch = network.predict(q[:300])
