@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from kinematics.cascade import CascadeEstimator
 
+from kinematics.cascade import CascadeEstimator
 from kinematics.robot import Robot
 from recorder.reader import DamagedLogWarning, LogStreams, read_log, synchronise
 from replay.results import ReplayResult
@@ -72,9 +72,13 @@ def replay_log(path: Path, robot: Robot, estimator: CascadeEstimator, *, warm_st
 
 def estimate(name: str, times: np.ndarray, q: np.ndarray, estimator: CascadeEstimator, reference: np.ndarray | None, *,
              warm_start: bool, baseline: bool, seed: int = 0) -> ReplayResult:
-    """Network alone, streaming cascade and optionally the baseline on samples q (N, 10)."""
+    """Network alone (every sample, even where the cascade warm-started), streaming cascade and
+    optionally the baseline, judged at the estimator's residual tolerance, on samples q (N, 10)."""
     cascade = estimator.stream(q, warm_start=warm_start)
-    base = estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed) if baseline else None
-    return ReplayResult(name, np.asarray(times, dtype=np.int64), q, cascade.guesses, cascade.poses, cascade.verdict,
+    network = estimator.network.predict(q)
+    base = None
+    if baseline:
+        base = estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=estimator.residual_tol)
+    return ReplayResult(name, np.asarray(times, dtype=np.int64), q, network, cascade.poses, cascade.verdict,
                         cascade.residual, cascade.iterations, cascade.seconds, cascade.start, reference,
                         None if base is None else base.poses, None if base is None else base.verdict)

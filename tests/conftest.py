@@ -55,3 +55,31 @@ def perturb(poses: np.ndarray, rng: np.random.Generator, metres: float = 0.02, d
     return poses + np.column_stack(
         [rng.uniform(-metres, metres, (n, 2)), np.radians(rng.uniform(-degrees, degrees, n))]
     )
+
+
+@pytest.fixture(scope="session")
+def small_store(tmp_path_factory) -> tuple[Path, str]:
+    """A store holding one small dataset: 40 configurations x 100 poses around the published one."""
+    from pipeline.recipe import load_recipe
+    from pipeline.store import BuildOptions, Store
+    from tests.pipeline.conftest import write_recipe
+
+    folder = tmp_path_factory.mktemp("training-data")
+    recipe = write_recipe(folder, "small", poses__per_configuration=100)
+    manifest, _ = Store(folder / "store").build(load_recipe(recipe), BuildOptions(workers=1))
+    return folder / "store", manifest["id"]
+
+
+@pytest.fixture(scope="session")
+def trained(small_store, tmp_path_factory) -> dict:
+    """One `training fit` run: its registry, version and output."""
+    from tests.training.helpers import training, write_train_config
+
+    store, dataset = small_store
+    folder = tmp_path_factory.mktemp("trained")
+    config = write_train_config(folder)
+    done = training("fit", "--dataset", dataset[:10], "--config", config, "--store", store, "--registry", folder / "models",
+                    "--logs", folder / "logs", "--no-progress", "--robot", PAPER_YAML)
+    assert done.returncode == 0, done.stderr
+    return {"registry": folder / "models", "version": done.stdout.split()[-1], "config": config, "stderr": done.stderr,
+            "logs": folder / "logs", "store": store, "dataset": dataset}

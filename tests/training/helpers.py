@@ -1,4 +1,4 @@
-"""A small dataset, a small training config and a registry for the training tests."""
+"""A small training config and the `training` command in a subprocess, for the tests that train."""
 
 from __future__ import annotations
 
@@ -6,13 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 import yaml
-
-from pipeline.recipe import load_recipe
-from pipeline.store import BuildOptions, Store
-from tests.conftest import PAPER_YAML
-from tests.pipeline.conftest import write_recipe
 
 BIN = Path(sys.executable).parent
 SMALL_TRAIN = {
@@ -38,25 +32,3 @@ def write_train_config(folder: Path, name: str = "small", **changes) -> Path:
 def training(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     """The `training` console command in a subprocess."""
     return subprocess.run([str(BIN / "training"), *map(str, args)], capture_output=True, text=True, timeout=timeout)
-
-
-@pytest.fixture(scope="session")
-def small_store(tmp_path_factory) -> tuple[Path, str]:
-    """A store holding one small dataset: 40 configurations x 100 poses around the published one."""
-    folder = tmp_path_factory.mktemp("training-data")
-    recipe = write_recipe(folder, "small", poses__per_configuration=100)
-    manifest, _ = Store(folder / "store").build(load_recipe(recipe), BuildOptions(workers=1))
-    return folder / "store", manifest["id"]
-
-
-@pytest.fixture(scope="session")
-def trained(small_store, tmp_path_factory) -> dict:
-    """One `training fit` run: its registry, version and output."""
-    store, dataset = small_store
-    folder = tmp_path_factory.mktemp("trained")
-    config = write_train_config(folder)
-    done = training("fit", "--dataset", dataset[:10], "--config", config, "--store", store, "--registry", folder / "models",
-                    "--logs", folder / "logs", "--no-progress", "--robot", PAPER_YAML)
-    assert done.returncode == 0, done.stderr
-    return {"registry": folder / "models", "version": done.stdout.split()[-1], "config": config, "stderr": done.stderr,
-            "logs": folder / "logs", "store": store, "dataset": dataset}

@@ -11,7 +11,7 @@ import torch
 
 from kinematics.network import PoseNetwork
 from pipeline.store import Store
-from tests.training.conftest import training
+from tests.training.helpers import training
 from training.config import ModelConfig
 from training.data import load_split
 from training.model import PoseNet
@@ -85,7 +85,7 @@ def test_batch_normalisation_folds_exactly_into_the_standardisation():
 
 def test_ddp_with_two_cpu_processes_gives_a_valid_model(small_store, tmp_path):
     store, dataset = small_store
-    from tests.training.conftest import write_train_config
+    from tests.training.helpers import write_train_config
 
     config = write_train_config(tmp_path, trainer__max_epochs=3)
     done = training("fit", "--dataset", dataset, "--config", config, "--store", store, "--registry", tmp_path / "models",

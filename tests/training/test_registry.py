@@ -14,7 +14,7 @@ from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
 from tests.conftest import PAPER_YAML
 from tests.pipeline.conftest import write_recipe
-from tests.training.conftest import training, write_train_config
+from tests.training.helpers import training, write_train_config
 
 
 def _registry_copy(trained, tmp_path):

@@ -13,7 +13,7 @@ import yaml
 
 from tests.conftest import PAPER_YAML
 from tests.pipeline.conftest import record_run, write_recipe
-from tests.training.conftest import BIN, training, write_train_config
+from tests.training.helpers import BIN, training, write_train_config
 from training.registry import WritableRegistry
 
 

@@ -1,0 +1,188 @@
+"""`replay run`, `replay evaluate` and `replay paper-experiment` as a crew runs them: real logs
+recorded over loopback, a model trained by `training fit`, outputs read back."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from scipy.optimize import least_squares
+
+from kinematics.fk import Verdict
+from kinematics.robot import Robot
+from recorder.log_format import TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE
+from tests.conftest import PAPER_YAML
+from tests.pipeline.conftest import record_run
+from tests.replay.test_view import Recording
+
+BIN = Path(sys.executable).parent
+
+
+def replay(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "replay"), *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def model(trained, tmp_path_factory) -> dict:
+    """The trained test model, promoted to champion in a registry of this module's own."""
+    registry = tmp_path_factory.mktemp("replay-models") / "models"
+    shutil.copytree(trained["registry"], registry)
+    (registry / "aliases.json").write_text(json.dumps({"champion": trained["version"]}))
+    return trained | {"registry": registry}
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("replay-logs")
+    return {"tracked": record_run(folder / "a", "walk", 3.0, 21),
+            "untracked": record_run(folder / "b", "line", 1.5, 22, tracker=False)}
+
+
+@pytest.fixture(scope="module")
+def tracked(model, logs, tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("replayed") / "out"
+    done = replay("run", logs["tracked"], "--registry", model["registry"], "--out", out, "--baseline")
+    assert done.returncode == 0, done.stderr
+    return {"out": out, "done": done, "summary": json.loads((out / "summary.json").read_text()),
+            "samples": pq.read_table(out / "samples.parquet").to_pandas()}
+
+
+def test_run_writes_every_output(tracked):
+    out, summary, samples = tracked["out"], tracked["summary"], tracked["samples"]
+    assert sorted(p.name for p in out.iterdir()) == ["errors.png", "estimates.mcap", "replay.rrd", "samples.parquet",
+                                                     "summary.json"]
+    assert (out / "errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert summary["samples"] == len(samples) > 50 and summary["has_reference"]
+    assert summary["verdicts"]["converged"] == int((samples["verdict"] == "converged").sum())
+    assert "network" in tracked["done"].stdout and "cascade" in tracked["done"].stdout
+    assert str(out / "replay.rrd") in tracked["done"].stderr
+
+
+def test_cascade_matches_the_least_squares_solution_of_the_measured_lengths(tracked):
+    """Every sample with valid input converges, to the exact least-squares pose of its noisy
+    lengths (scipy from the reference pose as start), not merely near the reference."""
+    samples, robot = tracked["samples"], Robot.from_yaml(PAPER_YAML)
+    valid = samples["verdict"] != "invalid_input"
+    assert valid.mean() > 0.9 and (samples.loc[valid, "verdict"] == "converged").all()
+    q = samples[["l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta"]].to_numpy()
+    reference = samples[["reference_x", "reference_y", "reference_phi"]].to_numpy()
+    cascade = samples[["cascade_x", "cascade_y", "cascade_phi"]].to_numpy()
+    for k in np.flatnonzero(valid.to_numpy()):
+        exact = least_squares(lambda pose: robot.inverse(pose[None], q[k, 4:])[0] - q[k, :4], reference[k],
+                              xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+        np.testing.assert_allclose(cascade[k], exact, atol=1e-6)
+
+
+def test_estimates_mcap_overlays_the_reference(tracked):
+    samples = tracked["samples"]
+    by_topic: dict[str, list] = {}
+    with open(tracked["out"] / "estimates.mcap", "rb") as f:
+        for _, channel, _, message in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            by_topic.setdefault(channel.topic, []).append(message)
+    converged = samples[samples["verdict"] == "converged"]
+    estimated = by_topic[TOPIC_ESTIMATED]
+    assert len(estimated) == len(converged)
+    np.testing.assert_array_equal([m.pose.position.x for m in estimated], converged["cascade_x"])
+    phi = [2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w) for m in estimated]
+    np.testing.assert_allclose(phi, converged["cascade_phi"], atol=1e-12)
+    assert len(by_topic[TOPIC_REFERENCE]) == len(samples)
+    assert len(by_topic[TOPIC_NETWORK]) == int(np.isfinite(samples["network_x"]).sum())
+
+
+def test_recording_shows_reference_network_and_cascade(tracked):
+    recording = Recording(tracked["out"] / "replay.rrd")
+    for entity in ("/scene/reference/platform", "/scene/network/platform", "/scene/cascade/platform", "/series/residual_m"):
+        assert entity in recording.entities
+    assert any(e.startswith("/series/error/") for e in recording.entities)
+
+
+def test_log_without_reference_is_labelled(model, logs, tmp_path):
+    done = replay("run", logs["untracked"], "--registry", model["registry"], "--out", tmp_path / "out")
+    assert done.returncode == 0, done.stderr
+    assert "no reference pose in this log" in done.stdout
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert not summary["has_reference"] and "cascade" not in summary and summary["cascade_convergence"] > 0.9
+    recording = Recording(tmp_path / "out" / "replay.rrd")
+    assert not any("reference" in e or e.startswith("/series/error") for e in recording.entities)
+
+
+def test_log_with_a_damaged_tail_is_replayed_with_a_warning(model, logs, tmp_path):
+    data = logs["tracked"].read_bytes()
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(data[: int(len(data) * 0.6)])
+    done = replay("run", damaged, "--registry", model["registry"], "--out", tmp_path / "out")
+    assert done.returncode == 0, done.stderr
+    assert "not closed properly" in done.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert 0 < summary["samples"] and summary["warnings"]
+
+
+def test_model_for_another_robot_is_refused(model, logs, tmp_path):
+    registry = tmp_path / "models"
+    shutil.copytree(model["registry"], registry)
+    card_path = registry / model["version"] / "card.json"
+    card = json.loads(card_path.read_text())
+    card["robot"]["content_hash"] = "0" * 64
+    card_path.write_text(json.dumps(card))
+    done = replay("run", logs["tracked"], "--registry", registry, "--out", tmp_path / "out")
+    assert done.returncode == 1 and "trained for robot" in done.stderr and "Traceback" not in done.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_log_of_another_robot_is_refused(model, tmp_path):
+    other = yaml.safe_load(PAPER_YAML.read_text())
+    other["platform_mass_kg"] *= 2
+    (tmp_path / "other.yaml").write_text(yaml.safe_dump(other))
+    log = record_run(tmp_path / "logs", "line", 0.5, 23, simulated_robot=PAPER_YAML)
+    done = replay("run", log, "--registry", model["registry"], "--robot", tmp_path / "other.yaml", "--out", tmp_path / "out")
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert "recorded with robot config" in done.stderr or "trained for robot" in done.stderr
+
+
+def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
+    from pipeline.store import Store
+
+    on_split = replay("evaluate", "--data", model["dataset"], "--split", "validation", "--store", model["store"],
+                      "--registry", model["registry"], "--json", "--residual-tol-mm", "1e-6")
+    assert on_split.returncode == 0, on_split.stderr
+    report = json.loads(on_split.stdout)
+    card = json.loads((model["registry"] / model["version"] / "card.json").read_text())
+    assert report["samples"] == card["metrics"]["validation"]["samples"]
+    assert report["cascade_convergence"] == card["metrics"]["validation"]["cascade_convergence"]
+    np.testing.assert_allclose(report["network"]["x"]["error_max"], card["metrics"]["validation"]["axes"]["x"]["error_max"],
+                               rtol=1e-9)
+    text = tmp_path / "val.txt"
+    Store(model["store"]).export(model["dataset"], "paper-txt", text, "val")
+    on_text = replay("evaluate", "--data", text, "--registry", model["registry"])
+    assert on_text.returncode == 0, on_text.stderr
+    assert "cascade" in on_text.stdout
+
+
+def test_paper_experiment_reports_table_4(model, tmp_path):
+    done = replay("paper-experiment", "--registry", model["registry"], "--dataset", model["dataset"], "--store", model["store"],
+                  "--out", tmp_path / "paper")
+    assert done.returncode == 0, done.stderr
+    results = json.loads((tmp_path / "paper" / "results.json").read_text())["results"]
+    trajectory = results["published trajectory (50 points)"]
+    for method in ("random-start NR", "network alone", "cascade"):
+        assert trajectory[method]["samples"] == 50
+    assert trajectory["cascade"]["right_root"] == trajectory["cascade"]["converged"]
+    report = (tmp_path / "paper" / "report.md").read_text()
+    assert "1.43 +- 1.88" in report.replace("+1.43", "1.43") and "validation split" in report
+    assert (tmp_path / "paper" / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_untrusted_poses_are_never_filled_in(tracked):
+    samples = tracked["samples"]
+    untrusted = samples["verdict"] != "converged"
+    assert samples.loc[untrusted, ["cascade_x", "cascade_y", "cascade_phi"]].isna().all().all()
+    assert set(samples["verdict"]) <= {v.name.lower() for v in Verdict}
