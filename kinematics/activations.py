@@ -76,7 +76,8 @@ def _silu_kernel(a: np.ndarray) -> None:
 
 
 def _gelu_kernel(a: np.ndarray) -> None:
-    """r (1 + erf r) = sqrt(2) gelu(sqrt(2) r); 1 + erf r is erfc(-r), accurate in the lower tail."""
+    """r (1 + erf r) = sqrt(2) gelu(sqrt(2) r); 1 + erf r is erfc(-r), accurate in the lower tail.
+    `a` must be contiguous (the network's buffers are), so its flat view is itself."""
     flat = a.reshape(-1)
     for start in range(0, flat.size, CHUNK):
         part = flat[start : start + CHUNK]

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.numpy import load_file, save_file
 
-from kinematics.activations import erf
+from kinematics.activations import ACTIVATIONS, erf
 from kinematics.artifact import ArtifactError, read_safetensors
 from kinematics.network import PoseNetwork
 from tests.kinematics.quick_model import forward, initial_state, nominal_samples, write_artifact
@@ -90,6 +90,15 @@ def test_predict_refuses_wrong_shapes(network):
     for shape in [(9,), (4, 9), (2, 10, 1)]:
         with pytest.raises(ValueError, match=r"expected shape \(N, 10\) or \(10,\)"):
             network.predict(np.zeros(shape))
+
+
+@pytest.mark.parametrize("name", ["sigmoid", "tanh", "silu", "gelu"])
+def test_each_activation_in_its_folded_form_matches_torch(name):
+    p = np.concatenate([np.linspace(-40.0, 40.0, 80_001), [-1e300, 1e300, 0.0]])
+    reference = {"sigmoid": torch.sigmoid, "tanh": torch.tanh, "silu": torch.nn.functional.silu,
+                 "gelu": torch.nn.functional.gelu}[name](torch.tensor(p)).numpy()
+    ours = ACTIVATIONS[name](p)
+    assert np.max(np.abs(ours - reference) / np.maximum(np.abs(reference), 1.0)) < 1e-14
 
 
 def test_erf_matches_math_erf():

@@ -1,0 +1,124 @@
+"""The cascaded estimator on one core: one-sample latency and batch throughput.
+
+The network is the published architecture (10 -> 64 -> 128 -> 256 -> 512 -> 3, sigmoid),
+trained here in plain torch on IK samples of the nominal configuration, long enough for guesses
+of a few millimetres. Baseline: the straightforward way, torch eager inference of the same
+network (one thread, no_grad) and `scipy.optimize.least_squares` from its guess, per sample.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from bench.common import Row, best_of
+from bench.kinematics_bench import scipy_refine
+from kinematics.cascade import CascadeEstimator
+from kinematics.network import PoseNetwork
+from kinematics.paper import PAPER_ROBOT
+from kinematics.robot import Robot
+from tests.kinematics.quick_model import nominal_samples, train, write_artifact
+
+PUBLISHED = (64, 128, 256, 512)
+
+
+class TorchPoseNet(nn.Module):
+    """The artifact's network as a PyTorch user would run it: nn.Linear and nn.Sigmoid in float32."""
+
+    def __init__(self, state: dict[str, torch.Tensor]) -> None:
+        super().__init__()
+        n = sum(k.endswith(".weight") for k in state)
+        self.layers = nn.ModuleList(nn.Linear(*state[f"layers.{i}.weight"].shape[::-1]) for i in range(n))
+        self.activation = nn.Sigmoid()
+        for name in ("input_mean", "input_std", "output_mean", "output_std"):
+            self.register_buffer(name, state[name].clone())
+        self.load_state_dict(state)
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        h = (q - self.input_mean) / self.input_std
+        for layer in self.layers[:-1]:
+            h = self.activation(layer(h))
+        return self.layers[-1](h) * self.output_std + self.output_mean
+
+
+def baseline_one(model: TorchPoseNet, robot: Robot, q: np.ndarray) -> np.ndarray:
+    """Torch guess, then scipy's least squares from it."""
+    with torch.no_grad():
+        guess = model(torch.from_numpy(q[None].astype(np.float32)))[0].double().numpy()
+    return scipy_refine(robot, q[:4], q[4:], guess)
+
+
+CHUNK = 250  # samples per contender in turn: each runs with its own working set in cache
+
+
+def bench_one_sample(estimators: dict[str, CascadeEstimator], model: TorchPoseNet, q: np.ndarray, poses: np.ndarray) -> list[Row]:
+    """Per-call latency. The contenders take turns in chunks of CHUNK samples (the baseline on
+    every fourth sample of its chunk), so all see the same machine while each keeps its weights
+    in cache, as a control loop that does nothing else between ticks would. The first
+    estimator is the one the goals are for (float64, as specified); the others are reported."""
+    robot = next(iter(estimators.values())).robot
+    ours = {name: [] for name in estimators}
+    base = []
+    for chunk in range(0, len(q), CHUNK):
+        rows = range(chunk, min(chunk + CHUNK, len(q)))
+        for name, estimator in estimators.items():
+            estimator.estimate_one(q[rows[0]])
+            for i in rows:
+                start = time.perf_counter_ns()
+                sample = estimator.estimate_one(q[i])
+                ours[name].append(time.perf_counter_ns() - start)
+                assert not sample.converged or np.abs(sample.pose - poses[i]).max() < 1e-9
+        baseline_one(model, robot, q[rows[0]])
+        for i in rows[::4]:
+            start = time.perf_counter_ns()
+            baseline_one(model, robot, q[i])
+            base.append(time.perf_counter_ns() - start)
+    b50, b99 = np.percentile(base, [50, 99]) / 1e3
+    out = []
+    for k, (name, times) in enumerate(ours.items()):
+        p50, p99 = np.percentile(times, [50, 99]) / 1e3
+        ratio = b50 / p50
+        goal50, met50 = ("<= 60 us, >= 10x faster", p50 <= 60 and ratio >= 10) if k == 0 else ("(reported)", True)
+        goal99, met99 = ("<= 200 us", p99 <= 200) if k == 0 else ("(reported)", True)
+        out += [Row(f"cascade ({name}), one sample, p50 of {len(q)}", f"{p50:.0f} us", f"{b50:.0f} us (torch + scipy)", ratio,
+                    goal50, met50),
+                Row(f"cascade ({name}), one sample, p99", f"{p99:.0f} us", f"{b99:.0f} us (torch + scipy)", b99 / p99,
+                    goal99, met99)]
+    return out
+
+
+def bench_batch(estimators: dict[str, CascadeEstimator], model: TorchPoseNet, q: np.ndarray, poses: np.ndarray) -> list[Row]:
+    """Throughput on one batch against the baseline's per-sample loop (timed on 500 samples)."""
+    subset = 500
+    start = time.perf_counter()
+    for row in q[:subset]:
+        baseline_one(model, next(iter(estimators.values())).robot, row)
+    base = subset / (time.perf_counter() - start)
+    rows = []
+    for k, (name, estimator) in enumerate(estimators.items()):
+        result = estimator.estimate(q)
+        converged = result.converged
+        assert np.abs(result.poses[converged] - poses[converged]).max() < 1e-9
+        ours = len(q) / best_of(lambda: estimator.estimate(q), repeats=3)
+        goal, met = (">= 100,000 samples/s", ours >= 1e5) if k == 0 else ("(reported)", True)
+        rows.append(Row(f"cascade ({name}), batch of {len(q)}", f"{ours / 1e3:.0f} k samples/s ({converged.mean():.3%} converged)",
+                        f"{base:,.0f} samples/s (torch + scipy per sample)", ours / base, goal, met))
+    return rows
+
+
+def run() -> list[Row]:
+    torch.set_num_threads(1)
+    robot = Robot.from_yaml(PAPER_ROBOT)
+    state = train(robot, hidden=PUBLISHED, activation="sigmoid", steps=4000, batch=512, lr=1e-2)
+    with tempfile.TemporaryDirectory() as folder:
+        artifact = write_artifact(Path(folder) / "model", state, "sigmoid", robot)
+        estimators = {name: CascadeEstimator(robot, PoseNetwork(artifact, dtype=dtype))
+                      for name, dtype in (("float64", np.float64), ("float32 opt-in", np.float32))}
+    model = TorchPoseNet(state).eval()
+    q, poses = nominal_samples(robot, 36_000, seed=7)
+    return [*bench_one_sample(estimators, model, q[:5000], poses[:5000]), *bench_batch(estimators, model, q, poses)]
