@@ -54,9 +54,20 @@ def forward(state: dict[str, torch.Tensor], activation: str, q: torch.Tensor) ->
     return h * cast["output_std"] + cast["output_mean"]
 
 
+_TRAINED: dict[tuple, dict[str, torch.Tensor]] = {}
+
+
 def train(robot: Robot, hidden: tuple[int, ...] = (64, 64), activation: str = "tanh", samples: int = 40_000,
           steps: int = 3000, batch: int = 2048, lr: float = 3e-3, seed: int = 0) -> dict[str, torch.Tensor]:
-    """Adam with a one-cycle schedule on standardised inputs and targets; returns the artifact's tensors."""
+    """Adam with a one-cycle schedule on standardised inputs and targets; returns the artifact's
+    tensors (not to be modified: a process trains each setting once, so fixtures share it)."""
+    key = (robot.content_hash, tuple(hidden), activation, samples, steps, batch, lr, seed)
+    if key not in _TRAINED:
+        _TRAINED[key] = _train(robot, tuple(hidden), activation, samples, steps, batch, lr, seed)
+    return _TRAINED[key]
+
+
+def _train(robot, hidden, activation, samples, steps, batch, lr, seed) -> dict[str, torch.Tensor]:
     torch.manual_seed(seed)
     q, poses = nominal_samples(robot, samples, seed)
     std = q.std(axis=0)
