@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +64,7 @@ def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, l
           init_from: Path | None = None) -> Trained | None:
     """Seeded Lightning fit on the dataset's train split; None on the non-zero ranks of DDP."""
     started = time.perf_counter()
+    _quiet_lightning()
     L.seed_everything(config.seed, workers=True, verbose=False)
     data = DatasetModule(store_dir, dataset, config.optim.batch_size, config.seed)
     check_robot(robot, data.store, data.dataset)
@@ -119,6 +122,12 @@ def _check_finite(metrics: dict) -> None:
     for split, values in metrics.items():
         if values["nonfinite_predictions"]:
             raise DataError(f"the trained network gives non-finite predictions on the {split} split; nothing registered")
+
+
+def _quiet_lightning() -> None:
+    """Drop Lightning's advertisement and a deprecation inside Lightning itself: noise a crew cannot act on."""
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(lambda record: "litlogger" not in record.getMessage())
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
 
 
 def _trainer_options(config: TrainConfig, log_dir: Path, progress: bool) -> dict:

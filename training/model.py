@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kinematics.accuracy import regression_metrics
+from kinematics.accuracy import CONSTANT_STD, regression_metrics
 from training.config import ModelConfig, OptimConfig
 
 ACTIVATION = {"sigmoid": nn.Sigmoid, "tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
@@ -35,11 +35,12 @@ class PoseNet(nn.Module):
             nn.init.constant_(layer.bias, config.bias_init)
 
     def set_statistics(self, inputs: np.ndarray, targets: np.ndarray) -> None:
-        """Standardisation from the training split; a constant input (one fixed configuration)
-        gets std 1, since it carries no information to scale."""
+        """Standardisation from the training split. A constant input (one fixed configuration:
+        std at rounding level) gets std 1, since it carries no information to scale; dividing by
+        its rounding noise would blow float32-vs-float64 differences up to nonsense."""
         std = inputs.std(axis=0)
         self.input_mean.copy_(torch.as_tensor(inputs.mean(axis=0)))
-        self.input_std.copy_(torch.as_tensor(np.where(std > 1e-12, std, 1.0)))
+        self.input_std.copy_(torch.as_tensor(np.where(std > CONSTANT_STD, std, 1.0)))
         self.output_mean.copy_(torch.as_tensor(targets.mean(axis=0)))
         self.output_std.copy_(torch.as_tensor(targets.std(axis=0)))
 

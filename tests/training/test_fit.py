@@ -96,3 +96,13 @@ def test_ddp_with_two_cpu_processes_gives_a_valid_model(small_store, tmp_path):
     assert network.card["config"]["trainer"]["devices"] == 2
     assert np.isfinite(network.card["metrics"]["validation"]["r2"])
     assert [p.name for p in (tmp_path / "models").iterdir() if not p.name.startswith(".")] == [version]
+
+
+def test_a_constant_input_is_not_scaled_by_its_rounding_noise():
+    """One fixed configuration: u, alpha, beta vary only at rounding level; their std must be
+    1, or float32 and float64 evaluations of the same net disagree wildly."""
+    rng = np.random.default_rng(0)
+    inputs = np.column_stack([rng.uniform(0.2, 1.5, (1000, 4)), 0.74 + rng.normal(0, 1e-12, (1000, 6))])
+    net = PoseNet(ModelConfig((8,), "silu", "standard", 0.1))
+    net.set_statistics(inputs, rng.normal(size=(1000, 3)))
+    assert torch.all(net.input_std[4:] == 1.0) and torch.all(net.input_std[:4] > 0.3)
