@@ -114,7 +114,7 @@ def bench_batch(estimators: dict[str, CascadeEstimator], model: TorchPoseNet, q:
 def run() -> list[Row]:
     torch.set_num_threads(1)
     robot = Robot.from_yaml(PAPER_ROBOT)
-    state = train(robot, hidden=PUBLISHED, activation="sigmoid", steps=4000, batch=512, lr=1e-2)
+    state = train(robot, hidden=PUBLISHED, activation="sigmoid", steps=8000, batch=512, lr=1e-2)
     with tempfile.TemporaryDirectory() as folder:
         artifact = write_artifact(Path(folder) / "model", state, "sigmoid", robot)
         estimators = {name: CascadeEstimator(robot, PoseNetwork(artifact, dtype=dtype))
