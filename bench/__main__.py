@@ -9,22 +9,28 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import datetime  # noqa: E402
 import platform  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from bench import cascade_bench, kinematics_bench, pipeline_bench, recorder_bench  # noqa: E402
+from bench import cascade_bench, kinematics_bench, pipeline_bench, recorder_bench, training_bench  # noqa: E402
 
 SUITES = {"kinematics": kinematics_bench.run, "cascade": cascade_bench.run, "recorder": recorder_bench.run,
-          "pipeline": pipeline_bench.run}
+          "pipeline": pipeline_bench.run, "training": training_bench.run}
 REPORT = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 
 
 def main() -> None:
+    """All suites rewrite BENCHMARKS.md; `python -m bench NAME ...` runs some and only prints them."""
+    chosen = sys.argv[1:] or list(SUITES)
+    unknown = sorted(set(chosen) - set(SUITES))
+    if unknown:
+        sys.exit(f"unknown suite {unknown[0]!r}; choose from {', '.join(SUITES)}")
     console = Console()
     rows = []
-    for name, run in SUITES.items():
+    for name, run in ((n, SUITES[n]) for n in chosen):
         with console.status(f"running {name} benchmarks"):
             rows += run()
     table = Table(title="Benchmarks (one core)")
@@ -34,7 +40,8 @@ def main() -> None:
         "# Benchmarks",
         "",
         "Written by `make bench` (`python -m bench`); every figure is measured against its baseline in the same run, "
-        f"on one core (thread pools pinned to 1). Last run: {datetime.date.today()}, {platform.processor() or platform.machine()}, "
+        "on one core (thread pools pinned to 1) except training, which uses every core. "
+        f"Last run: {datetime.date.today()}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}.",
         "",
         "| benchmark | ours | baseline | ratio | goal | met |",
@@ -47,6 +54,8 @@ def main() -> None:
         lines.append(f"| {row.name} | {row.ours} | {row.baseline} | {ratio} | {row.goal} | {met} |")
     lines += ["", (Path(__file__).parent / "NOTES.md").read_text().strip(), ""]
     console.print(table)
+    if chosen != list(SUITES):
+        return
     REPORT.write_text("\n".join(lines))
     console.print(f"wrote {REPORT}")
 

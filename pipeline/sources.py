@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,7 +11,7 @@ import numpy as np
 
 from kinematics.robot import Robot
 from pipeline.table import file_sha256
-from recorder.reader import DamagedLogWarning, read_log, synchronise
+from recorder.reader import read_log_noting_damage, synchronise
 
 PAPER_COLUMNS = 13
 
@@ -39,13 +38,11 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
     reference pose). A log recorded with another robot file is refused, or, with
     `recalibrate`, read back to encoder counts with its recorded calibration and converted
     with `robot`'s (the case of a robot calibrated after the run)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", DamagedLogWarning)
-        try:
-            streams = read_log(path)
-        except (OSError, ValueError) as exc:
-            raise SourceError(f"{path}: cannot read the log ({exc})") from None
-    damaged = any(issubclass(w.category, DamagedLogWarning) for w in caught)
+    try:
+        streams, damage = read_log_noting_damage(path)
+    except (OSError, ValueError) as exc:
+        raise SourceError(f"{path}: cannot read the log ({exc})") from None
+    damaged = bool(damage)
     if damaged and strict:
         raise SourceError(f"{path}: log not closed properly (refused with --strict; `recorder recover` it first)")
     logged_hash = streams.run.get("robot_config_hash")

@@ -62,6 +62,14 @@ def read_log(path: str | Path) -> LogStreams:
                       ref_t[order], ref_pose[order], not found.complete)
 
 
+def read_log_noting_damage(path: str | Path) -> tuple[LogStreams, list[str]]:
+    """`read_log`, with the damage warnings returned as messages for the caller to report."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DamagedLogWarning)
+        streams = read_log(path)
+    return streams, [str(w.message) for w in caught if issubclass(w.category, DamagedLogWarning)]
+
+
 def raw_frames(path: str | Path) -> list[tuple[int, bytes]]:
     """Every frame kept as received: (receive time ns, bytes), in log order."""
     messages = decode_topics(salvage(Path(path)), (TOPIC_RAW,)).get(TOPIC_RAW, [])

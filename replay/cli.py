@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import shutil
 import time
@@ -11,14 +10,15 @@ from pathlib import Path
 
 import click
 import numpy as np
-from kinematics.cascade import CascadeEstimator
-from kinematics.registry import ModelRegistry
 from rich.console import Console
 from rich.table import Table
 
 from kinematics.accuracy import AXES, UNITS
 from kinematics.artifact import ArtifactError
+from kinematics.cascade import CascadeEstimator
+from kinematics.cli_errors import reported
 from kinematics.network import PoseNetwork
+from kinematics.registry import ModelRegistry
 from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError
 from pipeline.arrays import DataError, split_for_robot, text_arrays
@@ -45,15 +45,7 @@ tolerance_option = click.option("--residual-tol-mm", default=1.0, show_default=T
                                      "at least the encoders' noise.")
 
 
-def user_errors(command):
-    """Report a user's mistake as one clear line and exit 1, never a traceback."""
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        try:
-            return command(*args, **kwargs)
-        except USER_ERRORS as exc:
-            raise click.ClickException(str(exc)) from None
-    return wrapper
+user_errors = reported(*USER_ERRORS)
 
 
 def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm: float) -> CascadeEstimator:

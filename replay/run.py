@@ -3,7 +3,6 @@ optionally the random-start baseline) on every sample, in the order a control lo
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import numpy as np
 
 from kinematics.cascade import CascadeEstimator
 from kinematics.robot import Robot
-from recorder.reader import DamagedLogWarning, LogStreams, read_log, synchronise
+from recorder.reader import LogStreams, read_log_noting_damage, synchronise
 from replay.results import ReplayResult
 
 
@@ -30,13 +29,10 @@ class LogReplay:
 
 def open_log(path: Path, robot: Robot) -> tuple[LogStreams, list[str]]:
     """Read a log (a damaged one as far as it is intact, with a warning) recorded with `robot`."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", DamagedLogWarning)
-        try:
-            streams = read_log(path)
-        except (OSError, ValueError) as exc:
-            raise ReplayError(f"{path}: cannot read the log ({exc})") from None
-    notes = [str(w.message) for w in caught if issubclass(w.category, DamagedLogWarning)]
+    try:
+        streams, notes = read_log_noting_damage(path)
+    except (OSError, ValueError) as exc:
+        raise ReplayError(f"{path}: cannot read the log ({exc})") from None
     logged = streams.run.get("robot_config_hash")
     if logged != robot.content_hash:
         raise ReplayError(f"{path}: recorded with robot config {str(logged)[:12]}, but the robot given is "

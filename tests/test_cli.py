@@ -23,6 +23,24 @@ def test_every_console_command_explains_itself(command):
     assert result.stdout.startswith(f"Usage: {command}")
 
 
+def _subcommands() -> list[tuple[str, str]]:
+    from kinematics.cli import main as kinematics
+    from pipeline.cli import main as pipeline
+    from recorder.cli import main as recorder
+    from replay.cli import main as replay
+    from training.cli import main as training
+
+    groups = {"kinematics": kinematics, "recorder": recorder, "pipeline": pipeline, "training": training, "replay": replay}
+    return [(name, sub) for name, group in groups.items() for sub in group.commands]
+
+
+@pytest.mark.parametrize("command, sub", _subcommands())
+def test_every_subcommand_explains_itself(command, sub):
+    result = run(command, sub, "--help")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"Usage: {command} {sub}") and len(result.stdout.splitlines()) > 3
+
+
 def test_demo_solves_the_published_trajectory():
     result = run("kinematics", "demo", "--points", "20")
     assert result.returncode == 0, result.stderr

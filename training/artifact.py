@@ -4,7 +4,6 @@ weights, a `.pth` state dict and a model card that records hashes of both."""
 from __future__ import annotations
 
 import datetime
-import hashlib
 import json
 import subprocess
 from importlib.metadata import version as package_version
@@ -14,7 +13,7 @@ import torch
 from safetensors.torch import save_file
 
 from kinematics.artifact import CARD, FORMAT, WEIGHTS
-from pipeline.table import INPUTS, TARGETS
+from pipeline.table import INPUTS, TARGETS, file_sha256
 from training.model import PoseNet
 
 STATE_DICT = "model.pth"
@@ -27,7 +26,7 @@ def write_artifact(folder: Path, net: PoseNet, card: dict) -> str:
     state = net.export_state()
     save_file(state, folder / WEIGHTS, metadata={"format": FORMAT})
     torch.save(state, folder / STATE_DICT)
-    hashes = {name: sha256(folder / name) for name in (WEIGHTS, STATE_DICT)}
+    hashes = {name: file_sha256(folder / name) for name in (WEIGHTS, STATE_DICT)}
     version = hashes[WEIGHTS][:12]
     architecture = {"inputs": list(INPUTS), "outputs": list(TARGETS), "hidden": [layer.out_features for layer in net.layers[:-1]],
                     "activation": type(net.activation).__name__.lower(),
@@ -38,14 +37,6 @@ def write_artifact(folder: Path, net: PoseNet, card: dict) -> str:
             **card, "files": hashes}
     (folder / CARD).write_text(json.dumps(full, indent=2, sort_keys=True))
     return version
-
-
-def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def code_version() -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from rich.table import Column, Table
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError
 from kinematics.cascade import CascadeEstimator
+from kinematics.cli_errors import reported
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError
@@ -41,15 +41,7 @@ robot_option = click.option("--robot", "robot_path", type=click.Path(dir_okay=Fa
                             show_default=True, help="Robot config the model serves (must be the dataset's).")
 
 
-def user_errors(command):
-    """Report a user's mistake as one clear line and exit 1, never a traceback."""
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        try:
-            return command(*args, **kwargs)
-        except USER_ERRORS as exc:
-            raise click.ClickException(str(exc)) from None
-    return wrapper
+user_errors = reported(*USER_ERRORS)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -200,7 +192,8 @@ def _number(value: float | None, spec: str) -> str:
 def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
     table = Table("split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade",
                   title=title)
-    for split, m in metrics.items():
+    order = {"train": 0, "validation": 1, "test": 2}
+    for split, m in sorted(metrics.items(), key=lambda item: order.get(item[0], 3)):
         axes = [f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}"
                 for a in AXES]
         cascade = "-" if m.get("cascade_convergence") is None else f"{m['cascade_convergence']:.2%}"
