@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/kinematics demo
+	BIN=$(BIN) scripts/demo.sh
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# `make demo`: the whole flow on this machine, with the commands a crew runs.
+# Simulate a field run with a reference tracker over loopback, record it, build a dataset that
+# mixes it with synthetic samples, train a short model, replay the run with it in Rerun.
+set -euo pipefail
+BIN=${BIN:-.venv/bin}
+OUT=${DEMO_OUT:-demo-output}
+DURATION=${DEMO_DURATION:-30}
+PORT=${DEMO_PORT:-7410}
+START=$SECONDS
+rm -rf "$OUT" && mkdir -p "$OUT"
+step() { printf '\n\033[1m[%3ds] %s\033[0m\n' $((SECONDS - START)) "$*"; }
+
+step "1/5 recording a ${DURATION} s field run (simulated robot -> UDP 127.0.0.1:${PORT} -> MCAP)"
+"$BIN/recorder" record --out "$OUT/logs" --udp-port "$PORT" --bridge DEMO --cables C1,C2 --note "make demo" --no-status &
+RECORDER=$!
+trap 'kill $RECORDER 2>/dev/null || true' EXIT
+sleep 2
+"$BIN/recorder" simulate --to "127.0.0.1:${PORT}" --trajectory walk --duration "$DURATION"
+kill -INT $RECORDER && wait $RECORDER
+trap - EXIT
+LOG=$(ls "$OUT"/logs/*.mcap | head -1)
+"$BIN/recorder" info "$LOG"
+
+step "2/5 building a dataset: the run's samples with reference pose + 60,000 synthetic ones"
+DATASET=$("$BIN/pipeline" build-dataset configs/dataset/demo.yaml --log "$LOG" --store "$OUT/datasets")
+
+step "3/5 training the pose network (configs/train/demo.yaml) and promoting it"
+MODEL=$("$BIN/training" fit --dataset "$DATASET" --config configs/train/demo.yaml --store "$OUT/datasets" \
+    --registry "$OUT/models" --logs "$OUT/training-logs" --promote --no-progress)
+
+step "4/5 replaying the run through the network alone, the cascade and the random-start baseline"
+"$BIN/replay" run "$LOG" --model champion --registry "$OUT/models" --out "$OUT/replay" --baseline
+
+step "5/5 the published experiment with this model"
+"$BIN/replay" paper-experiment --registry "$OUT/models" --out "$OUT/paper" > /dev/null
+
+step "done in $((SECONDS - START)) s"
+cat <<DONE
+  log            $LOG                  (Foxglove, or: $BIN/recorder info)
+  dataset        $DATASET
+  model          $MODEL                (registry $OUT/models: $BIN/training show champion --registry $OUT/models)
+  recording      $OUT/replay/replay.rrd          open with: $BIN/rerun $OUT/replay/replay.rrd
+  estimates      $OUT/replay/estimates.mcap      (Foxglove: overlay /squad/estimated_pose on /squad/reference_pose)
+  per sample     $OUT/replay/samples.parquet
+  summary        $OUT/replay/summary.json
+  figure         $OUT/replay/errors.png
+  paper report   $OUT/paper/report.md
+DONE
