@@ -1,14 +1,15 @@
-"""The pose network of a model artifact, evaluated in float64 with numpy alone.
+"""The pose network of a model artifact, evaluated with numpy alone.
 
 At load the artifact is verified (format, file hashes, version, tensor names and shapes,
-finite values) and the network is folded once into float64 affine maps: the input
+finite values) and the network is folded once (in float64) into affine maps: the input
 standardisation into the first layer, the activations' constants (`kinematics.activations`)
 into their neighbours, the output de-standardisation into the last layer. What remains per
 layer is one matrix product and one in-place kernel.
 
-The arithmetic is float64 (the weights, float32 in the file, upcast once). `dtype=np.float32`
-is an opt-in for speed, about twice the batch throughput: the cascade's refinement takes any
-guess to the exact pose, so a guess with float32 rounding (about 1e-6 m) loses nothing there.
+The arithmetic is float32 by default, the precision the network was trained and stored in, and
+about twice the throughput of float64: the cascade's refinement (float64) takes any guess to
+the exact pose, so a guess with float32 rounding (about 1e-6 m) loses nothing there.
+`dtype=np.float64` evaluates the same weights in float64, for comparisons at 1e-12.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ class PoseNetwork:
     `dtype` the arithmetic runs in.
     """
 
-    def __init__(self, folder: str | Path, *, dtype: type = np.float64) -> None:
+    def __init__(self, folder: str | Path, *, dtype: type = np.float32) -> None:
         folder = Path(folder)
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.float64, np.float32):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -29,7 +30,8 @@ def artifact(trained_state, robot, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def network(artifact) -> PoseNetwork:
-    return PoseNetwork(artifact)
+    """The artifact's network in float64, for comparisons at 1e-12 (float32 is the default)."""
+    return PoseNetwork(artifact, dtype=np.float64)
 
 
 @pytest.fixture(scope="session")

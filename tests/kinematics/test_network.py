@@ -53,7 +53,7 @@ def test_every_activation_matches_torch_on_the_published_architecture(activation
     state |= {"input_mean": torch.tensor(q.mean(axis=0)), "input_std": torch.tensor(np.where(std > 1e-12, std, 1.0)),
               "output_mean": torch.tensor(poses.mean(axis=0)), "output_std": torch.tensor(poses.std(axis=0))}
     state = {k: v.float() for k, v in state.items()}
-    network = PoseNetwork(write_artifact(tmp_path / activation, state, activation, robot))
+    network = PoseNetwork(write_artifact(tmp_path / activation, state, activation, robot), dtype=np.float64)
     assert network.activation == activation and network.hidden == (64, 128, 256, 512)
     with torch.no_grad():
         double = forward(state, activation, torch.tensor(q)).numpy()
@@ -61,9 +61,9 @@ def test_every_activation_matches_torch_on_the_published_architecture(activation
     assert relative_error(np.array([network.predict(row) for row in q[:200]]), double[:200]) < 1e-12
 
 
-def test_float32_arithmetic_is_an_opt_in_with_float64_results(artifact, network, trained_state, samples):
+def test_float32_arithmetic_is_the_default_with_float64_results(artifact, network, trained_state, samples):
     q, _ = samples
-    fast = PoseNetwork(artifact, dtype=np.float32)
+    fast = PoseNetwork(artifact)
     with torch.no_grad():
         single = forward(trained_state, "tanh", torch.tensor(q, dtype=torch.float32)).numpy()
     batch, one = fast.predict(q), np.array([fast.predict(row) for row in q[:200]])
@@ -347,4 +347,5 @@ def test_bad_tensors_are_refused(case, artifact, tmp_path):
 def test_float64_weights_are_read(artifact, network, tmp_path, samples):
     tensors = {k: v.astype(np.float64) for k, v in artifact_tensors(artifact).items()}
     q, _ = samples
-    assert np.max(np.abs(PoseNetwork(copy_artifact(artifact, tmp_path, tensors=tensors)).predict(q) - network.predict(q))) < 1e-15
+    assert np.max(np.abs(PoseNetwork(copy_artifact(artifact, tmp_path, tensors=tensors), dtype=np.float64).predict(q)
+                          - network.predict(q))) < 1e-15

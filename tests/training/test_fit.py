@@ -49,13 +49,15 @@ def test_numpy_runtime_matches_torch(trained):
     net = PoseNet(ModelConfig(tuple(card["architecture"]["hidden"]), "silu", "standard", 0.0))
     net.load_state_dict(torch.load(folder / "model.pth", weights_only=True))
     q = load_split(Store(trained["store"]), trained["dataset"], "validation").q
-    ours = PoseNetwork(folder).predict(q)
+    ours = PoseNetwork(folder, dtype=np.float64).predict(q)
     with torch.no_grad():
         single = net(torch.as_tensor(q, dtype=torch.float32)).double().numpy()
         double = net.double()(torch.as_tensor(q)).numpy()
     scale = np.asarray(card["normalisation"]["output_std"])
     np.testing.assert_allclose(ours, double, rtol=1e-12, atol=1e-12 * scale.max())
     assert np.all(np.abs(ours - single) <= 1e-6 * (np.abs(single) + scale))
+    default = PoseNetwork(folder).predict(q)  # float32 arithmetic, as torch trains and stores it
+    assert np.all(np.abs(default - single) <= 1e-6 * (np.abs(single) + scale))
 
 
 def test_same_config_and_dataset_give_the_same_weights(trained, tmp_path):
