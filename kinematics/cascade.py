@@ -67,13 +67,17 @@ class CascadeSample:
         return self.verdict == Verdict.CONVERGED
 
 
+class RobotMismatch(ValueError):
+    """A network trained for another robot config than the one it is asked to serve."""
+
+
 class CascadeEstimator:
     """Network guess plus Levenberg-Marquardt refinement, for one robot and a network trained for it."""
 
     def __init__(self, robot: Robot, network: PoseNetwork, *, residual_tol: float = RESIDUAL_TOL_M, max_iter: int = 200) -> None:
         if network.robot_hash != robot.content_hash:
             trained_for = network.card.get("robot", {}).get("name", "?")
-            raise ValueError(f"network {network.version} was trained for robot {trained_for!r} (content hash "
+            raise RobotMismatch(f"network {network.version} was trained for robot {trained_for!r} (content hash "
                              f"{network.robot_hash}), not for robot {robot.config.name!r} (content hash {robot.content_hash})")
         self.robot = robot
         self.network = network

@@ -15,7 +15,7 @@ from rich.table import Table
 
 from kinematics.accuracy import AXES, UNITS
 from kinematics.artifact import ArtifactError
-from kinematics.cascade import CascadeEstimator
+from kinematics.cascade import CascadeEstimator, RobotMismatch
 from kinematics.cli_errors import reported
 from kinematics.network import PoseNetwork
 from kinematics.registry import ModelRegistry
@@ -32,7 +32,7 @@ from replay.view import open_viewer, write_recording
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ROBOT = ROOT / "configs" / "robot" / "paper-table3.yaml"
 console = Console(stderr=True)
-USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, ReplayError)
+USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, RobotMismatch, ReplayError)
 
 model_option = click.option("--model", "model", default="champion", show_default=True,
                             help="Model version, unique prefix or alias in the registry.")
@@ -50,10 +50,7 @@ user_errors = reported(*USER_ERRORS)
 
 def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm: float) -> CascadeEstimator:
     network = PoseNetwork(ModelRegistry(registry_dir).resolve(model))
-    try:
-        return CascadeEstimator(Robot.from_yaml(robot_path), network, residual_tol=residual_tol_mm * 1e-3)
-    except ValueError as exc:
-        raise ReplayError(str(exc)) from None
+    return CascadeEstimator(Robot.from_yaml(robot_path), network, residual_tol=residual_tol_mm * 1e-3)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -11,7 +11,7 @@ from rich.table import Column, Table
 
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError
-from kinematics.cascade import CascadeEstimator
+from kinematics.cascade import CascadeEstimator, RobotMismatch
 from kinematics.cli_errors import reported
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
@@ -31,7 +31,7 @@ DEFAULT_ROBOT = ROOT / "configs" / "robot" / "paper-table3.yaml"
 DEFAULT_STORE = ROOT / "datasets"
 DEFAULT_REGISTRY = ROOT / "models"
 console = Console(stderr=True)
-USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, RegistryBusy)
+USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, RobotMismatch, RegistryBusy)
 
 registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
                                default=DEFAULT_REGISTRY, show_default=True, help="Model registry folder.")

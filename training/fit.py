@@ -71,7 +71,7 @@ def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, l
     module = PoseRegressor(config.model, config.optim)
     module.net.set_statistics(data.train.q, data.train.poses)
     if init_from is not None:
-        module.net.load_state_dict(_fine_tune_start(init_from, module))
+        module.net.load_state_dict(_fine_tune_start(init_from, module, robot))
     trainer = L.Trainer(**_trainer_options(config, log_dir, progress))
     trainer.fit(module, datamodule=data)
     if not trainer.is_global_zero:
@@ -156,10 +156,12 @@ def _logger(kind: str, log_dir: Path, name: str):
     return L.pytorch.loggers.MLFlowLogger(experiment_name=name, tracking_uri=f"file:{log_dir / 'mlruns'}")
 
 
-def _fine_tune_start(folder: Path, module: PoseRegressor) -> dict[str, torch.Tensor]:
+def _fine_tune_start(folder: Path, module: PoseRegressor, robot: Robot) -> dict[str, torch.Tensor]:
     """The champion's weights and normalisation as the starting point (its statistics are
-    kept, so the weights mean what they meant); refused when the architectures differ."""
-    PoseNetwork(folder)  # verifies format and hashes before the weights are read
+    kept, so the weights mean what they meant); refused when the architectures or robots differ."""
+    if PoseNetwork(folder).robot_hash != robot.content_hash:  # verifies format and hashes before the weights are read
+        raise DataError(f"cannot fine-tune from {folder.name}: it was trained for another robot config than "
+                        f"{robot.config.name!r} ({robot.content_hash[:12]})")
     state = load_file(folder / WEIGHTS)
     own = module.net.export_state()
     if set(state) != set(own) or any(state[k].shape != own[k].shape for k in own) or module.net.input_norm is not None:

@@ -120,3 +120,14 @@ def test_config_with_unknown_key_is_refused(small_store, tmp_path):
     config = write_train_config(tmp_path, optim__momentum=0.9)
     _refused(_fit(*small_store, tmp_path, config), "optim.momentum", "unknown key")
     assert not (tmp_path / "models").exists()
+
+
+def test_a_model_for_another_robot_is_refused_by_evaluate(trained, tmp_path):
+    registry = _registry_copy(trained, tmp_path)
+    card_path = registry / trained["version"] / "card.json"
+    card = json.loads(card_path.read_text())
+    card["robot"]["content_hash"] = "f" * 64
+    card_path.write_text(json.dumps(card))
+    done = training("evaluate", trained["version"], "--dataset", trained["dataset"], "--store", trained["store"],
+                    "--registry", registry)
+    _refused(done, "trained for robot", "paper-table3")
