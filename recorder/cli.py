@@ -21,7 +21,7 @@ from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
 from recorder.record import Listen, Recorder, default_stem
 from recorder.salvage import salvage, write_salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
-from recorder.wire import Kind
+from recorder.wire import Kind, check_key
 
 console = Console(stderr=True)
 VERSION = "0.1.0"
@@ -40,6 +40,24 @@ def _robot(path: Path) -> Robot:
         return Robot.from_yaml(path)
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
+
+
+def _key(path: Path | None) -> bytes | None:
+    """The shared key from a file of hex text (`openssl rand -hex 32`), refused when unreadable or short."""
+    if path is None:
+        return None
+    try:
+        return check_key(bytes.fromhex(path.read_text().strip()))
+    except OSError as exc:
+        raise click.ClickException(f"cannot read the key file {path}: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise click.ClickException(f"{path}: not a usable key ({exc}); expected hex text, "
+                                   "e.g. from `openssl rand -hex 32`") from None
+
+
+key_option = click.option("--auth-key-file", "key_file", type=click.Path(dir_okay=False, path_type=Path),
+                          help="File with the shared key (hex, at least 16 bytes): frames carry a MAC (HMAC-SHA256) "
+                               "and frames without a valid one are refused and counted.")
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -69,15 +87,16 @@ def main() -> None:
 @_imperfection_options
 @click.option("--seed", default=0, show_default=True)
 @click.option("--truth", type=click.Path(path_type=Path), help="Write the true poses and configurations (.npz).")
+@key_option
 def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder_rate, inclinometer_rate, tracker_rate,
-             clean, seed, truth, **overrides) -> None:
+             clean, seed, truth, key_file, **overrides) -> None:
     """Play the robot side of a field run: every source's frames, with imperfections, sent to a recorder."""
     robot = _robot(robot_yaml)
     chosen = {k: v for k, v in overrides.items() if v is not None}
     imperfections = Imperfections(**{**(vars(CLEAN) if clean else {}), **chosen})
     rates = {Kind.ANCHOR: encoder_rate, Kind.INCLINOMETER: inclinometer_rate, Kind.TRACKER: tracker_rate}
     motion = make_truth(robot, trajectory, duration, seed)
-    frames = schedule(robot, motion, imperfections, rates, seed, time.time_ns())
+    frames = schedule(robot, motion, imperfections, rates, seed, time.time_ns(), _key(key_file))
     if truth:
         motion.save(truth)
         console.print(f"truth written to {truth}")
@@ -102,9 +121,12 @@ def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder
 @click.option("--split-size-mb", type=float, default=0, show_default=True, help="Start a new file past this size (0: never).")
 @click.option("--split-duration", type=float, default=0, show_default=True, help="Start a new file past this many seconds (0: never).")
 @click.option("--status/--no-status", default=True, show_default=True, help="Live status line on the terminal.")
-def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, duration, split_size_mb, split_duration, status) -> None:
+@key_option
+def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, duration, split_size_mb, split_duration, status,
+           key_file) -> None:
     """Record a field run: listen for frames, write MCAP (flushed every second) until stopped."""
     robot = _robot(robot_yaml)
+    key = _key(key_file)
     start = time.time()
     run = run_metadata(
         robot_name=robot.config.name, robot_config_hash=robot.content_hash, calibration=asdict(robot.config.encoders),
@@ -119,12 +141,12 @@ def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, dura
     except OSError as exc:
         raise click.ClickException(f"cannot write logs to {out}: {exc.strerror or exc}") from None
     try:
-        recorder = Recorder(listen, Ingest(Calibration(robot.config)), series)
+        recorder = Recorder(listen, Ingest(Calibration(robot.config), key), series)
     except (OSError, ValueError) as exc:
         series.close(run_metadata(end_time_ns=str(time.time_ns()), summary={"error": str(exc)}))
         raise click.ClickException(f"cannot listen on {bind}: {exc}") from None
     for address in recorder.addresses:
-        click.echo(f"listening on {address}", err=True)
+        click.echo(f"listening on {address}" + (" (authenticated frames only)" if key else ""), err=True)
     click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
     live = status and console.is_terminal
     recorder.run(duration, _status_line if live else None)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from recorder.calibration import Calibration
 from recorder.log_format import TOPIC_DIAGNOSTICS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, pose_message, stamp
-from recorder.wire import Frame, Kind, Rejection, Source, SOURCES, decode
+from recorder.wire import SOURCES, Frame, Kind, Rejection, Source, decode
 
 SEQUENCE_WINDOW = 4096
 CLOCK_WINDOW_S = 10
@@ -93,13 +93,14 @@ class SourceStats:
 class Ingest:
     """Turns received bytes into (topic, message, log_time, publish_time) records."""
 
-    def __init__(self, calibration: Calibration) -> None:
+    def __init__(self, calibration: Calibration, key: bytes | None = None) -> None:
         self.calibration = calibration
+        self.key = key
         self.stats = {source.id: SourceStats() for source in SOURCES.values()}
         self.rejected: Counter = Counter()
 
     def datagram(self, data: bytes, receive_ns: int, transport: str) -> list[tuple]:
-        return self.decoded(data, decode(data), receive_ns, transport)
+        return self.decoded(data, decode(data, self.key), receive_ns, transport)
 
     def decoded(self, data: bytes, frame: Frame | Rejection, receive_ns: int, transport: str) -> list[tuple]:
         """Records for one decoded (or rejected) frame."""

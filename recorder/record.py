@@ -108,7 +108,7 @@ class Recorder:
             self.ingest.rejected["tcp_connection_refused"] += 1
             return
         conn.setblocking(False)
-        self.streams[conn] = StreamDecoder()
+        self.streams[conn] = StreamDecoder(self.ingest.key)
         self.selector.register(conn, selectors.EVENT_READ, self._read_tcp)
 
     def _read_tcp(self, conn: socket.socket) -> None:

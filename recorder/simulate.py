@@ -112,8 +112,9 @@ class Scheduled:
 
 
 def schedule(robot: Robot, truth: Truth, imperfections: Imperfections, rates: dict[Kind, float], seed: int,
-             epoch_ns: int) -> list[Scheduled]:
-    """Every frame each source sends, in send order, with its imperfections applied."""
+             epoch_ns: int, key: bytes | None = None) -> list[Scheduled]:
+    """Every frame each source sends, in send order, with its imperfections applied; with a
+    shared `key`, authenticated frames."""
     rng = np.random.default_rng(seed)
     calibration = Calibration(robot.config)
     duration = truth.t[-1]
@@ -130,7 +131,7 @@ def schedule(robot: Robot, truth: Truth, imperfections: Imperfections, rates: di
         values = _readings(robot, calibration, source, pose, config, imperfections, rng)
         keep = _survivors(len(times), imperfections, rng)
         for k in np.flatnonzero(keep):
-            frame = encode(source.id, int(k), int(stamps[k]), values[k])
+            frame = encode(source.id, int(k), int(stamps[k]), values[k], key)
             send = times[k] + (rng.uniform(0.005, 0.02) if rng.random() < imperfections.reorder else 0.0)
             out.append(Scheduled(send, frame))
             if rng.random() < imperfections.duplicate:

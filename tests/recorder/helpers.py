@@ -25,7 +25,9 @@ class RecorderProcess:
         )
         RecorderProcess.running.append(self)
         self.addresses: dict[str, tuple[str, int]] = {}
+        self.banner: list[str] = []
         for line in self.process.stderr:
+            self.banner.append(line)
             match = re.match(r"listening on (udp|tcp)://([\d.]+):(\d+)", line)
             if match:
                 self.addresses[match.group(1)] = (match.group(2), int(match.group(3)))

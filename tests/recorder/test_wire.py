@@ -29,7 +29,7 @@ BAD = {
     Reason.TRUNCATED: GOOD[:-1],
     Reason.OVERSIZED: GOOD + bytes(MAX_FRAME),
     Reason.BAD_MAGIC: with_crc(b"XX" + GOOD[2:-4]),
-    Reason.UNKNOWN_VERSION: with_crc(GOOD[:2] + bytes([2]) + GOOD[3:-4]),
+    Reason.UNKNOWN_VERSION: with_crc(GOOD[:2] + bytes([3]) + GOOD[3:-4]),
     Reason.UNKNOWN_SOURCE: with_crc(GOOD[:3] + bytes([99]) + GOOD[4:-4]),
     Reason.BAD_LENGTH: with_crc(HEADER.pack(b"CQ", 1, 5, 0, 0, 8) + bytes(8)),
     Reason.BAD_CRC: GOOD[:-1] + bytes([GOOD[-1] ^ 1]),
