@@ -7,6 +7,8 @@ BIN=${BIN:-.venv/bin}
 OUT=${DEMO_OUT:-demo-output}
 DURATION=${DEMO_DURATION:-30}
 PORT=${DEMO_PORT:-7410}
+RECIPE=${DEMO_RECIPE:-configs/dataset/demo.yaml}
+TRAIN=${DEMO_TRAIN:-configs/train/demo.yaml}
 START=$SECONDS
 rm -rf "$OUT" && mkdir -p "$OUT"
 step() { printf '\n\033[1m[%3ds] %s\033[0m\n' $((SECONDS - START)) "$*"; }
@@ -22,11 +24,11 @@ trap - EXIT
 LOG=$(ls "$OUT"/logs/*.mcap | head -1)
 "$BIN/recorder" info "$LOG"
 
-step "2/5 building a dataset: the run's samples with reference pose + 60,000 synthetic ones"
-DATASET=$("$BIN/pipeline" build-dataset configs/dataset/demo.yaml --log "$LOG" --store "$OUT/datasets")
+step "2/5 building a dataset: the run's samples with reference pose + synthetic ones ($RECIPE)"
+DATASET=$("$BIN/pipeline" build-dataset "$RECIPE" --log "$LOG" --store "$OUT/datasets")
 
-step "3/5 training the pose network (configs/train/demo.yaml) and promoting it"
-MODEL=$("$BIN/training" fit --dataset "$DATASET" --config configs/train/demo.yaml --store "$OUT/datasets" \
+step "3/5 training the pose network ($TRAIN) and promoting it"
+MODEL=$("$BIN/training" fit --dataset "$DATASET" --config "$TRAIN" --store "$OUT/datasets" \
     --registry "$OUT/models" --logs "$OUT/training-logs" --promote --no-progress)
 
 step "4/5 replaying the run through the network alone, the cascade and the random-start baseline"
