@@ -158,6 +158,8 @@ def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, dura
     click.echo(f"rejected: {summary['rejected'] or 'none'}", err=True)
     for path in series.paths:
         click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    if recorder.failure:
+        raise click.ClickException(f"stopped recording: {recorder.failure}")
 
 
 def _status_line(recorder: Recorder) -> None:

@@ -27,6 +27,10 @@ class Listen:
     tcp_port: int | None = None
 
 
+class LogWriteFailed(RuntimeError):
+    """The log file cannot be written (disk full, file size limit, I/O error)."""
+
+
 class Recorder:
     """The receive loop: one thread, non-blocking sockets, a flush and a diagnostics record
     every second. Stops on SIGINT/SIGTERM, after `duration_s`, or when `stop()` says so."""
@@ -37,6 +41,7 @@ class Recorder:
         self.streams: dict[socket.socket, StreamDecoder] = {}
         self.addresses: list[str] = []
         self.running = False
+        self.failure: str | None = None
         if listen.udp_port is not None:
             udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_BUFFER_BYTES)
@@ -58,26 +63,42 @@ class Recorder:
     def run(self, duration_s: float | None = None, on_second: Callable[["Recorder"], None] | None = None) -> None:
         self.running = True
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        previous[signal.SIGXFSZ] = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a size limit is an error, not death
         start = time.monotonic()
         next_flush = start + FLUSH_PERIOD_S
         try:
-            while self.running:
-                now = time.monotonic()
-                if duration_s is not None and now - start >= duration_s:
-                    break
-                for key, _ in self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1))):
-                    key.data(key.fileobj)
-                if time.monotonic() >= next_flush:
-                    if on_second:
-                        on_second(self)
-                    self._write(self.ingest.diagnostics(time.time_ns()))
-                    self.series.flush()
-                    next_flush += FLUSH_PERIOD_S
+            self._loop(start, next_flush, duration_s, on_second)
+        except LogWriteFailed as exc:
+            self.failure = f"cannot write the log ({exc}); what was flushed is kept: `recorder recover` it"
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-            self._drain()
-            self.series.close(run_metadata(end_time_ns=str(time.time_ns()), summary=self.ingest.summary()))
+            self._finish()
+
+    def _loop(self, start: float, next_flush: float, duration_s: float | None, on_second) -> None:
+        while self.running:
+            now = time.monotonic()
+            if duration_s is not None and now - start >= duration_s:
+                break
+            for key, _ in self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1))):
+                key.data(key.fileobj)
+            if time.monotonic() >= next_flush:
+                if on_second:
+                    on_second(self)
+                self._write(self.ingest.diagnostics(time.time_ns()))
+                self._flush()
+                next_flush += FLUSH_PERIOD_S
+
+    def _finish(self) -> None:
+        """Drain and close the file properly; after a write failure only close the sockets
+        (the file ends at its last flush, which `recorder recover` reads)."""
+        try:
+            if self.failure is None:
+                self._drain()
+                self.series.close(run_metadata(end_time_ns=str(time.time_ns()), summary=self.ingest.summary()))
+        except OSError as exc:
+            self.failure = f"cannot finish the log ({exc.strerror or exc}); `recorder recover` it"
+        finally:
             for key in list(self.selector.get_map().values()):
                 key.fileobj.close()
             self.selector.close()
@@ -90,7 +111,16 @@ class Recorder:
 
     def _write(self, record: tuple) -> None:
         topic, message, log_time, publish_time = record
-        self.series.writer(log_time).write(topic, message, log_time, publish_time)
+        try:
+            self.series.writer(log_time).write(topic, message, log_time, publish_time)
+        except OSError as exc:
+            raise LogWriteFailed(exc.strerror or str(exc)) from exc
+
+    def _flush(self) -> None:
+        try:
+            self.series.flush()
+        except OSError as exc:
+            raise LogWriteFailed(exc.strerror or str(exc)) from exc
 
     def _read_udp(self, sock: socket.socket) -> None:
         for _ in range(256):
