@@ -28,12 +28,15 @@ def summary(result: ReplayResult) -> dict:
                  "latency_us": {"p50": _percentile(result.solve_seconds, 50), "p99": _percentile(result.solve_seconds, 99),
                                 "max": _percentile(result.solve_seconds, 100)}}
     if result.reference is not None:
-        usable = np.all(np.isfinite(result.network), axis=1)
+        truth = np.all(np.isfinite(result.reference), axis=1)
+        usable = truth & np.all(np.isfinite(result.network), axis=1)
+        refined = truth & converged
         out["network"] = axis_errors(result.network[usable], result.reference[usable]) if usable.any() else None
-        out["cascade"] = axis_errors(result.cascade[converged], result.reference[converged]) if converged.any() else None
+        out["cascade"] = axis_errors(result.cascade[refined], result.reference[refined]) if refined.any() else None
         if result.baseline is not None:
             ok = result.baseline_verdict == Verdict.CONVERGED
             out["baseline_convergence"] = float(ok.mean())
+            ok &= truth
             out["baseline"] = axis_errors(result.baseline[ok], result.reference[ok]) if ok.any() else None
     return out
 

@@ -42,15 +42,35 @@ def open_log(path: Path, robot: Robot) -> tuple[LogStreams, list[str]]:
 
 def timeline(streams: LogStreams) -> np.ndarray:
     """The sample times: the reference tracker's where there is one (so every estimate has a
-    truth to meet), else those of the first winch encoder stream (l1)."""
-    times = streams.reference_times if streams.has_reference else streams.joints["l1"][0]
-    return np.unique(times)
+    truth to meet), else those of the first encoder stream with samples (l1 normally)."""
+    if streams.has_reference:
+        return np.unique(streams.reference_times)
+    recorded = [t for t, _ in streams.joints.values() if len(t)]
+    return np.unique(recorded[0]) if recorded else np.empty(0, dtype=np.int64)
+
+
+def stream_faults(streams: LogStreams) -> list[str]:
+    """What is wrong with a log's measurement streams, in words a crew can act on."""
+    notes = []
+    missing = [name for name, (t, _) in streams.joints.items() if len(t) < 2]
+    if missing:
+        notes.append(f"no measurements of {', '.join(missing)} in the log: every sample lacks them and is reported as "
+                     "invalid input")
+    for name, (_, values) in streams.joints.items():
+        bad = int(np.sum(~np.isfinite(values)))
+        if bad:
+            notes.append(f"{bad} non-finite values of {name}: the samples that use them are reported as invalid input")
+    bad_reference = int(np.sum(~np.all(np.isfinite(streams.reference_poses), axis=1)))
+    if bad_reference:
+        notes.append(f"{bad_reference} non-finite reference poses: those samples are left out of the error statistics")
+    return notes
 
 
 def replay_log(path: Path, robot: Robot, estimator: CascadeEstimator, *, warm_start: bool = True,
                baseline: bool = False, max_gap_s: float = 0.25, seed: int = 0) -> LogReplay:
     """Every sample of the log through the estimator, one at a time."""
     streams, notes = open_log(path, robot)
+    notes += stream_faults(streams)
     times = timeline(streams)
     if not len(times):
         raise ReplayError(f"{path}: no encoder samples to replay")

@@ -186,3 +186,50 @@ def test_untrusted_poses_are_never_filled_in(tracked):
     untrusted = samples["verdict"] != "converged"
     assert samples.loc[untrusted, ["cascade_x", "cascade_y", "cascade_phi"]].isna().all().all()
     assert set(samples["verdict"]) <= {v.name.lower() for v in Verdict}
+
+
+def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", nan_reference: int = 0) -> Path:
+    """A log written directly with the log format: the published trajectory at the nominal
+    configuration, 10 Hz, with one joint stream missing, NaNs in one, or NaN reference poses."""
+    from kinematics.paper import published_trajectory
+    from recorder.log_format import JOINT_NAMES, TOPIC_JOINTS, pose_message, stamp
+    from recorder.mcap_log import LogWriter, run_metadata
+
+    poses = published_trajectory(40)
+    config = robot.nominal_configuration()
+    q = np.column_stack([robot.inverse(poses, config), np.tile(config, (len(poses), 1))])
+    start = 1_800_000_000_000_000_000
+    writer = LogWriter(path, PAPER_YAML.read_bytes(), run_metadata(robot_config_hash=robot.content_hash), start)
+    for k, (row, pose) in enumerate(zip(q, poses)):
+        t = start + k * 100_000_000
+        names = [n for n in JOINT_NAMES if n != drop]
+        values = [float("nan") if n == nan_in and k % 4 == 1 else float(row[JOINT_NAMES.index(n)]) for n in names]
+        writer.write(TOPIC_JOINTS, {"header": {"stamp": stamp(t), "frame_id": "test"}, "name": names, "position": values,
+                                    "velocity": [], "effort": []}, t, t)
+        reference = np.full(3, np.nan) if k < nan_reference else pose
+        writer.write(TOPIC_REFERENCE, pose_message(t, "tracker", *reference.tolist()), t, t)
+    writer.close(run_metadata())
+    return path
+
+
+@pytest.mark.parametrize("fault, expected", [
+    ({"drop": "alpha"}, "no measurements of alpha"),
+    ({"nan_in": "l2"}, "non-finite values of l2"),
+    ({"nan_reference": 5}, "5 non-finite reference poses"),
+])
+def test_faulty_logs_are_reported_and_the_rest_replayed(model, tmp_path, fault, expected):
+    robot = Robot.from_yaml(PAPER_YAML)
+    log = _faulty_log(tmp_path / "faulty.mcap", robot, **fault)
+    done = replay("run", log, "--registry", model["registry"], "--out", tmp_path / "out", "--residual-tol-mm", "1e-6")
+    assert done.returncode == 0, done.stderr
+    assert expected in done.stderr.replace("\n", " ")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert any(expected in w for w in summary["warnings"])
+    samples = pq.read_table(tmp_path / "out" / "samples.parquet").to_pandas()
+    invalid = samples["verdict"] == "invalid_input"
+    if "drop" in fault:
+        assert invalid.all()
+    elif "nan_in" in fault:
+        assert 0 < invalid.sum() < len(samples) and (samples.loc[~invalid, "verdict"] == "converged").all()
+    else:
+        assert summary["cascade"] is not None and np.isfinite(summary["cascade"]["x"]["error_max"])
