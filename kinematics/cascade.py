@@ -25,6 +25,10 @@ NO_POSE.flags.writeable = False
 # A warm start is trusted within twice the refinement's retry radius of the previous pose, the
 # neighbourhood `fk.refine` trusts its retries in; beyond it the network's guess is used.
 WARM_REACH = (0.04, 0.04, math.radians(10.0))
+# Where the refinement from the guess and its near retries fails, the guess was outside that
+# neighbourhood (the network's worst 0.1% on the envelope recipe are 1-6 cm and 10-30 deg off):
+# one wider search around it follows. Either way only a CONVERGED pose is reported.
+WIDE_RETRY_M, WIDE_RETRY_DEG = 0.1, 25.0
 
 
 @dataclass(slots=True)
@@ -91,8 +95,19 @@ class CascadeEstimator:
         start = time.perf_counter()
         guesses = self.network.predict(q)
         fk = refine(self.robot, q[:, :4], q[:, 4:], guesses, residual_tol=self.residual_tol, max_iter=self.max_iter)
+        wide = np.flatnonzero(np.isin(fk.verdict, RETRIED))
+        if wide.size:
+            again = self._wide(q[wide], guesses[wide])
+            fk.iterations[wide] += again.iterations
+            for field in ("poses", "iterates", "residual", "verdict"):
+                getattr(fk, field)[wide] = getattr(again, field)
         seconds = np.full(n, (time.perf_counter() - start) / max(n, 1))
         return CascadeResult(fk.poses, guesses, fk.residual, fk.iterations, fk.verdict, seconds, np.full(n, NETWORK, np.int8))
+
+    def _wide(self, q: np.ndarray, guesses: np.ndarray):
+        """The refinement with the wide retry radius, for samples whose near search failed."""
+        return refine(self.robot, q[:, :4], q[:, 4:], guesses, residual_tol=self.residual_tol, max_iter=self.max_iter,
+                      retry_radius_m=WIDE_RETRY_M, retry_radius_deg=WIDE_RETRY_DEG)
 
     def estimate_one(self, q: np.ndarray) -> CascadeSample:
         """The pose for one q (10,), the control loop's path: scalar refinement, no batch overhead."""

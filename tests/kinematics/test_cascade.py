@@ -179,3 +179,36 @@ def test_shapes_are_checked(estimator):
         estimator.estimate_one(np.zeros((1, 10)))
     empty = estimator.estimate(np.zeros((0, 10)))
     assert empty.poses.shape == (0, 3) and empty.verdict.shape == (0,)
+
+
+class FarGuesses:
+    """Stands in for the network: each true pose plus a large offset, as the network's worst
+    guesses on the envelope recipe are (centimetres and tens of degrees off)."""
+
+    def __init__(self, robot: Robot, q: np.ndarray, guesses: np.ndarray) -> None:
+        self.robot_hash, self.version, self.card = robot.content_hash, "far", {}
+        self.by_row = {row.tobytes(): guess for row, guess in zip(q, guesses)}
+
+    def predict(self, q: np.ndarray) -> np.ndarray:
+        rows = np.atleast_2d(q)
+        guesses = np.array([self.by_row[row.tobytes()] for row in rows])
+        return guesses if q.ndim == 2 else guesses[0]
+
+    predict_one = predict
+
+
+def test_a_guess_far_off_is_recovered_by_the_wide_search(robot):
+    from kinematics.fk import refine
+    from tests.conftest import random_samples
+
+    poses, configs = random_samples(robot, 300, seed=41)
+    q = np.column_stack([robot.inverse(poses, configs), configs])
+    far = poses + np.random.default_rng(42).choice([-1.0, 1.0], (len(poses), 3)) * [0.04, 0.04, np.radians(20.0)]
+    near_only = refine(robot, q[:, :4], q[:, 4:], far)
+    assert not np.all(near_only.converged), "the offsets must defeat the near retries for this test to mean anything"
+    estimator = CascadeEstimator(robot, FarGuesses(robot, q, far))
+    result = estimator.estimate(q)
+    assert np.all(result.converged) and np.max(np.abs(result.poses - poses)) < POSE_TOL
+    for k in range(0, len(q), 30):
+        one = estimator.estimate_one(q[k])
+        assert one.converged and np.max(np.abs(one.pose - poses[k])) < POSE_TOL
