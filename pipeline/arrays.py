@@ -76,10 +76,15 @@ def dataset_robot(store: Store, dataset: str) -> dict:
         raise DataError(str(exc)) from None
 
 
-def split_for_robot(store: Store, dataset: str, split: str, robot_hash: str) -> Arrays:
-    """A split, refused when the dataset was built for another robot than `robot_hash`."""
+def require_robot(store: Store, dataset: str, robot_hash: str, robot_name: str = "") -> None:
+    """Refuse a dataset built for another robot config than `robot_hash`."""
     built_for = dataset_robot(store, dataset)
     if built_for["hash"] != robot_hash:
         raise DataError(f"dataset {dataset[:16]} was built for robot {built_for['name']!r} ({built_for['hash'][:12]}), "
-                        f"not for robot {robot_hash[:12]}")
+                        f"not for {robot_name + ' ' if robot_name else ''}({robot_hash[:12]})")
+
+
+def split_for_robot(store: Store, dataset: str, split: str, robot_hash: str) -> Arrays:
+    """A split, refused when the dataset was built for another robot than `robot_hash`."""
+    require_robot(store, dataset, robot_hash)
     return load_split(store, dataset, split)

@@ -22,8 +22,7 @@ from kinematics.accuracy import evaluate_estimator
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
-from pipeline.arrays import DataError, dataset_robot, load_split
-from pipeline.store import Store
+from pipeline.arrays import DataError, load_split, require_robot
 from training.artifact import CARD, WEIGHTS, write_artifact
 from training.config import TrainConfig
 from training.data import DatasetModule
@@ -52,14 +51,6 @@ class FitResult:
     seconds: float
 
 
-def check_robot(robot: Robot, store: Store, dataset: str) -> None:
-    """Refuse a dataset built for another robot config than the one given."""
-    built_for = dataset_robot(store, dataset)
-    if built_for["hash"] != robot.content_hash:
-        raise DataError(f"dataset {dataset[:16]} was built for robot {built_for['name']!r} ({built_for['hash'][:12]}), "
-                        f"not for {robot.config.name!r} ({robot.content_hash[:12]})")
-
-
 def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, log_dir: Path, progress: bool = True,
           init_from: Path | None = None) -> Trained | None:
     """Seeded Lightning fit on the dataset's train split; None on the non-zero ranks of DDP."""
@@ -67,7 +58,7 @@ def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, l
     _quiet_lightning()
     L.seed_everything(config.seed, workers=True, verbose=False)
     data = DatasetModule(store_dir, dataset, config.optim.batch_size, config.seed)
-    check_robot(robot, data.store, data.dataset)
+    require_robot(data.store, data.dataset, robot.content_hash, repr(robot.config.name))
     module = PoseRegressor(config.model, config.optim)
     module.net.set_statistics(data.train.q, data.train.poses)
     if init_from is not None:
