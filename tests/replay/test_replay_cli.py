@@ -145,7 +145,12 @@ def test_log_of_another_robot_is_refused(model, tmp_path):
     log = record_run(tmp_path / "logs", "line", 0.5, 23, simulated_robot=PAPER_YAML)
     done = replay("run", log, "--registry", model["registry"], "--robot", tmp_path / "other.yaml", "--out", tmp_path / "out")
     assert done.returncode == 1 and "Traceback" not in done.stderr
-    assert "recorded with robot config" in done.stderr or "trained for robot" in done.stderr
+    assert "trained for robot" in done.stderr  # the model is checked first; the log check below
+    assert not (tmp_path / "out").exists()
+    from replay.run import ReplayError, open_log
+
+    with pytest.raises(ReplayError, match="recorded with robot config .* but the robot given is 'paper-table3'"):
+        open_log(log, Robot.from_yaml(tmp_path / "other.yaml"))
 
 
 def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
