@@ -8,23 +8,25 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from recorder.calibration import Calibration
-from recorder.log_format import TOPIC_DIAGNOSTICS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, pose_message, stamp
+from recorder.log_format import TOPIC_DIAGNOSTICS, TOPIC_EVENTS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, pose_message, stamp
 from recorder.wire import SOURCES, Frame, Kind, Rejection, Source, decode
 
 SEQUENCE_WINDOW = 4096
 CLOCK_WINDOW_S = 10
+SILENCE_NS = 1_000_000_000  # a source quiet for longer than this has gone away; its return is an event
+CLOCK_JUMP_NS = 1_000_000_000  # a source clock off the running estimate by more than this has jumped
 
 
 @dataclass
 class SourceStats:
-    """What arrived from one source: counts, sequence gaps, clock offset."""
+    """What arrived from one source: counts, sequence gaps, silences, clock offset and jumps."""
 
     received: int = 0
     duplicates: int = 0
     reordered: int = 0
     highest: int | None = None
     missing: set[int] = field(default_factory=set)
-    gaps: deque = field(default_factory=deque)
+    skipped: deque = field(default_factory=deque)
     lost_for_good: int = 0
     jumps: int = 0
     recent: deque = field(default_factory=lambda: deque(maxlen=SEQUENCE_WINDOW))
@@ -32,14 +34,24 @@ class SourceStats:
     offset_minima: deque = field(default_factory=lambda: deque(maxlen=CLOCK_WINDOW_S))
     second_min: float = math.inf
     received_this_second: int = 0
+    last_receive_ns: int | None = None
+    silences: int = 0
+    silent_ns: int = 0
+    clock_jumps: int = 0
 
     @property
     def lost(self) -> int:
         """Sequence numbers skipped and not (yet) arrived late."""
         return self.lost_for_good + len(self.missing)
 
-    def accept(self, sequence: int) -> bool:
-        """Book a sequence number; False for a duplicate (already seen recently)."""
+    def accept(self, sequence: int, after_silence: bool = False) -> bool:
+        """Book a sequence number; False for a duplicate (already seen recently). After a
+        silence, a number at or behind the highest means the source restarted, not a duplicate."""
+        step = None if self.highest is None else sequence - self.highest
+        restarted = step is not None and after_silence and step <= 0
+        if restarted:
+            self.recent.clear()
+            self.recent_set.clear()
         if sequence in self.recent_set:
             self.duplicates += 1
             return False
@@ -49,15 +61,17 @@ class SourceStats:
         self.recent_set.add(sequence)
         self.received += 1
         self.received_this_second += 1
-        step = None if self.highest is None else sequence - self.highest
-        if step is None or abs(step) > SEQUENCE_WINDOW:
-            # First frame, or the source restarted or jumped: start counting afresh from here.
+        if step is None or abs(step) > SEQUENCE_WINDOW or restarted:
+            # First frame, or the source restarted or jumped: what it skipped before will not come.
             self.jumps += step is not None
+            self.lost_for_good += len(self.missing)
+            self.missing.clear()
+            self.skipped.clear()
             self.highest = sequence
         elif step > 0:
             skipped = range(self.highest + 1, sequence)
             self.missing.update(skipped)
-            self.gaps.extend(skipped)
+            self.skipped.extend(skipped)
             self.highest = sequence
             self._forget_old_gaps()
         else:
@@ -69,14 +83,35 @@ class SourceStats:
         """Gaps older than the window will not be filled any more; count them and let go, so
         memory stays flat on long lossy runs."""
         horizon = self.highest - SEQUENCE_WINDOW
-        while self.gaps and self.gaps[0] < horizon:
-            gap = self.gaps.popleft()
+        while self.skipped and self.skipped[0] < horizon:
+            gap = self.skipped.popleft()
             if gap in self.missing:
                 self.missing.discard(gap)
                 self.lost_for_good += 1
 
-    def observe_clock(self, receive_ns: int, source_ns: int) -> None:
-        self.second_min = min(self.second_min, receive_ns - source_ns)
+    def silence_before(self, receive_ns: int) -> int | None:
+        """Nanoseconds this source was quiet before a frame received now, when longer than
+        SILENCE_NS (it went away and came back); None otherwise."""
+        previous, self.last_receive_ns = self.last_receive_ns, receive_ns
+        if previous is None or receive_ns - previous <= SILENCE_NS:
+            return None
+        self.silences += 1
+        self.silent_ns += receive_ns - previous
+        return receive_ns - previous
+
+    def observe_clock(self, receive_ns: int, source_ns: int) -> int | None:
+        """Book a frame's clock difference; when it is off the running estimate by more than
+        CLOCK_JUMP_NS the source clock jumped: start the estimate afresh from this frame and
+        return by how much the source clock moved (positive: forward)."""
+        difference = receive_ns - source_ns
+        estimate = self.offset_ns()
+        if math.isfinite(estimate) and abs(difference - estimate) > CLOCK_JUMP_NS:
+            self.clock_jumps += 1
+            self.offset_minima.clear()
+            self.second_min = difference
+            return int(estimate - difference)
+        self.second_min = min(self.second_min, difference)
+        return None
 
     def offset_ns(self) -> float:
         """Receive clock minus source clock: the smallest difference of the last seconds
@@ -109,14 +144,29 @@ class Ingest:
             raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": frame.reason.value, "data": data}
             return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
         stats = self.stats[frame.source.id]
-        if not stats.accept(frame.sequence):
+        silent = stats.silence_before(receive_ns)
+        if not stats.accept(frame.sequence, after_silence=silent is not None):
             self.rejected["duplicate"] += 1
             raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": "duplicate", "data": data}
             return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
-        stats.observe_clock(receive_ns, frame.source_time_ns)
+        events = self._events(frame, stats, receive_ns, silent)
         published = frame.source_time_ns + int(stats.offset_ns())
         raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": "", "data": data}
-        return [(TOPIC_RAW, raw, receive_ns, frame.source_time_ns), self._measurement(frame, receive_ns, published)]
+        return [*events, (TOPIC_RAW, raw, receive_ns, frame.source_time_ns), self._measurement(frame, receive_ns, published)]
+
+    def _events(self, frame: Frame, stats: SourceStats, receive_ns: int, silent: int | None) -> list[tuple]:
+        """/squad/events records for a source that came back after a silence or whose clock jumped."""
+        events = []
+        if silent is not None:
+            events.append(event(receive_ns, frame.source.name, "silence",
+                                f"no frames for {silent / 1e9:.3f} s; back at sequence {frame.sequence}",
+                                silent_s=f"{silent / 1e9:.3f}", since=str(receive_ns - silent), sequence=str(frame.sequence)))
+        jump = stats.observe_clock(receive_ns, frame.source_time_ns)
+        if jump is not None:
+            events.append(event(receive_ns, frame.source.name, "clock_jump",
+                                f"source clock jumped {jump / 1e9:+.3f} s; stamps follow the receive clock from sequence {frame.sequence}",
+                                jump_s=f"{jump / 1e9:+.3f}", sequence=str(frame.sequence)))
+        return events
 
     def _measurement(self, frame: Frame, receive_ns: int, published_ns: int) -> tuple:
         source: Source = frame.source
@@ -140,7 +190,8 @@ class Ingest:
             offset = stats.offset_ns()
             values = {
                 "received": stats.received, "lost": stats.lost, "duplicates": stats.duplicates,
-                "reordered": stats.reordered, "sequence_jumps": stats.jumps, "rate_hz": stats.received_this_second,
+                "reordered": stats.reordered, "sequence_jumps": stats.jumps, "silences": stats.silences,
+                "clock_jumps": stats.clock_jumps, "rate_hz": stats.received_this_second,
                 "clock_offset_ms": f"{offset / 1e6:.3f}" if math.isfinite(offset) else "unknown",
             }
             level = 0 if stats.received_this_second else 3
@@ -156,7 +207,15 @@ class Ingest:
         """Counters per source and rejections, for the end-of-run metadata and the printout."""
         return {
             "sources": {SOURCES[i].name: {"received": s.received, "lost": s.lost, "duplicates": s.duplicates, "reordered": s.reordered,
-                                     "sequence_jumps": s.jumps}
+                                     "sequence_jumps": s.jumps, "silences": s.silences, "silent_s": round(s.silent_ns / 1e9, 3),
+                                     "clock_jumps": s.clock_jumps}
                         for i, s in self.stats.items() if s.received or s.duplicates},
             "rejected": dict(self.rejected),
         }
+
+
+def event(now_ns: int, source: str, kind: str, message: str, **values: str) -> tuple:
+    """One /squad/events record: a DiagnosticArray holding a single WARN status about `source`."""
+    status = {"level": 1, "name": f"recorder/{source}/{kind}", "message": message, "hardware_id": source,
+              "values": [{"key": k, "value": v} for k, v in values.items()]}
+    return TOPIC_EVENTS, {"header": {"stamp": stamp(now_ns), "frame_id": "recorder"}, "status": [status]}, now_ns, now_ns

@@ -15,6 +15,7 @@ TOPIC_REJECTED = "/squad/rejected"
 TOPIC_JOINTS = "/squad/joint_states"
 TOPIC_REFERENCE = "/squad/reference_pose"
 TOPIC_DIAGNOSTICS = "/diagnostics"
+TOPIC_EVENTS = "/squad/events"
 TOPIC_ESTIMATED = "/squad/estimated_pose"
 TOPIC_NETWORK = "/squad/network_pose"
 
@@ -72,6 +73,7 @@ TOPIC_SCHEMAS = {
     TOPIC_JOINTS: "sensor_msgs/msg/JointState",
     TOPIC_REFERENCE: "geometry_msgs/msg/PoseStamped",
     TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    TOPIC_EVENTS: "diagnostic_msgs/msg/DiagnosticArray",
 }
 
 
