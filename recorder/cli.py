@@ -204,7 +204,7 @@ def recover(log: Path, out: Path | None) -> None:
     if out.exists():
         raise click.ClickException(f"{out} exists; choose another --out")
     found = salvage(log)
-    if not found.schemas:
+    if not (found.schemas or found.metadata or found.attachments):
         raise click.ClickException(f"{log}: no readable MCAP records (not an MCAP log, or damaged from the start)")
     write_salvage(found, out)
     click.echo(f"{log}: {'complete' if found.complete else 'not closed properly'}; "

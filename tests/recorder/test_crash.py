@@ -7,7 +7,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 from mcap.opcode import Opcode
 from mcap.writer import Writer
 
@@ -22,30 +21,37 @@ from tests.recorder.helpers import BIN, RecorderProcess
 LOSS_BOUND_S = 1.0  # the recorder flushes and fsyncs every second
 
 
-@pytest.mark.parametrize("attempt", range(3))
-def test_kill_9_then_recover_keeps_everything_older_than_a_second(tmp_path, attempt):
-    robot = Robot.from_yaml(PAPER_YAML)
-    rng = np.random.default_rng(attempt)
-    frames = schedule(robot, make_truth(robot, "line", 6.0, seed=attempt), CLEAN, DEFAULT_RATES, attempt, time.time_ns())
-    recorder = RecorderProcess(tmp_path)
-    started = time.monotonic()
-    sender = threading.Thread(target=send, args=(frames, recorder.addresses["udp"], "udp", 1.0), daemon=True)
-    sender.start()
-    time.sleep(rng.uniform(1.5, 4.5))
-    recorder.kill()
-    killed = time.monotonic() - started
-    sender.join(timeout=10)
+KILLS = 20
+KILL_WINDOW_S = (0.2, 3.0)  # from before the first flush to a few flushes in
 
-    run = subprocess.run([str(BIN / "recorder"), "recover", str(recorder.log)], capture_output=True, text=True, timeout=60)
-    assert run.returncode == 0, run.stderr
-    recovered = recorder.log.with_suffix(".recovered.mcap")
-    assert salvage(recovered).complete
-    kept = {(d.source.id, d.sequence) for d in (decode(b) for _, b in raw_frames(recovered)) if isinstance(d, Frame)}
-    # Send offsets are relative to the sender's start, which follows `started` by a few ms at most.
-    old = [decode(f.frame) for f in frames if f.send_s < killed - LOSS_BOUND_S - 0.1]
-    assert len(old) > 100
-    missing = [(f.source.name, f.sequence) for f in old if (f.source.id, f.sequence) not in kept]
-    assert not missing, f"lost {len(missing)} frames older than {LOSS_BOUND_S} s, e.g. {missing[:5]}"
+
+def test_kill_9_at_twenty_random_moments_then_recover_keeps_everything_older_than_a_second(tmp_path):
+    """One loop, one recorder per kill, each sent the same stream and killed at a moment drawn
+    from KILL_WINDOW_S (seeded, so a failure names a moment that can be replayed)."""
+    robot = Robot.from_yaml(PAPER_YAML)
+    frames = schedule(robot, make_truth(robot, "line", KILL_WINDOW_S[1] + 0.5, seed=1), CLEAN, DEFAULT_RATES, 1, time.time_ns())
+    moments = np.random.default_rng(2026).uniform(*KILL_WINDOW_S, KILLS)
+    for attempt, moment in enumerate(moments):
+        folder = tmp_path / f"kill{attempt}"
+        recorder = RecorderProcess(folder)
+        started = time.monotonic()
+        until_kill = [f for f in frames if f.send_s < moment + 0.2]
+        sender = threading.Thread(target=send, args=(until_kill, recorder.addresses["udp"], "udp", 1.0), daemon=True)
+        sender.start()
+        time.sleep(max(0.0, started + moment - time.monotonic()))
+        recorder.kill()
+        killed = time.monotonic() - started
+        sender.join(timeout=10)
+
+        run = subprocess.run([str(BIN / "recorder"), "recover", str(recorder.log)], capture_output=True, text=True, timeout=60)
+        assert run.returncode == 0, f"kill {attempt} at {moment:.2f} s: {run.stderr}"
+        recovered = recorder.log.with_suffix(".recovered.mcap")
+        assert salvage(recovered).complete
+        kept = {(d.source.id, d.sequence) for d in (decode(b) for _, b in raw_frames(recovered)) if isinstance(d, Frame)}
+        # Send offsets are relative to the sender's start, which follows `started` by a few ms at most.
+        old = [decode(f.frame) for f in frames if f.send_s < killed - LOSS_BOUND_S - 0.1]
+        missing = [(f.source.name, f.sequence) for f in old if (f.source.id, f.sequence) not in kept]
+        assert not missing, f"kill {attempt} at {moment:.2f} s lost {len(missing)} frames older than {LOSS_BOUND_S} s, e.g. {missing[:5]}"
 
 
 def test_a_chunk_cut_short_gives_back_its_complete_blocks(tmp_path):
