@@ -15,6 +15,7 @@ SEQUENCE_WINDOW = 4096
 CLOCK_WINDOW_S = 10
 SILENCE_NS = 1_000_000_000  # a source quiet for longer than this has gone away; its return is an event
 CLOCK_JUMP_NS = 1_000_000_000  # a source clock off the running estimate by more than this has jumped
+REJECTED_KEEP_BYTES = 256  # of a refused datagram, enough to see what it was; a flood of huge ones cannot fill the disk
 
 
 @dataclass
@@ -141,7 +142,8 @@ class Ingest:
         """Records for one decoded (or rejected) frame."""
         if isinstance(frame, Rejection):
             self.rejected[frame.reason.value] += 1
-            raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": frame.reason.value, "data": data}
+            raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": frame.reason.value,
+                   "data": data[:REJECTED_KEEP_BYTES]}
             return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
         stats = self.stats[frame.source.id]
         silent = stats.silence_before(receive_ns)

@@ -96,9 +96,13 @@ def encode(source_id: int, sequence: int, source_time_ns: int, values: tuple, ke
     payload = SOURCES[source_id].kind.value.pack(*values)
     version = VERSION if key is None else AUTHENTICATED
     head = HEADER.pack(MAGIC, version, source_id, sequence & 0xFFFFFFFF, source_time_ns, len(payload))
-    body = head + payload
-    frame = body + CRC.pack(zlib.crc32(body))
+    frame = sealed(head + payload)
     return frame if key is None else frame + mac(key, frame)
+
+
+def sealed(body: bytes) -> bytes:
+    """Header and payload with their CRC appended."""
+    return body + CRC.pack(zlib.crc32(body))
 
 
 def mac(key: bytes, signed: bytes) -> bytes:

@@ -3,25 +3,23 @@
 from __future__ import annotations
 
 import socket
-import struct
 import time
-import zlib
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from recorder.info import describe
-from recorder.reader import raw_frames
-from recorder.wire import HEADER, Frame, decode, encode
+from recorder.ingest import REJECTED_KEEP_BYTES
+from recorder.log_format import TOPIC_REJECTED
+from recorder.reader import decode_topics, raw_frames
+from recorder.salvage import salvage
+from recorder.wire import HEADER, MAX_FRAME, Frame, decode, encode, sealed
 from tests.recorder.helpers import RecorderProcess
 
-EXAMPLES = 250
-PER_EXAMPLE = 40  # 10,000 malformed frames in all
-
-
-def resealed(body: bytes) -> bytes:
-    return body + struct.pack("<I", zlib.crc32(body))
+EXAMPLES = 500
+PER_EXAMPLE = 200  # 100,000 malformed frames in all
+HUGE = 65_000  # near the largest UDP datagram
 
 
 valid = st.builds(lambda s, q, t, a, b: encode(s, q, t, (a, b)), st.integers(1, 4), st.integers(0, 2**32 - 1),
@@ -31,9 +29,10 @@ malformed = st.one_of(
     st.tuples(valid, st.integers(0, 37), st.integers(1, 255)).map(lambda v: v[0][: v[1]] + bytes([v[0][v[1]] ^ v[2]]) + v[0][v[1] + 1 :]),
     st.tuples(valid, st.integers(0, 39)).map(lambda v: v[0][: v[1]]),
     st.tuples(valid, st.binary(min_size=1, max_size=200)).map(lambda v: v[0] + v[1]),
-    st.tuples(valid, st.integers(2, 255)).map(lambda v: resealed(v[0][:2] + bytes([v[1]]) + v[0][3:-4])),
-    st.tuples(valid, st.integers(8, 255)).map(lambda v: resealed(v[0][:3] + bytes([v[1]]) + v[0][4:-4])),
-    st.tuples(st.integers(0, 65535), st.binary(max_size=80)).map(lambda v: resealed(HEADER.pack(b"CQ", 1, 1, 0, 0, v[0]) + v[1])),
+    st.tuples(valid, st.integers(2, 255)).map(lambda v: sealed(v[0][:2] + bytes([v[1]]) + v[0][3:-4])),
+    st.tuples(valid, st.integers(8, 255)).map(lambda v: sealed(v[0][:3] + bytes([v[1]]) + v[0][4:-4])),
+    st.tuples(st.integers(0, 65535), st.binary(max_size=80)).map(lambda v: sealed(HEADER.pack(b"CQ", 1, 1, 0, 0, v[0]) + v[1])),
+    st.tuples(valid, st.sampled_from([MAX_FRAME + 1, 1_000, 9_000, HUGE])).map(lambda v: v[0] + bytes(v[1] - len(v[0]))),
 ).filter(lambda data: not isinstance(decode(data), Frame))  # malformed: what the decoder must refuse
 
 
@@ -74,3 +73,5 @@ def test_good_frames_recorded_and_the_rest_counted(flood):
     assert sorted(f.sequence for f in kept if isinstance(f, Frame)) == list(range(flood.good))
     rejected = describe(paths[0])["end"]["summary"]["rejected"]
     assert sum(rejected.values()) == flood.bad
+    kept = decode_topics(salvage(paths[0]), (TOPIC_REJECTED,))[TOPIC_REJECTED]
+    assert len(kept) == flood.bad and max(len(m.data) for m in kept) == REJECTED_KEEP_BYTES  # huge ones cut, none lost

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from recorder.wire import HEADER, MAX_FRAME, SOURCES, Frame, Reason, Rejection, StreamDecoder, decode, encode
+from recorder.wire import HEADER, MAX_FRAME, SOURCES, Frame, Reason, Rejection, StreamDecoder, decode, encode, sealed
 
 EXAMPLES = [(1, (12345, -678)), (4, (0, 2**40)), (5, (-33_100_000,)), (6, (45_000_000,)), (7, (0.1, -0.2, 0.85))]
 
@@ -20,18 +17,14 @@ def test_round_trip(source_id, values):
     assert frame == Frame(SOURCES[source_id], 7, 1_797_000_000_123_456_789, values)
 
 
-def with_crc(body: bytes) -> bytes:
-    return body + struct.pack("<I", zlib.crc32(body))
-
-
 GOOD = encode(1, 3, 42, (10, 20))
 BAD = {
     Reason.TRUNCATED: GOOD[:-1],
     Reason.OVERSIZED: GOOD + bytes(MAX_FRAME),
-    Reason.BAD_MAGIC: with_crc(b"XX" + GOOD[2:-4]),
-    Reason.UNKNOWN_VERSION: with_crc(GOOD[:2] + bytes([3]) + GOOD[3:-4]),
-    Reason.UNKNOWN_SOURCE: with_crc(GOOD[:3] + bytes([99]) + GOOD[4:-4]),
-    Reason.BAD_LENGTH: with_crc(HEADER.pack(b"CQ", 1, 5, 0, 0, 8) + bytes(8)),
+    Reason.BAD_MAGIC: sealed(b"XX" + GOOD[2:-4]),
+    Reason.UNKNOWN_VERSION: sealed(GOOD[:2] + bytes([3]) + GOOD[3:-4]),
+    Reason.UNKNOWN_SOURCE: sealed(GOOD[:3] + bytes([99]) + GOOD[4:-4]),
+    Reason.BAD_LENGTH: sealed(HEADER.pack(b"CQ", 1, 5, 0, 0, 8) + bytes(8)),
     Reason.BAD_CRC: GOOD[:-1] + bytes([GOOD[-1] ^ 1]),
 }
 
@@ -43,7 +36,7 @@ def test_each_malformed_frame_is_rejected_with_its_reason(reason):
 
 
 def test_a_lying_length_field_is_rejected():
-    lying = with_crc(HEADER.pack(b"CQ", 1, 1, 0, 0, 60000) + bytes(16))
+    lying = sealed(HEADER.pack(b"CQ", 1, 1, 0, 0, 60000) + bytes(16))
     assert decode(lying).reason in (Reason.OVERSIZED, Reason.BAD_LENGTH)
 
 

@@ -1,0 +1,78 @@
+"""A flood from a second process at several times the rated load: the recorder keeps running
+with bounded memory, every good frame it can receive is recorded, and it counts what it could not."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+from bench.recorder_bench import rss_kb
+from recorder.info import describe
+from recorder.reader import raw_frames
+from recorder.wire import Frame, decode, encode
+from tests.conftest import ROOT
+from tests.recorder.helpers import RecorderProcess
+
+RATED_FRAMES_PER_S = 20 * 440  # twenty times one robot at the default rates (docs/reliability.md)
+FLOOD_S = 4.0
+GOOD_HZ = 100
+MEMORY_GROWTH_BOUND_MB = 64  # one 4 MB chunk in the making, the socket buffer and the bookkeeping windows, with room
+
+
+def good_stream(address: tuple[str, int], transport: str, source_id: int, seconds: float) -> int:
+    """Frames of one genuine source at GOOD_HZ for `seconds`; returns how many were sent."""
+    if transport == "tcp":
+        sock = socket.create_connection(address, timeout=10)
+        emit = sock.sendall
+    else:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        emit = lambda data: sock.sendto(data, address)  # noqa: E731
+    count = int(seconds * GOOD_HZ)
+    values = (0.1, 0.2, 0.3) if source_id == 7 else (33_000_000,)
+    for k in range(count):
+        emit(encode(source_id, k, time.time_ns(), values))
+        time.sleep(1 / GOOD_HZ)
+    sock.close()
+    return count
+
+
+def test_a_flood_from_a_second_process_does_not_stop_the_recorder_or_the_good_sources(tmp_path):
+    recorder = RecorderProcess(tmp_path)
+    host, port = recorder.addresses["udp"]
+    baseline_kb = rss_kb(recorder.process.pid)
+    flooder = subprocess.Popen([sys.executable, "-m", "tests.recorder.flooder", host, str(port), str(FLOOD_S)],
+                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    sent = {}
+    senders = [threading.Thread(target=lambda t=t, s=s: sent.__setitem__(s, good_stream(recorder.addresses[t], t, s, FLOOD_S + 1)))
+               for t, s in (("tcp", 7), ("udp", 5))]
+    for sender in senders:
+        sender.start()
+    peak_kb = baseline_kb
+    while flooder.poll() is None:
+        peak_kb = max(peak_kb, rss_kb(recorder.process.pid))
+        assert recorder.process.poll() is None, "the recorder stopped under the flood"
+        time.sleep(0.1)
+    flood = json.loads(flooder.stdout.read())
+    for sender in senders:
+        sender.join(timeout=30)
+    time.sleep(0.5)
+    paths, stderr = recorder.stop()
+
+    assert flood["rate"] >= 3 * RATED_FRAMES_PER_S, flood
+    assert (peak_kb - baseline_kb) / 1024 < MEMORY_GROWTH_BOUND_MB
+    kept = [d for d in (decode(b) for _, b in raw_frames(paths[0])) if isinstance(d, Frame)]
+    tracker = sorted(f.sequence for f in kept if f.source.id == 7)
+    assert tracker == list(range(sent[7]))  # TCP: the flood on UDP cannot starve it
+    counts = describe(paths[0])["end"]["summary"]
+    inclinometer = counts["sources"]["inclinometer_alpha"]
+    assert inclinometer["received"] + inclinometer["lost"] == sent[5]  # UDP: what the kernel dropped is counted as lost
+    assert inclinometer["received"] > 0
+    rejected = counts["rejected"]
+    assert {"bad_magic", "bad_crc", "oversized", "bad_length", "unknown_source", "truncated"} <= set(rejected)
+    assert "rejected:" in stderr
+    print(f"flood {flood['rate']:,.0f} datagrams/s; memory +{(peak_kb - baseline_kb) / 1024:.1f} MB; "
+          f"inclinometer {inclinometer['received']}/{sent[5]} received; rejected {sum(rejected.values()):,}")
