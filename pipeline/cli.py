@@ -92,6 +92,9 @@ def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, m
             console.print(f"skipped {entry['path']}: {entry['skipped']}")
         elif entry.get("damaged"):
             console.print(f"[yellow]warning[/yellow]: {entry['path']} was not closed properly; its intact part was used")
+        if entry.get("backwards"):
+            console.print(f"[yellow]warning[/yellow]: {entry['path']}: time goes backwards; {entry['backwards']} measurements "
+                          "stamped more than 1 s before ones already logged were left out")
     _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
     console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")

@@ -51,7 +51,8 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
         raise SourceError(f"{path}: recorded with robot config {str(logged_hash)[:12]}..., the recipe's robot is "
                           f"{robot.content_hash[:12]}... (--recalibrate converts the log with the recipe's calibration)")
     lineage = {"kind": "log", "path": str(path), "sha256": file_sha256(path), "damaged": damaged,
-               "recalibrated_from": logged_hash if converted else None}
+               "recalibrated_from": logged_hash if converted else None,
+               "backwards": sum(count for count, _ in streams.backwards.values())}
     if not streams.has_reference:
         return Samples(*_empty(), {**lineage, "skipped": "no reference pose in the log"})
     q10, valid = synchronise(streams, streams.reference_times, max_gap_s)

@@ -4,7 +4,7 @@ arrays, and their synchronisation onto a common timeline without inventing sampl
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +12,8 @@ from mcap_ros2.decoder import DecoderFactory
 
 from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, stamp_ns
 from recorder.salvage import Salvage, salvage
+
+BACKWARDS_TOLERANCE_NS = 1_000_000_000  # as the recorder's clock-jump threshold: less is reordering
 
 
 class DamagedLogWarning(UserWarning):
@@ -30,6 +32,7 @@ class LogStreams:
     reference_times: np.ndarray
     reference_poses: np.ndarray
     damaged: bool
+    backwards: dict[str, tuple[int, float]] = field(default_factory=dict)  # stream: (left out, largest step back s)
 
     @property
     def has_reference(self) -> bool:
@@ -57,9 +60,28 @@ def read_log(path: str | Path) -> LogStreams:
                          for m in reference]).reshape(-1, 3)
     run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), {})
     robot_yaml = next((a.data for a in found.attachments if a.name == ATTACHMENT_ROBOT), b"")
-    order = np.argsort(ref_t, kind="stable")
-    return LogStreams(path, dict(run), robot_yaml, {name: _sorted(t, v) for name, (t, v) in joints.items()},
-                      ref_t[order], ref_pose[order], not found.complete)
+    backwards = {}
+    streams = {}
+    for name, (t, v) in [*joints.items(), ("reference", (ref_t, ref_pose))]:
+        t = np.array(t, dtype=np.int64)
+        keep, step = forward_in_time(t)
+        if not keep.all():
+            backwards[name] = (int((~keep).sum()), step)
+        streams[name] = _sorted(t[keep], np.asarray(v, dtype=float)[keep])
+    ref_t, ref_pose = streams.pop("reference")
+    return LogStreams(path, dict(run), robot_yaml, streams, ref_t, ref_pose.reshape(-1, 3), not found.complete, backwards)
+
+
+def forward_in_time(t_ns: np.ndarray, tolerance_ns: int = BACKWARDS_TOLERANCE_NS) -> tuple[np.ndarray, float]:
+    """Which stamps (in log order) are not more than `tolerance_ns` before one already seen,
+    and the largest step back in seconds when some are not. Small steps back are the network reordering frames
+    and are kept; large ones are a clock that went back, whose samples would interleave two
+    stretches of motion, so they are left out."""
+    if not len(t_ns):
+        return np.ones(0, dtype=bool), 0.0
+    behind = np.maximum.accumulate(t_ns) - t_ns
+    keep = behind <= tolerance_ns
+    return keep, float(behind.max()) / 1e9 if not keep.all() else 0.0
 
 
 def read_log_noting_damage(path: str | Path) -> tuple[LogStreams, list[str]]:
@@ -90,8 +112,7 @@ def decode_topics(found: Salvage, topics: tuple[str, ...]) -> dict[str, list]:
     return out
 
 
-def _sorted(t: list[int], v: list[float]) -> tuple[np.ndarray, np.ndarray]:
-    t, v = np.array(t, dtype=np.int64), np.array(v, dtype=float)
+def _sorted(t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(t, kind="stable")
     return t[order], v[order]
 

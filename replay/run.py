@@ -60,6 +60,9 @@ def stream_faults(streams: LogStreams) -> list[str]:
         bad = int(np.sum(~np.isfinite(values)))
         if bad:
             notes.append(f"{bad} non-finite values of {name}: the samples that use them are reported as invalid input")
+    for name, (count, step) in streams.backwards.items():
+        notes.append(f"time goes backwards in {name}: {count} samples stamped up to {step:.3f} s before ones already "
+                     "logged are left out (a source clock set back); the rest is replayed in time order")
     bad_reference = int(np.sum(~np.all(np.isfinite(streams.reference_poses), axis=1)))
     if bad_reference:
         notes.append(f"{bad_reference} non-finite reference poses: those samples are left out of the error statistics")

@@ -193,9 +193,14 @@ def test_untrusted_poses_are_never_filled_in(tracked):
     assert set(samples["verdict"]) <= {v.name.lower() for v in Verdict}
 
 
-def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", nan_reference: int = 0) -> Path:
+BACKWARDS = range(20, 30)  # samples whose source clock was set back 2.5 s, then put right
+
+
+def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", bad: float = float("nan"), nan_reference: int = 0,
+                backwards: bool = False) -> Path:
     """A log written directly with the log format: the published trajectory at the nominal
-    configuration, 10 Hz, with one joint stream missing, NaNs in one, or NaN reference poses."""
+    configuration, 10 Hz, with one joint stream missing, NaNs (or `bad`) in one, NaN reference
+    poses, or stamps that go 2.5 s back in time for the samples in BACKWARDS."""
     from kinematics.paper import published_trajectory
     from recorder.log_format import JOINT_NAMES, TOPIC_JOINTS, pose_message, stamp
     from recorder.mcap_log import LogWriter, run_metadata
@@ -206,9 +211,9 @@ def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", n
     start = 1_800_000_000_000_000_000
     writer = LogWriter(path, PAPER_YAML.read_bytes(), run_metadata(robot_config_hash=robot.content_hash), start)
     for k, (row, pose) in enumerate(zip(q, poses)):
-        t = start + k * 100_000_000
+        t = start + k * 100_000_000 - (2_500_000_000 if backwards and k in BACKWARDS else 0)
         names = [n for n in JOINT_NAMES if n != drop]
-        values = [float("nan") if n == nan_in and k % 4 == 1 else float(row[JOINT_NAMES.index(n)]) for n in names]
+        values = [bad if n == nan_in and k % 4 == 1 else float(row[JOINT_NAMES.index(n)]) for n in names]
         writer.write(TOPIC_JOINTS, {"header": {"stamp": stamp(t), "frame_id": "test"}, "name": names, "position": values,
                                     "velocity": [], "effort": []}, t, t)
         reference = np.full(3, np.nan) if k < nan_reference else pose
@@ -220,7 +225,9 @@ def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", n
 @pytest.mark.parametrize("fault, expected", [
     ({"drop": "alpha"}, "no measurements of alpha"),
     ({"nan_in": "l2"}, "non-finite values of l2"),
+    ({"nan_in": "beta", "bad": float("inf")}, "non-finite values of beta"),
     ({"nan_reference": 5}, "5 non-finite reference poses"),
+    ({"backwards": True}, f"time goes backwards in l1: {len(BACKWARDS)} samples stamped up to 2.400 s before"),
 ])
 def test_faulty_logs_are_reported_and_the_rest_replayed(model, tmp_path, fault, expected):
     robot = Robot.from_yaml(PAPER_YAML)
@@ -236,5 +243,9 @@ def test_faulty_logs_are_reported_and_the_rest_replayed(model, tmp_path, fault, 
         assert invalid.all()
     elif "nan_in" in fault:
         assert 0 < invalid.sum() < len(samples) and (samples.loc[~invalid, "verdict"] == "converged").all()
+    elif "backwards" in fault:
+        assert len(samples) == 40 - len(BACKWARDS) and (samples["verdict"] == "converged").all()
+        assert np.all(np.diff(samples["time_ns"]) > 0)
+        assert f"time goes backwards in reference: {len(BACKWARDS)} samples" in done.stderr.replace("\n", " ")
     else:
         assert summary["cascade"] is not None and np.isfinite(summary["cascade"]["x"]["error_max"])
