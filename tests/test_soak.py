@@ -1,0 +1,30 @@
+"""One minute of the soak (bench/soak.py; `make soak` runs the hour): a field run at twenty times
+the field rate is recorded with nothing lost and flat recorder memory, then replayed and built
+into a dataset, every tracker sample accounted for."""
+
+from __future__ import annotations
+
+from bench.soak import FIELD_SCALE, MINUTE_S, soak
+from recorder.simulate import DEFAULT_RATES
+from recorder.wire import Kind
+
+LEAK_BOUND_MB = 20.0  # 40 bytes kept per frame would show as 21 MB in this minute (528,000 frames)
+
+
+def test_a_minute_at_twenty_times_the_field_rate(trained, tmp_path):
+    report = soak(1.0, tmp_path, trained["registry"], trained["version"])
+
+    field_rate = sum(rate * (4 if kind is Kind.ANCHOR else 2 if kind is Kind.INCLINOMETER else 1)
+                     for kind, rate in DEFAULT_RATES.items())
+    assert report.frames_per_s == FIELD_SCALE * field_rate
+    assert report.sent == int(MINUTE_S * report.frames_per_s)
+    assert (report.recorded, report.lost, report.rejected) == (report.sent, 0, 0)
+    assert report.recorder_growth_mb < LEAK_BOUND_MB, report.recorder_rss_mb
+
+    tracker_frames = int(MINUTE_S * DEFAULT_RATES[Kind.TRACKER] * FIELD_SCALE)
+    assert sum(r["samples"] for r in report.replays) == tracker_frames
+    # A sample whose encoder readings do not bracket it in time (at most one per file edge) is
+    # reported as invalid input; every other one converges on the published trajectory.
+    edges = 2 * len(report.replays)
+    assert sum(r["converged"] for r in report.replays) >= tracker_frames - edges
+    assert tracker_frames - edges <= report.build["samples"] <= tracker_frames
