@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from pipeline.recipe import SPLITS, Recipe
 from pipeline.sources import Samples, field_samples, paper_text_samples, to_paper_text
 from pipeline.synthetic import assign_splits, generate
-from pipeline.table import merge_statistics, rows, write_shard
+from pipeline.table import file_sha256, merge_statistics, rows, write_shard
 
 FORMAT = "cablesquad-dataset/1"
 MARKER = ".cablesquad-store"
@@ -142,15 +142,20 @@ class Store:
     def manifest(self, prefix: str) -> dict:
         path = self.resolve(prefix) / "manifest.json"
         try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
+            manifest = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise StoreError(f"{path}: not a valid manifest ({exc})") from None
+        if not isinstance(manifest, dict):
+            raise StoreError(f"{path}: not a valid manifest (expected a JSON object)")
+        return manifest
 
     def table(self, prefix: str, split: str | None = None) -> pa.Table:
         """All shards of a version as one table (optionally one split)."""
         folder = self.resolve(prefix)
-        tables = [pq.read_table(folder / shard["file"]) for shard in self.manifest(prefix)["shards"]]
-        table = pa.concat_tables(tables)
+        shards = self.manifest(prefix).get("shards")
+        if not isinstance(shards, list) or not shards:
+            raise StoreError(f"{folder / 'manifest.json'}: no list of shards")
+        table = pa.concat_tables([pq.read_table(shard_path(folder, shard)) for shard in shards])
         if split is not None:
             table = table.filter(pc.equal(table.column("split"), split))
         return table
@@ -175,6 +180,21 @@ class Store:
             raise StoreError(f"unknown export format {fmt!r}; expected paper-txt, csv or parquet")
         os.rename(partial, out)
         return table.num_rows
+
+
+def shard_path(folder: Path, entry: object) -> Path:
+    """The file of a manifest's shard entry, refused unless it is a Parquet file directly in
+    the version folder whose bytes still match the manifest's hash (a tampered or hostile
+    manifest cannot make the store read anything else)."""
+    name = entry.get("file") if isinstance(entry, dict) else None
+    if not (isinstance(name, str) and name.endswith(".parquet") and Path(name).name == name and not name.startswith(".")):
+        raise StoreError(f"{folder / 'manifest.json'}: shard {name!r} is not a Parquet file name in the version folder")
+    path = folder / name
+    if not path.is_file():
+        raise StoreError(f"{path}: shard missing")
+    if file_sha256(path) != entry.get("sha256"):
+        raise StoreError(f"{path}: shard does not match its hash in the manifest (changed since it was built)")
+    return path
 
 
 def _group_splits(sizes: list[int], fractions, rng: np.random.Generator) -> list[str]:
