@@ -180,3 +180,13 @@ def test_runs_split_by_size(tmp_path, robot):
     assert sum(len(raw_frames(p)) for p in paths) == len(frames)
     # A file is closed at the first flush past the size, so none is far beyond it.
     assert all(p.stat().st_size < 0.02e6 + 64e3 for p in paths[:-1])
+
+
+def test_the_recorder_listens_on_loopback_unless_told_otherwise(tmp_path):
+    """The banner reports the bound socket's own address (getsockname), so this is where it listens."""
+    default = RecorderProcess(tmp_path / "default")
+    assert {host for host, _ in default.addresses.values()} == {"127.0.0.1"} and set(default.addresses) == {"udp", "tcp"}
+    default.stop()
+    everywhere = RecorderProcess(tmp_path / "any", "--bind", "0.0.0.0")
+    assert {host for host, _ in everywhere.addresses.values()} == {"0.0.0.0"}
+    everywhere.stop()
