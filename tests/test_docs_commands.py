@@ -1,6 +1,5 @@
 """Every command line in the README, docs/ and deploy/ names a real subcommand and real options,
-so the documentation cannot drift from the code (the journeys themselves run in the CLI tests
-and `make demo`)."""
+so the documentation cannot drift from the code (tests/test_docs_journeys.py runs them)."""
 
 from __future__ import annotations
 

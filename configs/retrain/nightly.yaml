@@ -1,7 +1,7 @@
 # The nightly retraining job (`training retrain`; deploy/ has the systemd units and a cron line).
 # Paths are relative to this file.
 name: nightly
-logs: ../../logs/field          # folder the recorder writes field runs into; searched recursively for *.mcap
+logs: ../../logs                # where `recorder record --out logs` writes field runs; searched recursively for *.mcap
 recipe: ../dataset/paper.yaml   # synthetic part of every new dataset; all logs of the folder are mixed in
 train: ../train/default.yaml
 robot: ../robot/paper-table3.yaml
