@@ -178,11 +178,11 @@ def soak(minutes: float, folder: Path, registry: Path, model: str = "champion") 
 def model_for_soak(folder: Path) -> Path:
     """A registry holding the demo model (`configs/train/demo.yaml` on the demo recipe's synthetic data)."""
     store, registry = folder / "train-store", folder / "models"
-    made = subprocess.run([str(BIN / "pipeline"), "build-dataset", str(ROOT / "configs/dataset/demo.yaml"), "--store", str(store)],
-                          capture_output=True, text=True, check=True)
-    subprocess.run([str(BIN / "training"), "fit", "--dataset", made.stdout.split()[-1], "--config",
-                    str(ROOT / "configs/train/demo.yaml"), "--store", str(store), "--registry", str(registry),
-                    "--logs", str(folder / "train-logs"), "--no-progress", "--promote"], capture_output=True, text=True, check=True)
+    build = [str(BIN / "pipeline"), "build-dataset", str(ROOT / "configs/dataset/demo.yaml"), "--store", str(store)]
+    made = subprocess.run(build, capture_output=True, text=True, check=True)
+    fit = [str(BIN / "training"), "fit", "--dataset", made.stdout.split()[-1], "--config", str(ROOT / "configs/train/demo.yaml"),
+           "--store", str(store), "--registry", str(registry), "--logs", str(folder / "train-logs"), "--no-progress", "--promote"]
+    subprocess.run(fit, capture_output=True, text=True, check=True)
     return registry
 
 

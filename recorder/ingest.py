@@ -8,7 +8,16 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from recorder.calibration import Calibration
-from recorder.log_format import TOPIC_DIAGNOSTICS, TOPIC_EVENTS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, pose_message, stamp
+from recorder.log_format import (
+    TOPIC_DIAGNOSTICS,
+    TOPIC_EVENTS,
+    TOPIC_JOINTS,
+    TOPIC_RAW,
+    TOPIC_REFERENCE,
+    TOPIC_REJECTED,
+    pose_message,
+    stamp,
+)
 from recorder.wire import SOURCES, Frame, Kind, Rejection, Source, decode
 
 SEQUENCE_WINDOW = 4096
@@ -166,7 +175,8 @@ class Ingest:
         jump = stats.observe_clock(receive_ns, frame.source_time_ns)
         if jump is not None:
             events.append(event(receive_ns, frame.source.name, "clock_jump",
-                                f"source clock jumped {jump / 1e9:+.3f} s; stamps follow the receive clock from sequence {frame.sequence}",
+                                f"source clock jumped {jump / 1e9:+.3f} s; stamps follow the receive clock "
+                                f"from sequence {frame.sequence}",
                                 jump_s=f"{jump / 1e9:+.3f}", sequence=str(frame.sequence)))
         return events
 

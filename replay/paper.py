@@ -9,9 +9,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-from kinematics.cascade import CascadeEstimator
 
 from kinematics.accuracy import AXES, UNITS, axis_errors
+from kinematics.cascade import CascadeEstimator
 from kinematics.fk import Verdict
 from kinematics.paper import published_trajectory
 from pipeline.arrays import Arrays

@@ -37,7 +37,7 @@ from tests.training.helpers import SMALL_TRAIN
 
 BIN = Path(sys.executable).parent
 NOT_RUN = {
-    "replay run LOG --model 3f2a9c --baseline --spawn": "opens a viewer window; the recording is read back in tests/replay/test_view.py",
+    "replay run LOG --model 3f2a9c --baseline --spawn": "opens a viewer window; tests/replay/test_view.py reads recordings back",
     "replay run LOG --serve": "serves until Ctrl-C; tests/replay/test_view.py serves a recording and connects to it",
     "training fit --dataset <id> --devices 2 --strategy ddp": "two DDP processes: tests/training/test_fit.py runs them",
     "training fit --dataset <id> --devices 4 --num-nodes 2 --strategy ddp": "needs two machines",

@@ -63,7 +63,10 @@ def test_ids_with_paths_in_them_are_refused(copies, tmp_path):
     assert tree(tmp_path) == before
 
 
-@pytest.mark.parametrize("shard", ["../../outside.parquet", "{outside}/outside.parquet", ".hidden.parquet", "x/../../outside.parquet", 7])
+HOSTILE_SHARDS = ["../../outside.parquet", "{outside}/outside.parquet", ".hidden.parquet", "x/../../outside.parquet", 7]
+
+
+@pytest.mark.parametrize("shard", HOSTILE_SHARDS)
 def test_a_manifest_pointing_outside_its_folder_is_refused(copies, shard, tmp_path):
     manifest_path = copies["folder"] / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
@@ -79,8 +82,9 @@ def test_a_shard_changed_after_the_build_is_refused_by_its_hash(copies, tmp_path
     manifest = json.loads((copies["folder"] / "manifest.json").read_text())
     shard = copies["folder"] / manifest["shards"][0]["file"]
     pq.write_table(pq.read_table(shard).slice(1), shard)  # one sample quietly removed
-    refused(cli("pipeline", "export", copies["dataset"], "--format", "csv", "--out", tmp_path / "x.csv", "--store", copies["store"]),
-            "does not match its hash")
+    out = tmp_path / "x.csv"
+    export = cli("pipeline", "export", copies["dataset"], "--format", "csv", "--out", out, "--store", copies["store"])
+    refused(export, "does not match its hash")
 
 
 def test_aliases_and_cards_naming_paths_are_not_followed(copies):

@@ -28,7 +28,8 @@ def datagrams(rng: np.random.Generator) -> tuple[list[bytes], int]:
         frame = bytearray(encode(1 + k % 4, k, k, (k, -k)))
         frame[int(rng.integers(0, len(frame)))] ^= int(rng.integers(1, 256))
         flipped.append(bytes(frame))
-    lying = [sealed(HEADER.pack(b"CQ", 1, 1 + k % 4, k, k, int(n)) + rng.bytes(16)) for k, n in enumerate(rng.integers(17, 65536, 400))]
+    lengths = rng.integers(17, 65536, 400)
+    lying = [sealed(HEADER.pack(b"CQ", 1, 1 + k % 4, k, k, int(n)) + rng.bytes(16)) for k, n in enumerate(lengths)]
     wrong_size = [sealed(HEADER.pack(b"CQ", 1, 1 + k % 4, k, k, 8) + rng.bytes(8)) for k in range(100)]
     unknown = [sealed(HEADER.pack(b"CQ", 1, int(s), 0, 0, 16) + bytes(16)) for s in rng.integers(8, 256, 100)]
     huge = [rng.bytes(HUGE_BYTES) for _ in range(4)]

@@ -51,7 +51,7 @@ def test_kill_9_at_twenty_random_moments_then_recover_keeps_everything_older_tha
         # Send offsets are relative to the sender's start, which follows `started` by a few ms at most.
         old = [decode(f.frame) for f in frames if f.send_s < killed - LOSS_BOUND_S - 0.1]
         missing = [(f.source.name, f.sequence) for f in old if (f.source.id, f.sequence) not in kept]
-        assert not missing, f"kill {attempt} at {moment:.2f} s lost {len(missing)} frames older than {LOSS_BOUND_S} s, e.g. {missing[:5]}"
+        assert not missing, f"kill {attempt} at {moment:.2f} s lost {len(missing)} frames older than 1 s, e.g. {missing[:5]}"
 
 
 def test_a_chunk_cut_short_gives_back_its_complete_blocks(tmp_path):

@@ -47,8 +47,11 @@ def test_a_flood_from_a_second_process_does_not_stop_the_recorder_or_the_good_so
     flooder = subprocess.Popen([sys.executable, "-m", "tests.recorder.flooder", host, str(port), str(FLOOD_S)],
                                cwd=ROOT, stdout=subprocess.PIPE, text=True)
     sent = {}
-    senders = [threading.Thread(target=lambda t=t, s=s: sent.__setitem__(s, good_stream(recorder.addresses[t], t, s, FLOOD_S + 1)))
-               for t, s in (("tcp", 7), ("udp", 5))]
+
+    def genuine(transport: str, source_id: int) -> None:
+        sent[source_id] = good_stream(recorder.addresses[transport], transport, source_id, FLOOD_S + 1)
+
+    senders = [threading.Thread(target=genuine, args=pair) for pair in (("tcp", 7), ("udp", 5))]
     for sender in senders:
         sender.start()
     peak_kb = baseline_kb

@@ -7,7 +7,7 @@ import pytest
 from kinematics.robot_config import load_robot_config
 from recorder.calibration import Calibration
 from recorder.ingest import CLOCK_JUMP_NS, SEQUENCE_WINDOW, SILENCE_NS, Ingest, SourceStats
-from recorder.log_format import TOPIC_EVENTS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED, stamp_ns
+from recorder.log_format import TOPIC_EVENTS, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, TOPIC_REJECTED
 from recorder.wire import encode
 from tests.conftest import PAPER_YAML
 
