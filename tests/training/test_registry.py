@@ -12,6 +12,7 @@ import yaml
 
 from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
+from pipeline.table import file_sha256
 from tests.conftest import PAPER_YAML
 from tests.pipeline.conftest import write_recipe
 from tests.training.helpers import training, write_train_config
@@ -112,6 +113,10 @@ def test_nan_in_data_is_refused(small_store, tmp_path):
     x = table.column("x").to_numpy().copy()
     x[3] = np.nan
     pq.write_table(table.set_column(table.schema.get_field_index("x"), "x", [x]), shard)
+    manifest_path = shard.parent / "manifest.json"  # vouched for by its manifest, as a buggy writer would
+    manifest = json.loads(manifest_path.read_text())
+    next(entry for entry in manifest["shards"] if entry["file"] == shard.name)["sha256"] = file_sha256(shard)
+    manifest_path.write_text(json.dumps(manifest))
     _refused(_fit(tmp_path / "store", dataset, tmp_path), "non-finite", "'x'")
     assert not (tmp_path / "models").exists()
 
