@@ -19,10 +19,7 @@ from kinematics.yamlconfig import ConfigError
 from pipeline.arrays import DataError, split_for_robot, text_arrays
 from pipeline.store import Store, StoreError
 from training.config import load_train_config
-from training.fit import fit as run_fit
 from training.registry import RegistryBusy, WritableRegistry
-from training.retrain import load_retrain_config
-from training.retrain import retrain as run_retrain
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = ROOT / "configs" / "train" / "default.yaml"
@@ -71,6 +68,8 @@ def main() -> None:
 def fit(dataset, config_path, max_epochs, max_minutes, devices, num_nodes, strategy, logger, log_dir, fine_tune, promote,
         no_progress, robot_path, store_dir, registry_dir) -> None:
     """Train the pose network on DATASET, export the artifact, register it and print its version."""
+    from training.fit import fit as run_fit  # torch and Lightning load for the commands that train only
+
     config = load_train_config(config_path).with_trainer(max_epochs=max_epochs, max_minutes=max_minutes, devices=devices,
                                                          num_nodes=num_nodes, strategy=strategy, logger=logger)
     registry = WritableRegistry(registry_dir)
@@ -179,6 +178,9 @@ def retrain(config_path, log_dir, progress, store_dir, registry_dir) -> None:
 
     Exits 0 with one line when there is nothing new, 0 after a run (promoted or not; the
     report says which), 1 on an error or while another run holds the registry."""
+    from training.retrain import load_retrain_config  # torch and Lightning, as in `fit`
+    from training.retrain import retrain as run_retrain
+
     outcome = run_retrain(load_retrain_config(config_path), store_dir, registry_dir, progress=progress, log_dir=log_dir)
     click.echo(outcome.message)
     for path in outcome.paths:
