@@ -7,6 +7,7 @@ build leaves nothing that looks like a version, and two builds at once cannot mi
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -66,8 +67,11 @@ class Store:
         """Build a version; returns its manifest and whether it is new (False: the same inputs
         were built before and the existing version stands)."""
         self._ensure()
+        self._remove_abandoned_builds()
         robot = recipe.robot()
         staging = self.root / f".building-{uuid.uuid4().hex}"
+        owner = open(staging.with_name(staging.name + ".lock"), "w")
+        fcntl.flock(owner, fcntl.LOCK_EX)  # held while this build lives; the kernel lets go if it is killed
         staging.mkdir()
         try:
             shards = generate(recipe, staging, options.workers, progress) if options.synthetic else []
@@ -99,6 +103,24 @@ class Store:
         finally:
             if staging.exists():
                 shutil.rmtree(staging)
+            Path(owner.name).unlink(missing_ok=True)
+            owner.close()
+
+    def _remove_abandoned_builds(self) -> None:
+        """Staging folders of builds that were killed (their lock is free), so a crash leaves
+        nothing behind for long; builds running beside this one hold theirs and are left alone."""
+        for lock_path in self.root.glob(".building-*.lock"):
+            try:
+                lock = open(lock_path)
+            except FileNotFoundError:
+                continue  # that build just finished
+            with lock:
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    continue
+                shutil.rmtree(lock_path.with_suffix(""), ignore_errors=True)
+                lock_path.unlink(missing_ok=True)
 
     def _field_shards(self, recipe: Recipe, field: list[Samples], options: BuildOptions, staging: Path) -> list[dict]:
         """One shard per log; each log (one field run) lands whole in one split."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -141,3 +142,23 @@ def test_two_builds_at_once_give_one_valid_version(tmp_path):
     assert [p.name for p in folders] == list(ids)
     manifest = json.loads((folders[0] / "manifest.json").read_text())
     assert sum(pq.read_metadata(folders[0] / s["file"]).num_rows for s in manifest["shards"]) == manifest["rows"]
+
+
+def test_a_build_killed_halfway_leaves_the_store_as_it_was(tmp_path):
+    """kill -9 during synthetic generation: the versions already there are untouched and still
+    verify, no new one appears, and the next build clears what the killed one left."""
+    store = tmp_path / "s"
+    first = Store(store).build(load_recipe(write_recipe(tmp_path, "first")), BuildOptions(workers=1))[0]["id"]
+    big = write_recipe(tmp_path, "big", configurations__count=400, poses__per_configuration=200)
+    build = subprocess.Popen([str(BIN / "pipeline"), "build-dataset", str(big), "--store", str(store), "--workers", "1"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not any(store.glob(".building-*/synthetic-*.parquet")) and time.monotonic() < deadline:
+        time.sleep(0.05)  # kill it once it has written part of its data
+    build.kill()
+    build.communicate(timeout=30)
+    assert any(store.glob(".building-*/synthetic-*.parquet")), "the build was not caught halfway"
+    assert [v["id"] for v in Store(store).versions()] == [first]
+    assert Store(store).table(first).num_rows == Store(store).manifest(first)["rows"]  # shards still match their hashes
+    Store(store).build(load_recipe(write_recipe(tmp_path, "again")), BuildOptions(workers=1))
+    assert not list(store.glob(".building-*"))
