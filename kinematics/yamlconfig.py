@@ -94,11 +94,14 @@ class Section:
             raise self.error(key, f"expected one of {', '.join(allowed)}, got {value!r}")
         return value
 
-    def count(self, key: str, *, minimum: int = 1) -> int:
-        """A whole number of at least `minimum`."""
+    def count(self, key: str, *, minimum: int = 1, maximum: int | None = None) -> int:
+        """A whole number of at least `minimum` and, where given, at most `maximum` (a bound
+        that keeps a typo from asking for terabytes)."""
         value = self.number(key)
         if value != int(value) or value < minimum:
             raise self.error(key, f"expected a whole number >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"expected at most {maximum:,}, got {int(value):,}")
         return int(value)
 
     def number(self, key: str, *, positive: bool = False, nonzero: bool = False) -> float:

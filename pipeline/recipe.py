@@ -12,6 +12,10 @@ from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError, Section, load_yaml
 
 SPLITS = ("train", "val", "test")
+MAX_SAMPLES = 50_000_000  # synthetic samples a build may make (about 6 GB of columns); also caps each count
+MAX_CONFIGURATIONS = 1_000_000
+MIN_GRID_STEP_M = 0.001
+MIN_GRID_STEP_DEG = 0.1
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,11 @@ def load_recipe(path: str | Path) -> Recipe:
         raise root.error("seed", f"expected a non-negative integer, got {seed}")
     recipe = Recipe(root.string("name"), robot_path, int(seed), _configurations(root.section("configurations")),
                     _poses(root.section("poses")), _split(root.section("split")))
+    if recipe.configurations.kind == "random" and recipe.poses.kind == "random":
+        total = recipe.configurations.count * recipe.poses.per_configuration
+        if total > MAX_SAMPLES:
+            raise root.error("poses", f"configurations.count x poses.per_configuration is {total:,} samples, "
+                                      f"at most {MAX_SAMPLES:,} fit in one build")
     recipe.robot()
     return recipe
 
@@ -98,7 +107,7 @@ def _configurations(section: Section) -> Configurations:
     u = tuple(section.array("u_offset_m", (2,)).tolist())
     if u[0] > u[1]:
         raise section.error("u_offset_m", f"expected [min, max] with min <= max, got {list(u)}")
-    return Configurations(kind, section.count("count"), u,
+    return Configurations(kind, section.count("count", maximum=MAX_CONFIGURATIONS), u,
                           section.interval("alpha_deg", low=0.0, high=90.0), section.interval("beta_deg", low=0.0, high=90.0))
 
 
@@ -107,11 +116,12 @@ def _poses(section: Section) -> Poses:
     common = {"kind", "min_tension_factor", "min_cable_m"}
     if kind == "grid":
         section.check_keys(common | {"step_m", "step_deg"}, {"limit"})
-        extra = {"step_m": section.number("step_m", positive=True), "step_deg": section.number("step_deg", positive=True),
-                 "limit": section.count("limit") if section.has("limit") else 0}
+        extra = {"step_m": _at_least(section, "step_m", MIN_GRID_STEP_M),
+                 "step_deg": _at_least(section, "step_deg", MIN_GRID_STEP_DEG),
+                 "limit": section.count("limit", maximum=MAX_SAMPLES) if section.has("limit") else 0}
     else:
         section.check_keys(common | {"per_configuration"})
-        extra = {"per_configuration": section.count("per_configuration")}
+        extra = {"per_configuration": section.count("per_configuration", maximum=MAX_SAMPLES)}
     tf = section.number("min_tension_factor")
     if not 0.0 <= tf < 1.0:
         raise section.error("min_tension_factor", f"expected a value in [0, 1), got {tf}")
@@ -119,6 +129,13 @@ def _poses(section: Section) -> Poses:
     if cable < 0:
         raise section.error("min_cable_m", f"expected a non-negative length, got {cable}")
     return Poses(kind, tf, cable, **extra)
+
+
+def _at_least(section: Section, key: str, smallest: float) -> float:
+    value = section.number(key, positive=True)
+    if value < smallest:
+        raise section.error(key, f"expected at least {smallest} (a finer grid holds more poses than a build can), got {value}")
+    return value
 
 
 def _split(section: Section) -> Split:

@@ -13,6 +13,10 @@ NORMALISATIONS = ("standard", "batchnorm")
 LOSSES = ("mse", "half_sse")
 SCHEDULES = ("constant", "onecycle", "cosine")
 LOGGERS = ("csv", "tensorboard", "mlflow", "none")
+MAX_PARAMETERS = 10_000_000  # 57 times the published network (175,171); a control loop needs far less
+MAX_BATCH = 1 << 20
+MAX_EPOCHS = 1_000_000
+MAX_PROCESSES = 1024  # devices per node, and nodes
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,10 @@ def _model(section: Section) -> ModelConfig:
     hidden = section.int_list("hidden")
     if not hidden or min(hidden) < 1 or max(hidden) > 65536:
         raise section.error("hidden", f"expected a non-empty list of widths in 1..65536, got {hidden}")
+    widths = [10, *hidden, 3]
+    parameters = sum((a + 1) * b for a, b in zip(widths, widths[1:]))
+    if parameters > MAX_PARAMETERS:
+        raise section.error("hidden", f"{hidden} makes {parameters:,} parameters, at most {MAX_PARAMETERS:,}")
     return ModelConfig(tuple(hidden), section.choice("activation", ACTIVATIONS),
                        section.choice("normalisation", NORMALISATIONS), section.number("bias_init"))
 
@@ -89,7 +97,7 @@ def _optim(section: Section) -> OptimConfig:
     decay = section.number("weight_decay")
     if decay < 0:
         raise section.error("weight_decay", f"expected a non-negative number, got {decay}")
-    return OptimConfig(section.number("lr", positive=True), decay, section.count("batch_size"),
+    return OptimConfig(section.number("lr", positive=True), decay, section.count("batch_size", maximum=MAX_BATCH),
                        section.choice("loss", LOSSES), section.choice("schedule", SCHEDULES))
 
 
@@ -98,6 +106,7 @@ def _trainer(section: Section) -> TrainerConfig:
     minutes = section.number("max_minutes")
     if minutes < 0:
         raise section.error("max_minutes", f"expected 0 (no cap) or a positive number of minutes, got {minutes}")
-    return TrainerConfig(section.count("max_epochs"), minutes, section.choice("accelerator", ("cpu", "gpu", "auto")),
-                         section.count("devices"), section.count("num_nodes"),
+    return TrainerConfig(section.count("max_epochs", maximum=MAX_EPOCHS), minutes,
+                         section.choice("accelerator", ("cpu", "gpu", "auto")),
+                         section.count("devices", maximum=MAX_PROCESSES), section.count("num_nodes", maximum=MAX_PROCESSES),
                          section.choice("strategy", ("auto", "ddp", "ddp_spawn")), section.choice("logger", LOGGERS))
