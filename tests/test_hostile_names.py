@@ -4,6 +4,7 @@ message, and nothing outside those folders is read or written."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -19,7 +20,9 @@ BIN = Path(sys.executable).parent
 
 
 def cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / args[0]), *map(str, args[1:])], capture_output=True, text=True, timeout=300)
+    """A console command; tables as wide as they need (rich wraps at 80 columns off a terminal)."""
+    return subprocess.run([str(BIN / args[0]), *map(str, args[1:])], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "COLUMNS": "300"})
 
 
 def refused(done: subprocess.CompletedProcess, words: str) -> None:
@@ -112,3 +115,15 @@ def test_a_recipe_named_like_a_path_builds_inside_the_store_only(tmp_path):
     built = cli("pipeline", "build-dataset", path, "--store", store, "--workers", "1")
     assert built.returncode == 0, built.stderr
     assert {p for p in tree(tmp_path) - before if store not in p.parents and p != store} == {tmp_path / "a", tmp_path / "a" / "b"}
+
+
+def test_a_malformed_card_is_listed_as_such_and_the_others_still_are(copies):
+    assert "malformed" not in cli("training", "list", "--registry", copies["registry"]).stdout
+    bad = copies["registry"] / "badcafe"
+    bad.mkdir()
+    (bad / "card.json").write_text(json.dumps({"version": "badcafe", "created": 5, "dataset": "x", "metrics": []}))
+    listed = cli("training", "list", "--registry", copies["registry"])
+    assert listed.returncode == 0 and "Traceback" not in listed.stderr, listed.stderr
+    assert "badcafe" in listed.stdout and "malformed card" in listed.stdout
+    assert copies["version"] in listed.stdout and "%" in listed.stdout  # the good model keeps its accuracy columns
+    refused(cli("training", "show", "badcafe", "--registry", copies["registry"]), "format None is not")

@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Column, Table
 
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
-from kinematics.artifact import ArtifactError
+from kinematics.artifact import ArtifactError, card_field
 from kinematics.cascade import CascadeEstimator, RobotMismatch
 from kinematics.cli_errors import reported
 from kinematics.network import PoseNetwork
@@ -100,10 +100,21 @@ def list_models(registry_dir) -> None:
     aliases = {v: k for k, v in registry.aliases().items()}
     table = Table(Column("version", no_wrap=True, min_width=12), "alias", "created", "dataset", "config", "val R^2", "cascade")
     for card in cards:
-        val = card.get("metrics", {}).get("validation", {})
-        table.add_row(card["version"], aliases.get(card["version"], ""), card["created"][:16], card["dataset"]["id"][:8],
-                      card["config"]["name"], _number(val.get("r2"), ".6f"), f"{val.get('cascade_convergence', 0):.2%}")
+        table.add_row(card["version"], aliases.get(card["version"], ""), *_listing_row(card, registry.root / card["version"]))
     Console().print(table)
+
+
+def _listing_row(card: dict, folder: Path) -> tuple[str, ...]:
+    """created, dataset, config, val R^2, cascade of a card; a malformed card says so in its row."""
+    try:
+        created, dataset = card_field(card, "created", str, folder), card_field(card, "dataset.id", str, folder)
+        config, validation = card_field(card, "config.name", str, folder), card_field(card, "metrics.validation", dict, folder)
+    except ArtifactError as exc:
+        return ("[red]malformed card[/red]", str(exc), "", "", "")
+    r2, convergence = validation.get("r2"), validation.get("cascade_convergence")
+    if not (r2 is None or isinstance(r2, (int, float))) or not isinstance(convergence, (int, float)):
+        return ("[red]malformed card[/red]", f"{folder / 'card.json'}: metrics.validation holds {validation!r}", "", "", "")
+    return created[:16], dataset[:8], config, _number(r2, ".6f"), f"{convergence:.2%}"
 
 
 @main.command()
