@@ -112,7 +112,10 @@ def _print_counts(manifest: dict, out: Console) -> None:
 @store_option
 def list_versions(store_dir) -> None:
     """The dataset versions in the store."""
-    versions = _store(store_dir).versions()
+    problems: list[str] = []
+    versions = _store(store_dir).versions(problems)
+    for problem in problems:
+        console.print(f"[yellow]warning[/yellow]: left out {problem}")
     if not versions:
         console.print(f"no datasets in {store_dir}")
         return

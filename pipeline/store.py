@@ -144,10 +144,18 @@ class Store:
             out.append(write_shard(table, staging / f"field-{index:05d}.parquet"))
         return out
 
-    def versions(self) -> list[dict]:
-        if not self.root.exists():
-            return []
-        found = [self.manifest(p.name) for p in sorted(self.root.iterdir()) if (p / "manifest.json").is_file() and not p.name.startswith(".")]
+    def versions(self, problems: list[str] | None = None) -> list[dict]:
+        """Every version's manifest, by recipe name; a malformed one is left out and described
+        in `problems` when that is given."""
+        folders = sorted(p for p in self.root.iterdir() if (p / "manifest.json").is_file() and not p.name.startswith(".")) \
+            if self.root.exists() else []
+        found = []
+        for folder in folders:
+            try:
+                found.append(read_manifest(folder))
+            except StoreError as exc:
+                if problems is not None:
+                    problems.append(str(exc))
         return sorted(found, key=lambda m: m["recipe"]["name"])
 
     def resolve(self, prefix: str) -> Path:
@@ -162,14 +170,7 @@ class Store:
         return matches[0]
 
     def manifest(self, prefix: str) -> dict:
-        path = self.resolve(prefix) / "manifest.json"
-        try:
-            manifest = json.loads(path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise StoreError(f"{path}: not a valid manifest ({exc})") from None
-        if not isinstance(manifest, dict):
-            raise StoreError(f"{path}: not a valid manifest (expected a JSON object)")
-        return manifest
+        return read_manifest(self.resolve(prefix))
 
     def table(self, prefix: str, split: str | None = None) -> pa.Table:
         """All shards of a version as one table (optionally one split)."""
@@ -202,6 +203,41 @@ class Store:
             raise StoreError(f"unknown export format {fmt!r}; expected paper-txt, csv or parquet")
         os.rename(partial, out)
         return table.num_rows
+
+
+MANIFEST_FIELDS = (("id", str), ("recipe.name", str), ("recipe.hash", str), ("robot.name", str), ("robot.hash", str),
+                   ("seed", int), ("code_version", str), ("rows", int), ("counts", dict), ("statistics", dict),
+                   ("inputs", list), ("shards", list))
+INPUT_FIELDS = (("kind", str), ("path", str), ("sha256", str))
+
+
+def read_manifest(folder: Path) -> dict:
+    """A version's manifest, refused unless it holds the fields the tools read, of their types,
+    and names its own folder."""
+    path = folder / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{path}: not a valid manifest ({exc})") from None
+    _check_fields(manifest, MANIFEST_FIELDS, path)
+    for entry in manifest["inputs"]:
+        _check_fields(entry, INPUT_FIELDS, path, "inputs[].")
+    for name in ("counts", "statistics"):
+        for key, value in manifest[name].items():
+            if not (isinstance(value, dict) and all(isinstance(v, (int, float, type(None))) for v in value.values())):
+                raise StoreError(f"{path}: not a valid manifest ({name}.{key} should map names to numbers, got {value!r})")
+    if manifest["id"] != folder.name:
+        raise StoreError(f"{path}: not a valid manifest (it names version {manifest['id']!r} but lies in {folder.name!r})")
+    return manifest
+
+
+def _check_fields(record: object, fields: tuple, path: Path, prefix: str = "") -> None:
+    for dotted, kind in fields:
+        value = record
+        for key in dotted.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise StoreError(f"{path}: not a valid manifest ({prefix}{dotted} should be a {kind.__name__}, got {value!r})")
 
 
 def shard_path(folder: Path, entry: object) -> Path:

@@ -127,3 +127,13 @@ def test_a_malformed_card_is_listed_as_such_and_the_others_still_are(copies):
     assert "badcafe" in listed.stdout and "malformed card" in listed.stdout
     assert copies["version"] in listed.stdout and "%" in listed.stdout  # the good model keeps its accuracy columns
     refused(cli("training", "show", "badcafe", "--registry", copies["registry"]), "format None is not")
+
+
+@pytest.mark.parametrize("change", [{"id": 5}, {"recipe": 3}, {"rows": "many"}, {"inputs": [{"kind": "log"}]},
+                                    {"statistics": {"x": "high"}}, {"id": "0" * 64}])
+def test_a_malformed_manifest_is_refused_by_field_and_left_out_of_the_listing(copies, change):
+    manifest_path = copies["folder"] / "manifest.json"
+    manifest_path.write_text(json.dumps({**json.loads(manifest_path.read_text()), **change}))
+    refused(cli("pipeline", "show", copies["dataset"], "--store", copies["store"]), "not a valid manifest")
+    listed = cli("pipeline", "list", "--store", copies["store"])
+    assert listed.returncode == 0 and "left out" in listed.stderr and "Traceback" not in listed.stderr, listed.stderr
