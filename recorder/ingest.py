@@ -23,6 +23,8 @@ from recorder.wire import SOURCES, Frame, Kind, Rejection, Source, decode
 SEQUENCE_WINDOW = 4096
 CLOCK_WINDOW_S = 10
 SILENCE_NS = 1_000_000_000  # a source quiet for longer than this has gone away; its return is an event
+SILENCE_INTERVALS = 10  # ... or, for a slow source, for this many of its usual intervals
+RHYTHM_FRAMES = 5  # frames of a source before its usual interval is known and a silence can be told
 CLOCK_JUMP_NS = 1_000_000_000  # a source clock off the running estimate by more than this has jumped
 REJECTED_KEEP_BYTES = 256  # of a refused datagram, enough to see what it was; a flood of huge ones cannot fill the disk
 
@@ -45,6 +47,7 @@ class SourceStats:
     second_min: float = math.inf
     received_this_second: int = 0
     last_receive_ns: int | None = None
+    interval_ns: float = 0.0  # running mean time between frames
     silences: int = 0
     silent_ns: int = 0
     clock_jumps: int = 0
@@ -101,13 +104,19 @@ class SourceStats:
 
     def silence_before(self, receive_ns: int) -> int | None:
         """Nanoseconds this source was quiet before a frame received now, when longer than
-        SILENCE_NS (it went away and came back); None otherwise."""
+        SILENCE_NS and than SILENCE_INTERVALS of its usual interval (it went away and came
+        back); None otherwise."""
         previous, self.last_receive_ns = self.last_receive_ns, receive_ns
-        if previous is None or receive_ns - previous <= SILENCE_NS:
+        if previous is None:
+            return None
+        quiet = receive_ns - previous
+        learning = self.received < RHYTHM_FRAMES
+        if learning or quiet <= max(SILENCE_NS, SILENCE_INTERVALS * self.interval_ns):
+            self.interval_ns += (quiet - self.interval_ns) / (self.received if learning else 20)
             return None
         self.silences += 1
-        self.silent_ns += receive_ns - previous
-        return receive_ns - previous
+        self.silent_ns += quiet
+        return quiet
 
     def observe_clock(self, receive_ns: int, source_ns: int) -> int | None:
         """Book a frame's clock difference; when it is off the running estimate by more than

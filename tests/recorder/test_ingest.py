@@ -92,6 +92,18 @@ def test_a_source_restarting_its_sequence_after_a_silence_is_not_taken_for_dupli
     assert ingest.datagram(encode(1, 50, 3_500 * MS, (1, 2)), epoch + 3_995 * MS, "udp")[0][1]["reason"] == "duplicate"
 
 
+def test_a_slow_source_is_not_taken_for_one_that_went_away():
+    """A source configured at 0.4 Hz: its 2.5 s intervals are its rhythm, not silences; a pause
+    of ten of them is."""
+    ingest = Ingest(Calibration(load_robot_config(PAPER_YAML)))
+    epoch, period = 1_000 * 10**9, 2_500 * MS
+    records = []
+    for k in range(40):
+        records += ingest.datagram(encode(5, k, k * period, (33_000_000,)), epoch + k * period, "udp")
+    records += ingest.datagram(encode(5, 40, 39 * period + 30 * period, (33_000_000,)), epoch + 69 * period, "udp")
+    assert [e["name"] for e in stamps_and_events(records)[1]] == ["recorder/inclinometer_alpha/silence"]
+
+
 @pytest.mark.parametrize("jump_s", [-5.0, 3.0, -1.5])
 def test_a_jumping_sender_clock_is_flagged_and_the_timeline_stays_on_the_receive_clock(jump_s):
     """Stamps are the source time moved onto the receive clock; after the source clock jumps
