@@ -27,6 +27,17 @@ class Listen:
     tcp_port: int | None = None
 
 
+class SteadyClock:
+    """Wall-clock nanoseconds that never step: the wall time at start carried on by the
+    monotonic clock, so NTP setting the recorder's clock mid-run cannot fold its timeline."""
+
+    def __init__(self) -> None:
+        self.wall_ns, self.monotonic_ns = time.time_ns(), time.monotonic_ns()
+
+    def now_ns(self) -> int:
+        return self.wall_ns + time.monotonic_ns() - self.monotonic_ns
+
+
 class LogWriteFailed(RuntimeError):
     """The log file cannot be written (disk full, file size limit, I/O error)."""
 
@@ -37,6 +48,7 @@ class Recorder:
 
     def __init__(self, listen: Listen, ingest: Ingest, series: LogSeries) -> None:
         self.ingest, self.series = ingest, series
+        self.clock = SteadyClock()
         self.selector = selectors.DefaultSelector()
         self.streams: dict[socket.socket, StreamDecoder] = {}
         self.addresses: list[str] = []
@@ -85,7 +97,7 @@ class Recorder:
             if time.monotonic() >= next_flush:
                 if on_second:
                     on_second(self)
-                self._write(self.ingest.diagnostics(time.time_ns()))
+                self._write(self.ingest.diagnostics(self.clock.now_ns()))
                 self._flush()
                 next_flush += FLUSH_PERIOD_S
 
@@ -95,7 +107,7 @@ class Recorder:
         try:
             if self.failure is None:
                 self._drain()
-                self.series.close(run_metadata(end_time_ns=str(time.time_ns()), summary=self.ingest.summary()))
+                self.series.close(run_metadata(end_time_ns=str(self.clock.now_ns()), summary=self.ingest.summary()))
         except OSError as exc:
             self.failure = f"cannot finish the log ({exc.strerror or exc}); `recorder recover` it"
         finally:
@@ -128,7 +140,7 @@ class Recorder:
                 data = sock.recv(65536)
             except BlockingIOError:
                 return
-            for record in self.ingest.datagram(data, time.time_ns(), "udp"):
+            for record in self.ingest.datagram(data, self.clock.now_ns(), "udp"):
                 self._write(record)
 
     def _accept(self, server: socket.socket) -> None:
@@ -155,10 +167,10 @@ class Recorder:
             del self.streams[conn]
             if decoder.pending():
                 cut = Rejection(Reason.TRUNCATED, "connection closed inside a frame")
-                for record in self.ingest.decoded(bytes(decoder.buffer), cut, time.time_ns(), "tcp"):
+                for record in self.ingest.decoded(bytes(decoder.buffer), cut, self.clock.now_ns(), "tcp"):
                     self._write(record)
             return
-        now = time.time_ns()
+        now = self.clock.now_ns()
         for raw, decoded in decoder.feed(chunk):
             for record in self.ingest.decoded(raw, decoded, now, "tcp"):
                 self._write(record)

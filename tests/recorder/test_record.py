@@ -190,3 +190,36 @@ def test_the_recorder_listens_on_loopback_unless_told_otherwise(tmp_path):
     everywhere = RecorderProcess(tmp_path / "any", "--bind", "0.0.0.0")
     assert {host for host, _ in everywhere.addresses.values()} == {"0.0.0.0"}
     everywhere.stop()
+
+
+def test_the_recorder_clock_being_set_back_does_not_fold_the_timeline(tmp_path, robot, monkeypatch):
+    """The recorder's wall clock is stepped back 30 s mid-run (NTP on a field laptop that just
+    found a network): receive times keep running forward, so the log's timeline stays whole."""
+    import socket
+    import threading
+
+    from recorder.ingest import Ingest
+    from recorder.mcap_log import LogSeries, SplitPolicy
+    from recorder.record import Listen, Recorder
+    from recorder.wire import encode
+
+    series = LogSeries(tmp_path, "run", PAPER_YAML.read_bytes(), {"robot_config_hash": robot.content_hash}, SplitPolicy())
+    recorder = Recorder(Listen("127.0.0.1", 0, None), Ingest(Calibration(robot.config)), series)
+    port = int(recorder.addresses[0].rsplit(":", 1)[1])
+    real = time.time_ns
+
+    def send_and_step_the_clock() -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for k in range(150):
+            if k == 75:
+                monkeypatch.setattr(time, "time_ns", lambda: real() - 30 * 10**9)
+            sock.sendto(encode(1, k, 10**18 + k * 10**7, (74_000, 56_635)), ("127.0.0.1", port))
+            time.sleep(0.01)
+
+    sender = threading.Thread(target=send_and_step_the_clock)
+    sender.start()
+    recorder.run(2.5)  # in the main thread: it installs signal handlers
+    sender.join(timeout=30)
+    received = [t for t, _ in raw_frames(series.paths[0])]
+    assert len(received) == 150
+    assert np.all(np.diff(received) >= 0) and received[-1] - received[0] < 5 * 10**9
