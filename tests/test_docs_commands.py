@@ -54,3 +54,18 @@ def test_documented_command_exists_with_its_options(page, line):
         option = word.split("=", 1)[0]
         if option.startswith("--") or re.fullmatch(r"-[a-z]", option):
             assert option in known, f"{page}: `{words[0]} {words[1]}` has no option {option} (it has {sorted(known)})"
+
+
+def test_every_test_the_reliability_table_names_exists():
+    """docs/reliability.md names the test behind each promise; a renamed or deleted test fails here."""
+    named = 0
+    for row in (ROOT / "docs" / "reliability.md").read_text().splitlines():
+        current = None
+        for token in re.findall(r"`((?:tests/[\w/]+\.py)?(?:::\w+)?)`", row):
+            path, _, name = token.partition("::")
+            current = ROOT / path if path else current
+            assert current is not None and current.is_file(), f"reliability.md: no file for `{token}`"
+            if name:
+                assert re.search(rf"def {name}\b", current.read_text()), f"reliability.md: no test {name} in {current.name}"
+            named += 1
+    assert named >= 30
