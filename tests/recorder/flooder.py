@@ -1,5 +1,6 @@
-"""A hostile second process: `python -m tests.recorder.flooder HOST PORT SECONDS` sends UDP
-datagrams to a recorder as fast as it can for SECONDS, then prints what it sent as JSON.
+"""A hostile second process: `python -m tests.recorder.flooder HOST PORT SECONDS [RATE]` sends UDP
+datagrams to a recorder for SECONDS, as fast as it can or paced at RATE a second in 1 ms
+batches, then prints what it sent as JSON.
 
 The mix: noise, frames with a flipped byte, lying length fields, payloads of the wrong size, unknown sources, 60 kB
 datagrams, and valid anchor frames whose sequence numbers hop back and forth (the pattern
@@ -41,6 +42,7 @@ def datagrams(rng: np.random.Generator) -> tuple[list[bytes], int]:
 
 def main() -> None:
     host, port, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+    rate = float(sys.argv[4]) if len(sys.argv) > 4 else 0.0
     repertoire, valid = datagrams(np.random.default_rng(7))
     order = np.random.default_rng(8).permutation(len(repertoire))
     mix = [repertoire[i] for i in order]
@@ -49,6 +51,8 @@ def main() -> None:
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
         for blob in mix:
+            if rate and sent % 64 == 0 and (ahead := start + sent / rate - time.perf_counter()) > 0:
+                time.sleep(ahead)
             try:
                 sock.sendto(blob, (host, port))
                 sent += 1

@@ -40,11 +40,13 @@ def good_stream(address: tuple[str, int], transport: str, source_id: int, second
     return count
 
 
-def test_a_flood_from_a_second_process_does_not_stop_the_recorder_or_the_good_sources(tmp_path):
+def flood(tmp_path, rate: float = 0.0) -> dict:
+    """A recorder with a genuine TCP and a genuine UDP source beside a flooder process (unpaced,
+    or at `rate` datagrams a second); what was sent, kept, counted, and the recorder's memory."""
     recorder = RecorderProcess(tmp_path)
     host, port = recorder.addresses["udp"]
     baseline_kb = rss_kb(recorder.process.pid)
-    flooder = subprocess.Popen([sys.executable, "-m", "tests.recorder.flooder", host, str(port), str(FLOOD_S)],
+    flooder = subprocess.Popen([sys.executable, "-m", "tests.recorder.flooder", host, str(port), str(FLOOD_S), str(rate)],
                                cwd=ROOT, stdout=subprocess.PIPE, text=True)
     sent = {}
 
@@ -59,23 +61,43 @@ def test_a_flood_from_a_second_process_does_not_stop_the_recorder_or_the_good_so
         peak_kb = max(peak_kb, rss_kb(recorder.process.pid))
         assert recorder.process.poll() is None, "the recorder stopped under the flood"
         time.sleep(0.1)
-    flood = json.loads(flooder.stdout.read())
+    offered = json.loads(flooder.stdout.read())
     for sender in senders:
         sender.join(timeout=30)
     time.sleep(0.5)
     paths, stderr = recorder.stop()
-
-    assert flood["rate"] >= 3 * RATED_FRAMES_PER_S, flood
-    assert (peak_kb - baseline_kb) / 1024 < MEMORY_GROWTH_BOUND_MB
     kept = [d for d in (decode(b) for _, b in raw_frames(paths[0])) if isinstance(d, Frame)]
-    tracker = sorted(f.sequence for f in kept if f.source.id == 7)
-    assert tracker == list(range(sent[7]))  # TCP: the flood on UDP cannot starve it
-    counts = describe(paths[0])["end"]["summary"]
-    inclinometer = counts["sources"]["inclinometer_alpha"]
-    assert inclinometer["received"] + inclinometer["lost"] == sent[5]  # UDP: what the kernel dropped is counted as lost
+    summary = describe(paths[0])["end"]["summary"]
+    return {"offered": offered, "sent": sent, "growth_mb": (peak_kb - baseline_kb) / 1024, "stderr": stderr,
+            "tracker": sorted(f.sequence for f in kept if f.source.id == 7),
+            "inclinometer": summary["sources"]["inclinometer_alpha"], "rejected": summary["rejected"],
+            "flood_recorded": sum(summary["sources"].get(f"anchor{i}", {}).get("received", 0) for i in range(1, 5))}
+
+
+def test_a_flood_far_beyond_capacity_does_not_stop_the_recorder_or_starve_tcp(tmp_path):
+    """Unpaced: the kernel drops most datagrams before the recorder sees them."""
+    found = flood(tmp_path)
+    assert found["offered"]["rate"] >= 3 * RATED_FRAMES_PER_S, found["offered"]
+    assert found["growth_mb"] < MEMORY_GROWTH_BOUND_MB
+    assert found["tracker"] == list(range(found["sent"][7]))  # TCP: the flood on UDP cannot starve it
+    inclinometer = found["inclinometer"]
+    assert inclinometer["received"] + inclinometer["lost"] == found["sent"][5]  # UDP: what the kernel dropped is counted
     assert inclinometer["received"] > 0
-    rejected = counts["rejected"]
-    assert {"bad_magic", "bad_crc", "oversized", "bad_length", "unknown_source", "truncated"} <= set(rejected)
-    assert "rejected:" in stderr
-    print(f"flood {flood['rate']:,.0f} datagrams/s; memory +{(peak_kb - baseline_kb) / 1024:.1f} MB; "
-          f"inclinometer {inclinometer['received']}/{sent[5]} received; rejected {sum(rejected.values()):,}")
+    assert {"bad_magic", "bad_crc", "oversized", "bad_length", "unknown_source", "truncated"} <= set(found["rejected"])
+    assert "rejected:" in found["stderr"]
+    print(f"flood {found['offered']['rate']:,.0f} datagrams/s; memory +{found['growth_mb']:.1f} MB; "
+          f"inclinometer {inclinometer['received']}/{found['sent'][5]} received; rejected {sum(found['rejected'].values()):,}")
+
+
+def test_a_flood_at_three_times_the_rated_load_loses_no_good_frame(tmp_path):
+    """Paced at three times the rated load, within what the recorder can take: every good
+    frame is recorded, every hostile one is counted."""
+    found = flood(tmp_path, rate=3 * RATED_FRAMES_PER_S)
+    assert found["offered"]["rate"] >= 0.95 * 3 * RATED_FRAMES_PER_S, found["offered"]
+    assert found["growth_mb"] < MEMORY_GROWTH_BOUND_MB
+    assert found["tracker"] == list(range(found["sent"][7]))
+    assert (found["inclinometer"]["received"], found["inclinometer"]["lost"]) == (found["sent"][5], 0)
+    # Every flood datagram reached the recorder: each is recorded (its valid anchor frames) or counted.
+    assert found["flood_recorded"] + sum(found["rejected"].values()) == found["offered"]["sent"]
+    print(f"paced flood {found['offered']['rate']:,.0f} datagrams/s; memory +{found['growth_mb']:.1f} MB; "
+          f"rejected {sum(found['rejected'].values()):,}")
