@@ -169,19 +169,19 @@ class Ingest:
             self.rejected["duplicate"] += 1
             raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": "duplicate", "data": data}
             return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
-        events = self._events(frame, stats, receive_ns, silent)
+        jump = stats.observe_clock(receive_ns, frame.source_time_ns)
+        events = self._events(frame, receive_ns, silent, jump)
         published = frame.source_time_ns + int(stats.offset_ns())
         raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": "", "data": data}
         return [*events, (TOPIC_RAW, raw, receive_ns, frame.source_time_ns), self._measurement(frame, receive_ns, published)]
 
-    def _events(self, frame: Frame, stats: SourceStats, receive_ns: int, silent: int | None) -> list[tuple]:
+    def _events(self, frame: Frame, receive_ns: int, silent: int | None, jump: int | None) -> list[tuple]:
         """/squad/events records for a source that came back after a silence or whose clock jumped."""
         events = []
         if silent is not None:
             events.append(event(receive_ns, frame.source.name, "silence",
                                 f"no frames for {silent / 1e9:.3f} s; back at sequence {frame.sequence}",
                                 silent_s=f"{silent / 1e9:.3f}", since=str(receive_ns - silent), sequence=str(frame.sequence)))
-        jump = stats.observe_clock(receive_ns, frame.source_time_ns)
         if jump is not None:
             events.append(event(receive_ns, frame.source.name, "clock_jump",
                                 f"source clock jumped {jump / 1e9:+.3f} s; stamps follow the receive clock "
