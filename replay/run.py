@@ -79,8 +79,8 @@ def replay_log(path: Path, robot: Robot, estimator: CascadeEstimator, *, warm_st
         raise ReplayError(f"{path}: no encoder samples to replay")
     q, valid = synchronise(streams, times, max_gap_s)
     if not valid.all():
-        notes.append(f"{int((~valid).sum())} of {len(times)} samples fall in gaps of the encoder streams (> {max_gap_s} s) "
-                     "and are reported as invalid input")
+        notes.append(f"{int((~valid).sum())} of {len(times)} samples lack encoder readings on both sides (before the first, "
+                     f"after the last, or in a gap > {max_gap_s} s) and are reported as invalid input")
     reference = None
     if streams.has_reference:
         _, first = np.unique(streams.reference_times, return_index=True)

@@ -4,6 +4,8 @@ into a dataset, every tracker sample accounted for."""
 
 from __future__ import annotations
 
+import math
+
 from bench.soak import FIELD_SCALE, MINUTE_S, soak
 from recorder.simulate import DEFAULT_RATES
 from recorder.wire import Kind
@@ -23,8 +25,11 @@ def test_a_minute_at_twenty_times_the_field_rate(trained, tmp_path):
 
     tracker_frames = int(MINUTE_S * DEFAULT_RATES[Kind.TRACKER] * FIELD_SCALE)
     assert sum(r["samples"] for r in report.replays) == tracker_frames
-    # A sample whose encoder readings do not bracket it in time (at most one per file edge) is
-    # reported as invalid input; every other one converges on the published trajectory.
-    edges = 2 * len(report.replays)
-    assert sum(r["converged"] for r in report.replays) >= tracker_frames - edges
-    assert tracker_frames - edges <= report.build["samples"] <= tracker_frames
+    # A file holds a contiguous stretch of time, so a tracker sample lacks a reading on one side
+    # only within one period of the slowest stream of the file's start or end: at most
+    # ceil(tracker rate / slowest rate) samples per edge, reported as invalid input. Every
+    # other sample converges on the published trajectory.
+    per_edge = math.ceil(DEFAULT_RATES[Kind.TRACKER] / min(DEFAULT_RATES.values()))
+    unbracketed = 2 * len(report.replays) * per_edge
+    assert sum(r["converged"] for r in report.replays) >= tracker_frames - unbracketed
+    assert tracker_frames - unbracketed <= report.build["samples"] <= tracker_frames
