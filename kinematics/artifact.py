@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kinematics.records import FieldError, typed_field
+
 FORMAT = "cablesquad-model/1"
 CARD = "card.json"
 WEIGHTS = "model.safetensors"
@@ -116,14 +118,10 @@ def read_card(folder: Path) -> dict:
 
 def card_field(card: dict, dotted: str, kind: type, folder: Path):
     """card["a"]["b"] for "a.b", refusing a missing field or one of the wrong type."""
-    value = card
-    for key in dotted.split("."):
-        if not isinstance(value, dict) or key not in value:
-            raise ArtifactError(f"{folder / CARD}: missing field {dotted!r}")
-        value = value[key]
-    if not isinstance(value, kind):
-        raise ArtifactError(f"{folder / CARD}: field {dotted!r} must be a {kind.__name__}, got {value!r}")
-    return value
+    try:
+        return typed_field(card, dotted, kind)
+    except FieldError as exc:
+        raise ArtifactError(f"{folder / CARD}: {exc}") from None
 
 
 def verified_files(folder: Path, card: dict) -> dict[str, bytes]:

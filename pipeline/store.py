@@ -24,6 +24,7 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from kinematics.records import FieldError, typed_field
 from pipeline.recipe import SPLITS, Recipe
 from pipeline.sources import Samples, field_samples, paper_text_samples, to_paper_text
 from pipeline.synthetic import assign_splits, generate
@@ -233,11 +234,10 @@ def read_manifest(folder: Path) -> dict:
 
 def _check_fields(record: object, fields: tuple, path: Path, prefix: str = "") -> None:
     for dotted, kind in fields:
-        value = record
-        for key in dotted.split("."):
-            value = value.get(key) if isinstance(value, dict) else None
-        if not isinstance(value, kind) or isinstance(value, bool):
-            raise StoreError(f"{path}: not a valid manifest ({prefix}{dotted} should be a {kind.__name__}, got {value!r})")
+        try:
+            typed_field(record, dotted, kind, prefix + dotted)
+        except FieldError as exc:
+            raise StoreError(f"{path}: not a valid manifest ({exc})") from None
 
 
 def shard_path(folder: Path, entry: object) -> Path:
