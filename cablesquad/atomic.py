@@ -1,0 +1,117 @@
+"""Atomic writes: a file or folder appears complete under its name, or not at all.
+
+Everything is written under a hidden staging name, flushed to disk (fsync of each file and of
+the folder) and renamed into place, so a crash or a kill leaves no partial result that looks
+complete. A staging folder is paired with a lock file held while its writer lives; the kernel
+releases it when the writer is killed, so `remove_abandoned` can tell leftovers from work in
+progress.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+STAGING = ".staging-"
+
+
+def fsync_path(path: Path) -> None:
+    """Flush one file or folder to disk."""
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def fsync_tree(folder: Path) -> None:
+    """Flush every file under `folder`, each folder, and `folder` itself."""
+    for path in sorted(folder.rglob("*"), reverse=True):
+        fsync_path(path)
+    fsync_path(folder)
+
+
+def write_file(path: Path, data: bytes | str) -> Path:
+    """Replace `path` with `data` atomically (staged beside it, fsynced, renamed)."""
+    path = Path(path)
+    staging = path.with_name(f".{path.name}.{uuid.uuid4().hex}")
+    try:
+        if isinstance(data, str):
+            staging.write_text(data)
+        else:
+            staging.write_bytes(data)
+        fsync_path(staging)
+        os.replace(staging, path)
+    finally:
+        staging.unlink(missing_ok=True)
+    fsync_path(path.parent)
+    return path
+
+
+@contextlib.contextmanager
+def staged_folder(parent: Path) -> Iterator[Path]:
+    """A new hidden folder in `parent` to write into, locked while this process lives, removed on
+    exit unless `publish` moved it into place."""
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    staging = parent / f"{STAGING}{uuid.uuid4().hex}"
+    lock_path = staging.with_name(staging.name + ".lock")
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        staging.mkdir()
+        try:
+            yield staging
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+            lock_path.unlink(missing_ok=True)
+
+
+def publish(staging: Path, target: Path) -> bool:
+    """Flush `staging` and rename it to `target`; False (and nothing moved) when `target` exists,
+    so a version built twice keeps the first copy."""
+    fsync_tree(staging)
+    if target.exists():
+        return False
+    try:
+        os.rename(staging, target)
+    except OSError:
+        if target.exists():
+            return False
+        raise
+    fsync_path(target.parent)
+    return True
+
+
+def replace_folder(staging: Path, target: Path) -> None:
+    """Flush `staging` and put it in place of `target`, removing what was there before."""
+    fsync_tree(staging)
+    old = None
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex}")
+        os.rename(target, old)
+    os.rename(staging, target)
+    fsync_path(target.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def remove_abandoned(parent: Path) -> None:
+    """Remove staging folders in `parent` whose writer is gone (its lock is free); folders of
+    writers still running beside this one are left alone."""
+    for lock_path in Path(parent).glob(f"{STAGING}*.lock"):
+        try:
+            lock = open(lock_path)
+        except FileNotFoundError:
+            continue  # that writer just finished
+        with lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                continue
+            shutil.rmtree(lock_path.with_suffix(""), ignore_errors=True)
+            lock_path.unlink(missing_ok=True)
