@@ -22,7 +22,7 @@ from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.paper import PAPER_ROBOT
 from kinematics.robot import Robot
-from tests.kinematics.quick_model import nominal_samples, train, write_artifact
+from testkit.quick_model import nominal_samples, train, write_artifact
 
 PUBLISHED = (64, 128, 256, 512)
 

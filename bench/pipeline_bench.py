@@ -14,10 +14,10 @@ import numpy as np
 import yaml
 
 from bench.common import Row
+from cablesquad.paths import packaged_config
 from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
 
-ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 TEN_MILLION_CONFIGS = 55_556  # x 180 poses each = 10,000,080 samples
 
@@ -31,7 +31,7 @@ def timed_build(recipe_path: Path, workers: int | None) -> tuple[float, dict]:
 
 def run() -> list[Row]:
     rows = [ten_million()]  # first: the in-process builds below fork workers of this (large) process
-    paper = ROOT / "configs" / "dataset" / "paper.yaml"
+    paper = packaged_config("dataset", "paper")
     parallel, manifest = timed_build(paper, None)
     serial, _ = timed_build(paper, 1)
     rows.insert(0, Row(f"paper recipe build ({manifest['rows']:,} samples)", f"{parallel:.1f} s, all cores",
@@ -43,8 +43,8 @@ def ten_million() -> Row:
     """The 10-million-sample build as a user runs it (`pipeline build-dataset`), its resident
     memory sampled twice a second: the main process and the largest worker."""
     with tempfile.TemporaryDirectory() as folder:
-        recipe = yaml.safe_load((ROOT / "configs" / "dataset" / "envelope.yaml").read_text())
-        recipe["robot"] = str(ROOT / "configs" / "robot" / "paper-table3.yaml")
+        recipe = yaml.safe_load(packaged_config("dataset", "envelope").read_text())
+        recipe["robot"] = str(packaged_config("robot", "paper-table3"))
         recipe["configurations"]["count"] = TEN_MILLION_CONFIGS
         path = Path(folder) / "ten-million.yaml"
         path.write_text(yaml.safe_dump(recipe))

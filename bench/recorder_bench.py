@@ -4,20 +4,18 @@ datagrams, fed as fast as this process can send (the ceiling of Python on loopba
 
 from __future__ import annotations
 
-import re
-import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 from bench.common import Row
 from recorder.info import describe
 from recorder.wire import encode
+from testkit.memory import rss_kb
+from testkit.recorder import start_recorder
 
-BIN = Path(sys.executable).parent
 SUSTAINED_RATE = 20_000
 SUSTAINED_S = 60.0
 RAMP = (30_000, 40_000, 50_000, 60_000, 80_000)
@@ -56,31 +54,19 @@ def paced_send(address: tuple[str, int], blobs: list[bytes], rate: float) -> flo
     return len(blobs) / (time.perf_counter() - start)
 
 
-def rss_kb(pid: int) -> int:
-    return int(re.search(r"VmRSS:\s+(\d+)", Path(f"/proc/{pid}/status").read_text()).group(1))
-
-
 def record(rate: float, seconds: float) -> tuple[int, int, float, int, int]:
     """Frames sent and logged at `rate` for `seconds`; achieved rate; recorder RSS after 5 s and at the end (kB)."""
     with tempfile.TemporaryDirectory() as out:
-        proc = subprocess.Popen([str(BIN / "recorder"), "record", "--out", out, "--udp-port", "0", "--no-status"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        port = None
-        for line in proc.stderr:
-            match = re.match(r"listening on udp://[\d.]+:(\d+)", line)
-            port = int(match.group(1)) if match else port
-            if line.startswith("writing"):
-                break
+        recorder = start_recorder("--out", out, "--udp-port", "0", "--no-status")
+        address = recorder.addresses["udp"]
         blobs = frames(int(rate * seconds), 0)
         early = int(rate * min(5.0, seconds))
-        achieved_early = paced_send(("127.0.0.1", port), blobs[:early], rate)
-        rss_early = rss_kb(proc.pid)
-        achieved = paced_send(("127.0.0.1", port), blobs[early:], rate) if len(blobs) > early else achieved_early
-        rss_end = rss_kb(proc.pid)
+        achieved_early = paced_send(address, blobs[:early], rate)
+        rss_early = rss_kb(recorder.process.pid)
+        achieved = paced_send(address, blobs[early:], rate) if len(blobs) > early else achieved_early
+        rss_end = rss_kb(recorder.process.pid)
         time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        out_text, _ = proc.communicate(timeout=120)
-        path = Path(out_text.split("wrote ")[1].split(" (")[0])
+        (path,), _ = recorder.stop(timeout_s=120)
         logged = describe(path)["topics"]["/squad/raw"]["messages"]
     return len(blobs), logged, min(achieved, achieved_early), rss_early, rss_end
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from bench.common import Row
+from cablesquad.paths import packaged_config
 from kinematics.robot import Robot
 from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
@@ -17,22 +18,21 @@ from training.config import load_train_config
 from training.fit import fit
 from training.registry import WritableRegistry
 
-ROOT = Path(__file__).resolve().parent.parent
 PUBLISHED_VAL_R2 = 0.9431
 
 
 def run() -> list[Row]:
     torch.set_num_threads(2)
-    robot = Robot.from_yaml(ROOT / "configs" / "robot" / "paper-table3.yaml")
+    robot = Robot.from_yaml(packaged_config("robot", "paper-table3"))
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         store = Store(root / "datasets")
-        paper, _ = store.build(load_recipe(ROOT / "configs" / "dataset" / "paper.yaml"), BuildOptions())
-        envelope, _ = store.build(load_recipe(ROOT / "configs" / "dataset" / "envelope.yaml"), BuildOptions())
+        paper, _ = store.build(load_recipe(packaged_config("dataset", "paper")), BuildOptions())
+        envelope, _ = store.build(load_recipe(packaged_config("dataset", "envelope")), BuildOptions())
         registry = WritableRegistry(root / "models")
 
         def train(config_name: str, dataset: str, **trainer):
-            config = load_train_config(ROOT / "configs" / "train" / f"{config_name}.yaml").with_trainer(logger="none", **trainer)
+            config = load_train_config(packaged_config("train", config_name)).with_trainer(logger="none", **trainer)
             return fit(config, robot, store.root, dataset, registry, log_dir=root / "logs", progress=False)
 
         ours = train("default", paper["id"])

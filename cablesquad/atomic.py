@@ -16,6 +16,7 @@ import shutil
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 STAGING = ".staging-"
 
@@ -36,21 +37,29 @@ def fsync_tree(folder: Path) -> None:
     fsync_path(folder)
 
 
-def write_file(path: Path, data: bytes | str) -> Path:
-    """Replace `path` with `data` atomically (staged beside it, fsynced, renamed)."""
+@contextlib.contextmanager
+def staged_file(path: Path) -> Iterator[Path]:
+    """A hidden path beside `path` for a writer that wants a file name (numpy, pyarrow); when the
+    block ends without error it is fsynced and renamed to `path`, else removed."""
     path = Path(path)
     staging = path.with_name(f".{path.name}.{uuid.uuid4().hex}")
     try:
-        if isinstance(data, str):
-            staging.write_text(data)
-        else:
-            staging.write_bytes(data)
+        yield staging
         fsync_path(staging)
         os.replace(staging, path)
     finally:
         staging.unlink(missing_ok=True)
     fsync_path(path.parent)
-    return path
+
+
+def write_file(path: Path, data: bytes | str) -> Path:
+    """Replace `path` with `data` atomically (staged beside it, fsynced, renamed)."""
+    with staged_file(path) as staging:
+        if isinstance(data, str):
+            staging.write_text(data)
+        else:
+            staging.write_bytes(data)
+    return Path(path)
 
 
 @contextlib.contextmanager
@@ -60,15 +69,36 @@ def staged_folder(parent: Path) -> Iterator[Path]:
     parent = Path(parent)
     parent.mkdir(parents=True, exist_ok=True)
     staging = parent / f"{STAGING}{uuid.uuid4().hex}"
-    lock_path = staging.with_name(staging.name + ".lock")
-    with open(lock_path, "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with _held_lock(staging.with_name(staging.name + ".lock")):
         staging.mkdir()
         try:
             yield staging
         finally:
             shutil.rmtree(staging, ignore_errors=True)
-            lock_path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def _held_lock(path: Path) -> Iterator[None]:
+    """Create `path` and hold an exclusive lock on it until the block ends, then remove it. Made
+    again when `remove_abandoned` took the file away between its creation and the lock, so a
+    staging folder never exists without a lock file that names it."""
+    while True:
+        with open(path, "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if _still_named(path, lock):
+                try:
+                    yield
+                finally:
+                    path.unlink(missing_ok=True)
+                return
+
+
+def _still_named(path: Path, lock: IO) -> bool:
+    """Whether `path` still names the open file `lock` (a remover may have unlinked it before the lock was taken)."""
+    try:
+        return os.path.samestat(os.fstat(lock.fileno()), os.stat(path))
+    except FileNotFoundError:
+        return False
 
 
 def publish(staging: Path, target: Path) -> bool:
@@ -101,9 +131,10 @@ def replace_folder(staging: Path, target: Path) -> None:
 
 
 def remove_abandoned(parent: Path) -> None:
-    """Remove staging folders in `parent` whose writer is gone (its lock is free); folders of
-    writers still running beside this one are left alone."""
-    for lock_path in Path(parent).glob(f"{STAGING}*.lock"):
+    """Remove staging folders in `parent` whose writer is gone: its lock is free, or missing (a
+    writer's lock outlives its folder). Folders of writers still running beside this one are left alone."""
+    parent = Path(parent)
+    for lock_path in parent.glob(f"{STAGING}*.lock"):
         try:
             lock = open(lock_path)
         except FileNotFoundError:
@@ -115,3 +146,6 @@ def remove_abandoned(parent: Path) -> None:
                 continue
             shutil.rmtree(lock_path.with_suffix(""), ignore_errors=True)
             lock_path.unlink(missing_ok=True)
+    for folder in parent.glob(f"{STAGING}*"):
+        if folder.is_dir() and not folder.with_name(folder.name + ".lock").exists():
+            shutil.rmtree(folder, ignore_errors=True)

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import click
 
 from cablesquad.errors import Busy, UserError
+from cablesquad.paths import config_path
 
 F = TypeVar("F", bound=Callable[..., Any])
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
@@ -24,3 +26,19 @@ def reported(command: F) -> F:
         except (UserError, Busy) as exc:
             raise click.ClickException(str(exc)) from None
     return wrapper  # type: ignore[return-value]
+
+
+class ConfigFile(click.ParamType):
+    """A config given as a path or as the name of a packaged one (`--robot paper-table3`); an
+    unknown name is one line listing the packaged names, exit 1."""
+
+    name = "path|name"
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Path:
+        try:
+            return config_path(value, self.kind)
+        except UserError as exc:
+            raise click.ClickException(str(exc)) from None

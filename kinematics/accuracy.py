@@ -11,10 +11,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from kinematics.names import POSE as AXES
+
 if TYPE_CHECKING:
     from kinematics.cascade import CascadeEstimator
 
-AXES = ("x", "y", "phi")
 UNITS = {"x": "mm", "y": "mm", "phi": "deg"}
 CONSTANT_STD = 1e-6  # m or rad: a target this steady has no variance to standardise by
 _SCALE = np.array([1000.0, 1000.0, 180.0 / np.pi])

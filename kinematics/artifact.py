@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from kinematics.records import FieldError, typed_field
+from cablesquad.errors import UserError
+from kinematics.records import typed_field
 
 FORMAT = "cablesquad-model/1"
 CARD = "card.json"
@@ -23,7 +24,7 @@ DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8")}
 MAX_HEADER_BYTES = 100_000_000  # the safetensors reference implementation's limit
 
 
-class ArtifactError(ValueError):
+class ArtifactError(UserError):
     """A model artifact that cannot be used; the message names the file and the problem."""
 
 
@@ -118,10 +119,7 @@ def read_card(folder: Path) -> dict:
 
 def card_field(card: dict, dotted: str, kind: type, folder: Path):
     """card["a"]["b"] for "a.b", refusing a missing field or one of the wrong type."""
-    try:
-        return typed_field(card, dotted, kind)
-    except FieldError as exc:
-        raise ArtifactError(f"{folder / CARD}: {exc}") from None
+    return typed_field(card, dotted, kind, source=str(folder / CARD), error=ArtifactError)
 
 
 def verified_files(folder: Path, card: dict) -> dict[str, bytes]:

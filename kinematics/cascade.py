@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cablesquad.errors import UserError
 from kinematics.fk import RESIDUAL_TOL_M, RETRIED, Verdict, refine
 from kinematics.lm_scalar import levenberg_marquardt_one
 from kinematics.network import INPUTS, PoseNetwork
@@ -71,7 +72,7 @@ class CascadeSample:
         return self.verdict == Verdict.CONVERGED
 
 
-class RobotMismatch(ValueError):
+class RobotMismatch(UserError):
     """A network trained for another robot config than the one it is asked to serve."""
 
 

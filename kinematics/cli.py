@@ -9,49 +9,41 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
 from kinematics.fk import FKResult, Verdict
-from kinematics.paper import PAPER_ROBOT, perturbed_guesses, published_trajectory
+from kinematics.paper import perturbed_guesses, published_trajectory
 from kinematics.robot import Robot
-from kinematics.yamlconfig import ConfigError
 
 console = Console()
 
 
-def _load_robot(path: Path) -> Robot:
-    try:
-        return Robot.from_yaml(path)
-    except ConfigError as exc:
-        raise click.ClickException(str(exc)) from None
-
-
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings=CONTEXT_SETTINGS)
 def main() -> None:
     """Robot model and forward kinematics of the cable-climbing squad (numpy only)."""
 
 
 @main.command()
-@click.argument("robot_yaml", type=click.Path(path_type=Path))
+@click.argument("robot_yaml", type=ConfigFile("robot"))
+@reported
 def check(robot_yaml: Path) -> None:
-    """Validate a robot config (configs/robot/*.yaml) and print its content hash."""
-    robot = _load_robot(robot_yaml)
+    """Validate a robot config (a file, or the name of a packaged one such as paper-table3) and print its content hash."""
+    robot = Robot.from_yaml(robot_yaml)
     console.print(f"[green]ok[/green] {robot_yaml}: robot [bold]{robot.config.name}[/bold]")
     console.print(f"content hash {robot.content_hash}")
 
 
 @main.command()
-@click.option("--robot", "robot_yaml", type=click.Path(path_type=Path), default=PAPER_ROBOT, show_default=True,
-              help="Robot config with a nominal configuration.")
+@click.option("--robot", "robot_yaml", type=ConfigFile("robot"), default="paper-table3", show_default=True,
+              help="Robot config with a nominal configuration (a file or a packaged name).")
 @click.option("--points", default=50, show_default=True, type=click.IntRange(2, 100_000),
               help="Points along the published trajectory.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the initial guesses.")
+@reported
 def demo(robot_yaml: Path, points: int, seed: int) -> None:
     """Solve FK along the published trajectory: refinement from guesses within 2 cm / 5 deg,
     against the published baseline (Gauss-Newton from random starts)."""
-    robot = _load_robot(robot_yaml)
-    try:
-        config = robot.nominal_configuration()
-    except ValueError as exc:
-        raise click.ClickException(f"{robot_yaml}: {exc}") from None
+    robot = Robot.from_yaml(robot_yaml)
+    config = robot.nominal_configuration()
     truth = published_trajectory(points)
     lengths = robot.inverse(truth, config)
     rng = np.random.default_rng(seed)

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from kinematics.activations import ACTIVATIONS, Activation
-from kinematics.artifact import WEIGHTS, ArtifactError, card_field, parse_safetensors, read_card, verified_files
+from kinematics.artifact import CARD, WEIGHTS, ArtifactError, card_field, parse_safetensors, read_card, verified_files
+from kinematics.names import INPUTS
+from kinematics.names import POSE as OUTPUTS
 
-INPUTS = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
-OUTPUTS = ("x", "y", "phi")
 NORMALISATION = {"input_mean": len(INPUTS), "input_std": len(INPUTS), "output_mean": len(OUTPUTS), "output_std": len(OUTPUTS)}
 BLOCK_ROWS = 512  # rows per batch block: each layer's activations stay in cache
 
@@ -46,11 +46,11 @@ class PoseNetwork:
         version = card_field(card, "version", str, folder)
         digest = hashlib.sha256(files[WEIGHTS]).hexdigest()
         if version != digest[:12]:
-            raise ArtifactError(f"{folder / 'card.json'}: version {version!r} is not the first 12 hex digits of "
+            raise ArtifactError(f"{folder / CARD}: version {version!r} is not the first 12 hex digits of "
                                 f"the sha256 of {WEIGHTS} ({digest[:12]})")
         name = card_field(card, "architecture.activation", str, folder)
         if name not in ACTIVATIONS:
-            raise ArtifactError(f"{folder / 'card.json'}: unknown activation {name!r} (expected one of {', '.join(ACTIVATIONS)})")
+            raise ArtifactError(f"{folder / CARD}: unknown activation {name!r} (expected one of {', '.join(ACTIVATIONS)})")
         card_field(card, "robot.content_hash", str, folder)
         layers, norms = _checked_tensors(parse_safetensors(files[WEIGHTS], folder / WEIGHTS), folder / WEIGHTS)
         _check_architecture(card, [w.shape[0] for w, _ in layers[:-1]], folder)
@@ -179,7 +179,7 @@ def _check_architecture(card: dict, hidden: list[int], folder: Path) -> None:
         stated = card_field(card, f"architecture.{field}", list, folder)
         if stated != expected:
             why = f"the layer widths in {WEIGHTS}" if field == "hidden" else "the order this reader feeds and reads"
-            raise ArtifactError(f"{folder / 'card.json'}: architecture.{field} is {stated}, expected {expected} ({why})")
+            raise ArtifactError(f"{folder / CARD}: architecture.{field} is {stated}, expected {expected} ({why})")
 
 
 def _fold(layers, norms, activation: Activation):

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-PAPER_ROBOT = Path(__file__).resolve().parent.parent / "configs" / "robot" / "paper-table3.yaml"
+from cablesquad.paths import packaged_config
+
+PAPER_ROBOT = packaged_config("robot", "paper-table3")
 
 
 def published_trajectory(points: int = 50) -> np.ndarray:

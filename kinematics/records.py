@@ -3,22 +3,23 @@ is checked field by field before any tool trusts it."""
 
 from __future__ import annotations
 
-
-class FieldError(ValueError):
-    """A field of a record that is missing or of the wrong type."""
+from cablesquad.errors import UserError
 
 
-def typed_field(record: object, dotted: str, kind: type | tuple[type, ...], name: str | None = None) -> object:
+def typed_field(record: object, dotted: str, kind: type | tuple[type, ...], name: str | None = None, *, source: str = "",
+                error: type[UserError] = UserError) -> object:
     """record["a"]["b"] for "a.b", refused unless present and of `kind` (a JSON true/false is
-    never taken for a number). `name` is how the field is called in the message (default `dotted`)."""
+    never taken for a number). `name` is how the field is called in the message (default `dotted`);
+    a refusal is `error`, its message led by `source` (the record's file) when given."""
     name = name or dotted
+    lead = f"{source}: " if source else ""
     value = record
     for key in dotted.split("."):
         if not isinstance(value, dict) or key not in value:
-            raise FieldError(f"missing field {name!r}")
+            raise error(f"{lead}missing field {name!r}")
         value = value[key]
     if not isinstance(value, kind) or (isinstance(value, bool) and bool not in _kinds(kind)):
-        raise FieldError(f"field {name!r} must be of type {' or '.join(k.__name__ for k in _kinds(kind))}, got {value!r}")
+        raise error(f"{lead}field {name!r} must be of type {' or '.join(k.__name__ for k in _kinds(kind))}, got {value!r}")
     return value
 
 

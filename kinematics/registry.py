@@ -10,9 +10,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from cablesquad.errors import UserError
 from kinematics.artifact import CARD, ArtifactError
 
 ALIASES = "aliases.json"
+
+
+class UnknownVersion(UserError):
+    """A name that is no version, alias or unique prefix of a version in the registry."""
 
 
 class ModelRegistry:
@@ -55,15 +60,15 @@ class ModelRegistry:
             return self.root / name
         if name in aliases:
             if aliases[name] not in versions:
-                raise LookupError(f"{self.root / ALIASES}: alias {name!r} points to version {aliases[name]!r}, "
-                                  f"which is not in the registry ({_listing(versions, {})})")
+                raise UnknownVersion(f"{self.root / ALIASES}: alias {name!r} points to version {aliases[name]!r}, "
+                                     f"which is not in the registry ({_listing(versions, {})})")
             return self.root / aliases[name]
         matches = [v for v in versions if name and v.startswith(name)]
         if len(matches) == 1:
             return self.root / matches[0]
         if matches:
-            raise LookupError(f"{self.root}: {name!r} is a prefix of several versions: {', '.join(matches)}")
-        raise LookupError(f"{self.root}: no version or alias {name!r} ({_listing(versions, aliases)})")
+            raise UnknownVersion(f"{self.root}: {name!r} is a prefix of several versions: {', '.join(matches)}")
+        raise UnknownVersion(f"{self.root}: no version or alias {name!r} ({_listing(versions, aliases)})")
 
 
 def _listing(versions: list[str], aliases: dict[str, str]) -> str:

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cablesquad.errors import UserError
 from kinematics.robot_config import RobotConfig, load_robot_config
 
 if TYPE_CHECKING:
@@ -66,7 +67,7 @@ class Robot:
         """The config's nominal (u1..u4, alpha, beta) in metres and radians, shape (6,)."""
         nominal = self.config.nominal
         if nominal is None:
-            raise ValueError(f"robot {self.config.name!r} has no nominal configuration")
+            raise UserError(f"robot {self.config.name!r} has no nominal configuration")
         return np.array([*nominal.u_m, np.radians(nominal.alpha_deg), np.radians(nominal.beta_deg)])
 
     def anchors(self, configs: np.ndarray) -> np.ndarray:

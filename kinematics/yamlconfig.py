@@ -1,20 +1,25 @@
 """Strict reading of YAML configs: every error names the file, the key and what was expected.
 
-All configs of the project (robots, later recipes and recorder settings) are read through
-`Section`, so unknown keys, missing fields, wrong shapes and non-finite numbers are refused the
-same way everywhere.
+A config's schema is its dataclass: each field is declared once with the kind of value it holds
+(`count`, `number`, `choice`, `array`, `section`, ...) and its bounds, and `read` builds the
+dataclass from a `Section`, so unknown keys, missing fields, wrong shapes, non-finite numbers and
+values out of bounds are refused the same way in every config of the project.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import MISSING, Field, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
+from cablesquad.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError):
     """A config that cannot be used, with the file and key that are wrong."""
 
     def __init__(self, source: str, key: str, message: str) -> None:
@@ -78,11 +83,16 @@ class Section:
     def has(self, key: str) -> bool:
         return key in self.data
 
+    def _value(self, key: str) -> Any:
+        if key not in self.data:
+            raise self.error(key, "missing required key")
+        return self.data[key]
+
     def section(self, key: str) -> "Section":
-        return Section(self.data[key], self.source, self._key(key))
+        return Section(self._value(key), self.source, self._key(key))
 
     def string(self, key: str) -> str:
-        value = self.data[key]
+        value = self._value(key)
         if not isinstance(value, str) or not value.strip():
             raise self.error(key, f"expected a non-empty string, got {_describe(value)}")
         return value
@@ -94,18 +104,18 @@ class Section:
             raise self.error(key, f"expected one of {', '.join(allowed)}, got {value!r}")
         return value
 
-    def count(self, key: str, *, minimum: int = 1, maximum: int | None = None) -> int:
+    def count(self, key: str, *, minimum: int = 1, maximum: int | None = None, expected: str | None = None) -> int:
         """A whole number of at least `minimum` and, where given, at most `maximum` (a bound
-        that keeps a typo from asking for terabytes)."""
+        that keeps a typo from asking for terabytes); `expected` words the first bound."""
         value = self.number(key)
         if value != int(value) or value < minimum:
-            raise self.error(key, f"expected a whole number >= {minimum}, got {value}")
+            raise self.error(key, f"expected {expected or f'a whole number >= {minimum}'}, got {value}")
         if maximum is not None and value > maximum:
             raise self.error(key, f"expected at most {maximum:,}, got {int(value):,}")
         return int(value)
 
     def number(self, key: str, *, positive: bool = False, nonzero: bool = False) -> float:
-        value = self.data[key]
+        value = self._value(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise self.error(key, f"expected a finite number, got {_describe(value)}")
         if positive and value <= 0:
@@ -116,7 +126,7 @@ class Section:
 
     def array(self, key: str, shape: tuple[int, ...]) -> np.ndarray:
         """A nested list of finite numbers of exactly `shape`."""
-        value = self.data[key]
+        value = self._value(key)
         expected = f"{' x '.join(map(str, shape))} finite numbers"
         if not _is_numeric_nest(value):
             raise self.error(key, f"expected {expected}, got {_describe(value)}")
@@ -127,17 +137,17 @@ class Section:
             raise self.error(key, f"expected {expected}, got a non-finite value in {_describe(value)}")
         return out
 
-    def interval(self, key: str, *, low: float = -math.inf, high: float = math.inf) -> tuple[float, float]:
-        """A [min, max] pair with low <= min < max <= high."""
+    def interval(self, key: str, *, low: float = -math.inf, high: float = math.inf, strict: bool = True) -> tuple[float, float]:
+        """A [min, max] pair with low <= min < max <= high (min <= max where not `strict`)."""
         lo, hi = self.array(key, (2,))
-        if not lo < hi:
-            raise self.error(key, f"expected [min, max] with min < max, got [{lo}, {hi}]")
+        if not (lo < hi if strict else lo <= hi):
+            raise self.error(key, f"expected [min, max] with min {'<' if strict else '<='} max, got [{lo}, {hi}]")
         if lo < low or hi > high:
             raise self.error(key, f"expected [min, max] within [{low}, {high}], got [{lo}, {hi}]")
         return float(lo), float(hi)
 
     def int_list(self, key: str) -> list[int]:
-        value = self.data[key]
+        value = self._value(key)
         if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
             raise self.error(key, f"expected a list of integers, got {_describe(value)}")
         return list(value)
@@ -147,3 +157,147 @@ def _is_numeric_nest(value: Any) -> bool:
     if isinstance(value, list):
         return all(_is_numeric_nest(v) for v in value)
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+T = TypeVar("T")
+Check = Callable[[Any], str | None]
+
+
+def read(cls: type[T], section: Section, *, given: Mapping[str, Any] | None = None) -> T:
+    """The dataclass `cls` from `section`, each field read as its spec says; fields in `given`
+    come from the caller and their keys are refused in the file."""
+    given = dict(given or {})
+    specs = [f for f in fields(cls) if f.name not in given]
+    _check_keys(section, {_dotted(f): f.default is MISSING for f in specs})
+    values = {}
+    for spec in specs:
+        *parents, key = _dotted(spec).split(".")
+        where = _subsection(section, parents)
+        if where is not None and where.has(key):
+            values[spec.name] = _value(spec, where, key)
+    return cls(**values, **given)
+
+
+def _dotted(spec: Field) -> str:
+    return spec.metadata["key"] or spec.name
+
+
+def _subsection(section: Section, parents: list[str]) -> Section | None:
+    """The section at the keys `parents`, None where one is absent (an optional group)."""
+    for parent in parents:
+        if not section.has(parent):
+            return None
+        section = section.section(parent)
+    return section
+
+
+def _check_keys(section: Section, keys: dict[str, bool]) -> None:
+    """Refuse unknown and missing keys; `keys` maps each dotted key to whether it is required."""
+    here: dict[str, bool] = {}
+    below: dict[str, dict[str, bool]] = {}
+    for key, required in keys.items():
+        head, _, rest = key.partition(".")
+        here[head] = here.get(head, False) or required
+        if rest:
+            below.setdefault(head, {})[rest] = required
+    section.check_keys({k for k, required in here.items() if required}, {k for k, required in here.items() if not required})
+    for head, inner in below.items():
+        if section.has(head):
+            _check_keys(section.section(head), inner)
+
+
+def _value(spec: Field, section: Section, key: str) -> Any:
+    value = spec.metadata["read"](section, key)
+    check = spec.metadata["check"]
+    problem = check(value) if check else None
+    if problem:
+        raise section.error(key, problem)
+    return value
+
+
+def _spec(get: Callable[[Section, str], Any], key: str | None, default: Any, check: Check | None) -> Any:
+    return field(default=default, metadata={"read": get, "key": key, "check": check})
+
+
+# The kinds of value a field holds. Each takes `key` (the file's dotted key where it is not the
+# field's name), `default` (the key is optional and this is its value when absent) and `check`
+# (a function of the value that returns what was expected when the value is refused, else None).
+
+def string(*, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A non-empty string."""
+    return _spec(Section.string, key, default, check)
+
+
+def choice(*allowed: str, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """One of the strings `allowed`."""
+    return _spec(lambda section, k: section.choice(k, allowed), key, default, check)
+
+
+def count(*, minimum: int = 1, maximum: int | None = None, expected: str | None = None,
+          key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A whole number in [minimum, maximum]; `expected` words the lower bound in a refusal."""
+    return _spec(lambda section, k: section.count(k, minimum=minimum, maximum=maximum, expected=expected), key, default, check)
+
+
+def number(*, positive: bool = False, nonzero: bool = False, minimum: float | None = None, below: float | None = None,
+           expected: str | None = None, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A finite number, at least `minimum` and (with a minimum) less than `below` where given;
+    `expected` words those bounds in a refusal."""
+
+    def get(section: Section, k: str) -> float:
+        value = section.number(k, positive=positive, nonzero=nonzero)
+        if (minimum is not None and value < minimum) or (below is not None and value >= below):
+            raise section.error(k, f"expected {expected or _bounds(minimum, below)}, got {value}")
+        return value
+
+    return _spec(get, key, default, check)
+
+
+def _bounds(minimum: float | None, below: float | None) -> str:
+    if below is not None:
+        return f"a value in [{minimum:g}, {below:g})"
+    return "a non-negative number" if minimum == 0 else f"at least {minimum:g}"
+
+
+def array(shape: tuple[int, ...], *, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """Finite numbers of exactly `shape`, as nested tuples."""
+    return _spec(lambda section, k: _tuples(section.array(k, shape).tolist()), key, default, check)
+
+
+def _tuples(value: Any) -> Any:
+    return tuple(map(_tuples, value)) if isinstance(value, list) else value
+
+
+def interval(*, low: float = -math.inf, high: float = math.inf, strict: bool = True,
+             key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A [min, max] pair within [low, high], min < max (min <= max where not `strict`)."""
+    return _spec(lambda section, k: section.interval(k, low=low, high=high, strict=strict), key, default, check)
+
+
+def int_list(*, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A list of integers, as a tuple."""
+    return _spec(lambda section, k: tuple(section.int_list(k)), key, default, check)
+
+
+def path(*, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A file or folder, written relative to the config file, as an absolute path."""
+    return _spec(lambda section, k: (Path(section.source).parent / section.string(k)).resolve(), key, default, check)
+
+
+def section(cls: type, *, reader: Callable[[Section], Any] | None = None,
+            key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A nested mapping read as the dataclass `cls` (by `reader` where its keys depend on a value in it)."""
+    build = reader or (lambda inner: read(cls, inner))
+    return _spec(lambda outer, k: build(outer.section(k)), key, default, check)
+
+
+def sections(cls: type, names: Sequence[str], *, key: str | None = None, default: Any = MISSING,
+             check: Check | None = None) -> Any:
+    """A mapping with exactly the keys `names`, each a nested mapping read as the dataclass `cls`."""
+
+    def get(outer: Section, k: str) -> dict[str, Any]:
+        group = outer.section(k)
+        group.check_keys(set(names))
+        return {name: read(cls, group.section(name)) for name in names}
+
+    return _spec(get, key, default, check)

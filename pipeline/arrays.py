@@ -9,14 +9,13 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.sources import SourceError, paper_text_samples
-from pipeline.store import Store, StoreError
+from cablesquad.errors import UserError
+from pipeline.sources import paper_text_samples
+from pipeline.store import Store
 from pipeline.table import INPUTS, TARGETS
 
-SPLIT_NAMES = {"train": "train", "validation": "val", "test": "test"}
 
-
-class DataError(ValueError):
+class DataError(UserError):
     """Data that cannot be trained or evaluated on, with what is wrong."""
 
 
@@ -30,11 +29,13 @@ class Arrays:
 
 def load_split(store: Store, dataset: str, split: str) -> Arrays:
     """One split (`train`, `validation` or `test`) of a dataset version."""
-    try:
-        table = store.table(dataset, SPLIT_NAMES.get(split, split))
-    except StoreError as exc:
-        raise DataError(str(exc)) from None
-    return table_arrays(table, f"dataset {dataset[:16]}: the {split} split")
+    return table_arrays(store.table(dataset, split), f"dataset {dataset[:16]}: the {split} split")
+
+
+def load_splits(store: Store, dataset: str) -> dict[str, Arrays]:
+    """Every split of a dataset version from one read of its shards, by split name."""
+    return {name: table_arrays(table, f"dataset {dataset[:16]}: the {name} split")
+            for name, table in store.splits(dataset).items()}
 
 
 def table_arrays(table: pa.Table, what: str) -> Arrays:
@@ -51,10 +52,7 @@ def table_arrays(table: pa.Table, what: str) -> Arrays:
 
 def text_arrays(path: Path) -> Arrays:
     """A paper-format text file (13 columns, cm and degrees) in SI units."""
-    try:
-        found = paper_text_samples(path)
-    except SourceError as exc:
-        raise DataError(str(exc)) from None
+    found = paper_text_samples(path)
     if not len(found.poses):
         raise DataError(f"{path}: no samples")
     return Arrays(np.column_stack([found.lengths, found.q]), found.poses)
@@ -62,18 +60,12 @@ def text_arrays(path: Path) -> Arrays:
 
 def dataset_id(store: Store, prefix: str) -> str:
     """The full id of a dataset version given by id or unique prefix."""
-    try:
-        return store.manifest(prefix)["id"]
-    except StoreError as exc:
-        raise DataError(str(exc)) from None
+    return store.manifest(prefix)["id"]
 
 
 def dataset_robot(store: Store, dataset: str) -> dict:
     """The robot a dataset version was built for (name and content hash)."""
-    try:
-        return store.manifest(dataset)["robot"]
-    except StoreError as exc:
-        raise DataError(str(exc)) from None
+    return store.manifest(dataset)["robot"]
 
 
 def require_robot(store: Store, dataset: str, robot_hash: str, robot_name: str = "") -> None:

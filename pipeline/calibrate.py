@@ -10,6 +10,7 @@ import numpy as np
 import yaml
 from scipy.optimize import least_squares
 
+from cablesquad.errors import UserError
 from kinematics.robot import Robot
 from kinematics.robot_config import EncoderScale, RobotConfig
 
@@ -67,7 +68,7 @@ def calibrate(config: RobotConfig, q: np.ndarray, lengths: np.ndarray, poses: np
     (N, 3)), starting at `config`'s values and staying within SEARCH_M of them; a parameter
     the samples do not pin down ends at that limit with an infinite standard deviation."""
     if len(poses) < 8:
-        raise ValueError(f"calibration needs at least 8 samples with reference poses, got {len(poses)}")
+        raise UserError(f"calibration needs at least 8 samples with reference poses, got {len(poses)}")
     start = parameters(config)
     fit = least_squares(lambda theta: residuals(config, theta, q, lengths, poses).ravel(), start, method="trf",
                         bounds=(start - SEARCH_M, start + SEARCH_M), x_scale=0.01, xtol=1e-12, ftol=1e-12)

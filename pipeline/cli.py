@@ -12,29 +12,22 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from cablesquad import paths
+from cablesquad.atomic import write_file
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
-from kinematics.yamlconfig import ConfigError
 from pipeline.calibrate import NAMES, POORLY_DETERMINED_M, parameters
 from pipeline.calibrate import calibrate as fit_geometry
 from pipeline.calibrate import robot_yaml as calibrated_yaml
-from pipeline.recipe import SPLITS, load_recipe
-from pipeline.sources import SourceError, field_samples, paper_text_samples
-from pipeline.store import BuildOptions, Store, StoreError, diff
-from pipeline.synthetic import EmptyWorkspace
+from pipeline.recipe import load_recipe
+from pipeline.sources import field_samples, paper_text_samples
+from pipeline.store import BuildOptions, Store, diff
+from recorder.reader import BACKWARDS_TOLERANCE_NS
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_RECIPE = ROOT / "configs" / "dataset" / "paper.yaml"
-DEFAULT_STORE = ROOT / "datasets"
 console = Console(stderr=True)
-store_option = click.option("--store", "store_dir", type=click.Path(path_type=Path), default=DEFAULT_STORE, show_default=True,
-                            help="Dataset store folder.")
-
-
-def _store(folder: Path) -> Store:
-    try:
-        return Store(folder)
-    except StoreError as exc:
-        raise click.ClickException(str(exc)) from None
+store_option = click.option("--store", "store_dir", type=click.Path(path_type=Path), default=paths.datasets_dir,
+                            show_default="$CABLESQUAD_HOME/datasets", help="Dataset store folder.")
 
 
 def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:
@@ -50,13 +43,13 @@ def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:
     return tuple(out)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings=CONTEXT_SETTINGS)
 def main() -> None:
     """Versioned datasets from field logs and inverse-kinematics simulation, and geometry calibration."""
 
 
 @main.command("build-dataset")
-@click.argument("recipe", type=click.Path(path_type=Path), default=DEFAULT_RECIPE)
+@click.argument("recipe", type=ConfigFile("dataset"), default="paper")
 @click.option("--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Field log (.mcap) or folder of logs; repeatable.")
 @click.option("--paper-txt", "papers", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="13-column paper text file (cm, degrees); repeatable.")
@@ -69,24 +62,19 @@ def main() -> None:
               help="Convert logs recorded with another robot file using the recipe robot's calibration (else refused).")
 @click.option("--workers", type=int, help="Processes for synthetic generation [all cores].")
 @store_option
+@reported
 def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers,
                   store_dir) -> None:
-    """Build an immutable dataset version from RECIPE (default: the published data set), field
-    logs and paper text files, and print its id."""
-    try:
-        parsed = load_recipe(recipe)
-    except ConfigError as exc:
-        raise click.ClickException(str(exc)) from None
-    store = _store(store_dir)
+    """Build an immutable dataset version from RECIPE (a file or a packaged name; default: paper,
+    the published data set), field logs and paper text files, and print its id."""
+    parsed = load_recipe(recipe)
+    store = Store(store_dir)
     options = BuildOptions(_logs(logs), papers, not no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers)
     started = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console, transient=True) as progress:
         task = progress.add_task(f"building {parsed.name}", total=None)
-        try:
-            manifest, new = store.build(parsed, options, lambda n: progress.advance(task, n))
-        except (SourceError, StoreError, EmptyWorkspace) as exc:
-            raise click.ClickException(str(exc)) from None
+        manifest, new = store.build(parsed, options, lambda n: progress.advance(task, n))
     for entry in manifest["inputs"]:
         if entry.get("skipped"):
             console.print(f"skipped {entry['path']}: {entry['skipped']}")
@@ -94,7 +82,7 @@ def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, m
             console.print(f"[yellow]warning[/yellow]: {entry['path']} was not closed properly; its intact part was used")
         if entry.get("backwards"):
             console.print(f"[yellow]warning[/yellow]: {entry['path']}: time goes backwards; {entry['backwards']} measurements "
-                          "stamped more than 1 s before ones already logged were left out")
+                          f"stamped more than {BACKWARDS_TOLERANCE_NS / 1e9:g} s before ones already logged were left out")
     _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
     console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")
@@ -110,10 +98,11 @@ def _print_counts(manifest: dict, out: Console) -> None:
 
 @main.command("list")
 @store_option
+@reported
 def list_versions(store_dir) -> None:
     """The dataset versions in the store."""
     problems: list[str] = []
-    versions = _store(store_dir).versions(problems)
+    versions = Store(store_dir).versions(problems)
     for problem in problems:
         console.print(f"[yellow]warning[/yellow]: left out {problem}")
     if not versions:
@@ -129,12 +118,10 @@ def list_versions(store_dir) -> None:
 @click.argument("dataset_id")
 @click.option("--json", "as_json", is_flag=True, help="The whole manifest as JSON.")
 @store_option
+@reported
 def show(dataset_id, as_json, store_dir) -> None:
     """Manifest, counts and per-column statistics of a version (an id or a unique prefix)."""
-    try:
-        manifest = _store(store_dir).manifest(dataset_id)
-    except StoreError as exc:
-        raise click.ClickException(str(exc)) from None
+    manifest = Store(store_dir).manifest(dataset_id)
     if as_json:
         click.echo(json.dumps(manifest, indent=2, sort_keys=True))
         return
@@ -156,13 +143,11 @@ def show(dataset_id, as_json, store_dir) -> None:
 @click.argument("first")
 @click.argument("second")
 @store_option
+@reported
 def diff_versions(first, second, store_dir) -> None:
     """What changed from version FIRST to SECOND: inputs, recipe, counts, statistics."""
-    store = _store(store_dir)
-    try:
-        click.echo(json.dumps(diff(store.manifest(first), store.manifest(second)), indent=2, sort_keys=True))
-    except StoreError as exc:
-        raise click.ClickException(str(exc)) from None
+    store = Store(store_dir)
+    click.echo(json.dumps(diff(store.manifest(first), store.manifest(second)), indent=2, sort_keys=True))
 
 
 @main.command()
@@ -171,40 +156,33 @@ def diff_versions(first, second, store_dir) -> None:
 @click.option("--split", type=click.Choice(SPLITS), help="Only this split.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="File to write.")
 @store_option
+@reported
 def export(dataset_id, fmt, split, out, store_dir) -> None:
     """Write a version as the paper's 13-column text (cm, degrees), CSV or one Parquet file."""
-    try:
-        written = _store(store_dir).export(dataset_id, fmt, out, split)
-    except StoreError as exc:
-        raise click.ClickException(str(exc)) from None
+    written = Store(store_dir).export(dataset_id, fmt, out, split)
     console.print(f"wrote {written:,} rows to {out}")
 
 
 @main.command()
-@click.argument("robot_yaml", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("robot_yaml", type=ConfigFile("robot"))
 @click.option("--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Log with reference poses, or a folder; repeatable.")
 @click.option("--paper-txt", "papers", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="13-column paper text file with reference poses; repeatable.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a log sample may be interpolated across.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Calibrated robot file to write.")
+@reported
 def calibrate(robot_yaml, logs, papers, max_gap, out) -> None:
     """Fit the stay cables' base points, the attachment points and the winch length offsets of
-    ROBOT_YAML to samples with reference poses; write the calibrated robot file."""
+    ROBOT_YAML (a file or a packaged name) to samples with reference poses; write the calibrated robot file."""
     if out.exists():
         raise click.ClickException(f"{out} exists; choose another --out")
-    try:
-        robot = Robot.from_yaml(robot_yaml)
-        samples = [field_samples(p, robot, max_gap, strict=False) for p in _logs(logs)] + [paper_text_samples(p) for p in papers]
-    except (ConfigError, SourceError) as exc:
-        raise click.ClickException(str(exc)) from None
+    robot = Robot.from_yaml(robot_yaml)
+    samples = [field_samples(p, robot, max_gap, strict=False) for p in _logs(logs)] + [paper_text_samples(p) for p in papers]
     usable = [s for s in samples if len(s.poses)]
     if not usable:
         raise click.ClickException("no samples with reference poses: give --log runs with a tracker or --paper-txt files")
     q, lengths, poses = (np.concatenate([getattr(s, k) for s in usable]) for k in ("q", "lengths", "poses"))
-    try:
-        result = fit_geometry(robot.config, q, lengths, poses)
-    except ValueError as exc:
-        raise click.ClickException(str(exc)) from None
+    result = fit_geometry(robot.config, q, lengths, poses)
     table = Table("parameter", "before", "after", "std", title=f"calibration of {robot.config.name} on {len(poses):,} samples")
     for name, before, after, std in zip(NAMES, parameters(robot.config), result.parameters, result.std):
         flag = " [red](poorly determined)[/red]" if not std <= POORLY_DETERMINED_M else ""
@@ -215,5 +193,5 @@ def calibrate(robot_yaml, logs, papers, max_gap, out) -> None:
     if result.poorly_determined:
         console.print(f"[yellow]poorly determined by these samples[/yellow]: {', '.join(result.poorly_determined)}; "
                       "add runs with other configurations")
-    out.write_text(calibrated_yaml(result.robot))
+    write_file(out, calibrated_yaml(result.robot))
     click.echo(f"wrote {out}")

@@ -3,19 +3,38 @@ sampled inside the workspace, how the samples are split, and the seed."""
 
 from __future__ import annotations
 
+import enum
+import functools
 import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
+from kinematics import yamlconfig as cfg
 from kinematics.robot import Robot
 from kinematics.yamlconfig import ConfigError, Section, load_yaml
 
-SPLITS = ("train", "val", "test")
 MAX_SAMPLES = 50_000_000  # synthetic samples a build may make (about 6 GB of columns); also caps each count
 MAX_CONFIGURATIONS = 1_000_000
 MIN_GRID_STEP_M = 0.001
 MIN_GRID_STEP_DEG = 0.1
+CONFIGURATION_KINDS = ("nominal", "random")
+POSE_KINDS = ("grid", "random")
+FINER = "(a finer grid holds more poses than a build can)"
+
+
+class Stream(enum.IntEnum):
+    """The random streams drawn from a recipe's seed, as `np.random.default_rng([seed, stream, ...])`. The numbers are
+    part of every dataset id (the same inputs give the same id): never renumber one."""
+
+    CONFIGURATIONS = 1  # random configurations
+    CONFIGURATION_SPLITS = 2  # configurations into splits (split group `configuration`)
+    RANDOM_POSES = 3  # poses of one random shard, and their splits (with the shard index)
+    GRID = 4  # the grid poses kept under `limit`, and their splits
+    FIELD = 5  # field samples kept under `max_field`, and the split of each log
+    PAPER_TEXT = 6  # the splits of paper text samples
 
 
 @dataclass(frozen=True)
@@ -23,43 +42,72 @@ class Configurations:
     """`nominal`: the robot's nominal configuration only; `random`: `count` configurations with
     each u_i offset uniformly within `u_offset_m` of nominal and alpha, beta uniform in range."""
 
-    kind: str
-    count: int = 1
-    u_offset_m: tuple[float, float] = (0.0, 0.0)
-    alpha_deg: tuple[float, float] = (0.0, 0.0)
-    beta_deg: tuple[float, float] = (0.0, 0.0)
+    kind: str = cfg.choice(*CONFIGURATION_KINDS)
+    count: int = cfg.count(maximum=MAX_CONFIGURATIONS)
+    u_offset_m: tuple[float, float] = cfg.interval(strict=False)
+    alpha_deg: tuple[float, float] = cfg.interval(low=0.0, high=90.0)
+    beta_deg: tuple[float, float] = cfg.interval(low=0.0, high=90.0)
 
 
-@dataclass(frozen=True)
+NOMINAL_ONLY = {"count": 1, "u_offset_m": (0.0, 0.0), "alpha_deg": (0.0, 0.0), "beta_deg": (0.0, 0.0)}
+
+
+def _configurations(section: Section) -> Configurations:
+    """`nominal` takes no key but its kind."""
+    if section.choice("kind", CONFIGURATION_KINDS) == "nominal":
+        return cfg.read(Configurations, section, given=NOMINAL_ONLY)
+    return cfg.read(Configurations, section)
+
+
+@dataclass(frozen=True, kw_only=True)
 class Poses:
     """`grid`: every pose of the step lattice inside the workspace (`limit` > 0 draws that many
     of them); `random`: `per_configuration` uniform poses inside each configuration's workspace."""
 
-    kind: str
-    min_tension_factor: float
-    min_cable_m: float
-    step_m: float = 0.0
-    step_deg: float = 0.0
-    limit: int = 0
-    per_configuration: int = 0
+    kind: str = cfg.choice(*POSE_KINDS)
+    min_tension_factor: float = cfg.number(minimum=0.0, below=1.0)
+    min_cable_m: float = cfg.number(minimum=0.0, expected="a non-negative length")
+    step_m: float = cfg.number(positive=True, minimum=MIN_GRID_STEP_M, expected=f"at least {MIN_GRID_STEP_M} {FINER}")
+    step_deg: float = cfg.number(positive=True, minimum=MIN_GRID_STEP_DEG, expected=f"at least {MIN_GRID_STEP_DEG} {FINER}")
+    limit: int = cfg.count(maximum=MAX_SAMPLES, default=0)
+    per_configuration: int = cfg.count(maximum=MAX_SAMPLES)
+
+
+NOT_OF_KIND = {"grid": {"per_configuration": 0}, "random": {"step_m": 0.0, "step_deg": 0.0, "limit": 0}}
+
+
+def _poses(section: Section) -> Poses:
+    """Each kind takes its own keys; the others' fields are 0."""
+    return cfg.read(Poses, section, given=NOT_OF_KIND[section.choice("kind", POSE_KINDS)])
+
+
+def _fractions(fractions: tuple[float, float, float]) -> str | None:
+    values = np.asarray(fractions)
+    if (values < 0).any() or abs(values.sum() - 1.0) > 1e-9:
+        return f"expected three non-negative fractions summing to 1, got {list(fractions)}"
+    return None
 
 
 @dataclass(frozen=True)
 class Split:
-    """Fractions for train, val, test; `group` says what may not straddle splits."""
+    """Fractions for train, validation, test; `group` says what may not straddle splits."""
 
-    fractions: tuple[float, float, float]
-    group: str
+    fractions: tuple[float, float, float] = cfg.array((3,), check=_fractions)
+    group: str = cfg.choice("sample", "configuration")
+
+
+def _robot_file(path: Path) -> str | None:
+    return None if path.is_file() else f"no robot file at {path}"
 
 
 @dataclass(frozen=True)
 class Recipe:
-    name: str
-    robot_path: Path
-    seed: int
-    configurations: Configurations
-    poses: Poses
-    split: Split
+    name: str = cfg.string()
+    robot_path: Path = cfg.path(key="robot", check=_robot_file)
+    seed: int = cfg.count(minimum=0, expected="a non-negative integer")
+    configurations: Configurations = cfg.section(Configurations, reader=_configurations)
+    poses: Poses = cfg.section(Poses, reader=_poses)
+    split: Split = cfg.section(Split)
 
     def content(self) -> dict:
         """What identifies the recipe's output (the robot by its content hash, not its path)."""
@@ -73,22 +121,18 @@ class Recipe:
         return hashlib.sha256(json.dumps(self.content(), sort_keys=True).encode()).hexdigest()
 
     def robot(self) -> Robot:
+        """The recipe's robot, read and validated once per recipe however many build steps ask for it."""
+        return self._robot
+
+    @functools.cached_property
+    def _robot(self) -> Robot:
         return Robot.from_yaml(self.robot_path)
 
 
 def load_recipe(path: str | Path) -> Recipe:
     """Read and validate a recipe; the robot path is relative to the recipe file."""
-    path = Path(path)
     root = load_yaml(path)
-    root.check_keys({"name", "robot", "seed", "configurations", "poses", "split"})
-    robot_path = (path.parent / root.string("robot")).resolve()
-    if not robot_path.is_file():
-        raise root.error("robot", f"no robot file at {robot_path}")
-    seed = root.number("seed")
-    if seed != int(seed) or seed < 0:
-        raise root.error("seed", f"expected a non-negative integer, got {seed}")
-    recipe = Recipe(root.string("name"), robot_path, int(seed), _configurations(root.section("configurations")),
-                    _poses(root.section("poses")), _split(root.section("split")))
+    recipe = cfg.read(Recipe, root)
     if recipe.configurations.kind == "random" and recipe.poses.kind == "random":
         total = recipe.configurations.count * recipe.poses.per_configuration
         if total > MAX_SAMPLES:
@@ -98,52 +142,4 @@ def load_recipe(path: str | Path) -> Recipe:
     return recipe
 
 
-def _configurations(section: Section) -> Configurations:
-    kind = section.choice("kind", ("nominal", "random"))
-    if kind == "nominal":
-        section.check_keys({"kind"})
-        return Configurations(kind)
-    section.check_keys({"kind", "count", "u_offset_m", "alpha_deg", "beta_deg"})
-    u = tuple(section.array("u_offset_m", (2,)).tolist())
-    if u[0] > u[1]:
-        raise section.error("u_offset_m", f"expected [min, max] with min <= max, got {list(u)}")
-    return Configurations(kind, section.count("count", maximum=MAX_CONFIGURATIONS), u,
-                          section.interval("alpha_deg", low=0.0, high=90.0), section.interval("beta_deg", low=0.0, high=90.0))
-
-
-def _poses(section: Section) -> Poses:
-    kind = section.choice("kind", ("grid", "random"))
-    common = {"kind", "min_tension_factor", "min_cable_m"}
-    if kind == "grid":
-        section.check_keys(common | {"step_m", "step_deg"}, {"limit"})
-        extra = {"step_m": _at_least(section, "step_m", MIN_GRID_STEP_M),
-                 "step_deg": _at_least(section, "step_deg", MIN_GRID_STEP_DEG),
-                 "limit": section.count("limit", maximum=MAX_SAMPLES) if section.has("limit") else 0}
-    else:
-        section.check_keys(common | {"per_configuration"})
-        extra = {"per_configuration": section.count("per_configuration", maximum=MAX_SAMPLES)}
-    tf = section.number("min_tension_factor")
-    if not 0.0 <= tf < 1.0:
-        raise section.error("min_tension_factor", f"expected a value in [0, 1), got {tf}")
-    cable = section.number("min_cable_m")
-    if cable < 0:
-        raise section.error("min_cable_m", f"expected a non-negative length, got {cable}")
-    return Poses(kind, tf, cable, **extra)
-
-
-def _at_least(section: Section, key: str, smallest: float) -> float:
-    value = section.number(key, positive=True)
-    if value < smallest:
-        raise section.error(key, f"expected at least {smallest} (a finer grid holds more poses than a build can), got {value}")
-    return value
-
-
-def _split(section: Section) -> Split:
-    section.check_keys({"fractions", "group"})
-    fractions = section.array("fractions", (3,))
-    if (fractions < 0).any() or abs(fractions.sum() - 1.0) > 1e-9:
-        raise section.error("fractions", f"expected three non-negative fractions summing to 1, got {fractions.tolist()}")
-    return Split(tuple(fractions.tolist()), section.choice("group", ("sample", "configuration")))
-
-
-__all__ = ["ConfigError", "Recipe", "SPLITS", "load_recipe"]
+__all__ = ["ConfigError", "Recipe", "Stream", "load_recipe"]

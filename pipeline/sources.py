@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cablesquad.errors import UserError
 from kinematics.robot import Robot
 from pipeline.table import file_sha256
 from recorder.reader import read_log_noting_damage, synchronise
@@ -16,7 +17,7 @@ from recorder.reader import read_log_noting_damage, synchronise
 PAPER_COLUMNS = 13
 
 
-class SourceError(ValueError):
+class SourceError(UserError):
     """An input that cannot be used, naming the file and why."""
 
 

@@ -1,20 +1,16 @@
 """The dataset store: immutable versions named by their content hash.
 
 A version is a folder `<store>/<id>/` with Parquet shards and `manifest.json`. It is built in
-a hidden `.building-*` folder and renamed into place only when complete, so an interrupted
-build leaves nothing that looks like a version, and two builds at once cannot mix their files.
+a hidden staging folder (`cablesquad.atomic`) and renamed into place only when complete, so an
+interrupted build leaves nothing that looks like a version, and two builds at once cannot mix
+their files.
 """
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
-import os
-import shutil
-import uuid
 from dataclasses import dataclass
-from importlib.metadata import version
 from pathlib import Path
 from typing import Callable
 
@@ -24,17 +20,23 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from kinematics.records import FieldError, typed_field
-from pipeline.recipe import SPLITS, Recipe
+from cablesquad.atomic import publish, remove_abandoned, staged_file, staged_folder
+from cablesquad.errors import UserError
+from cablesquad.splits import LEGACY, SPLITS, split_name
+from cablesquad.version import software_version
+from kinematics.names import CONFIGURATION, LENGTHS, POSE
+from kinematics.records import typed_field
+from pipeline.recipe import Recipe, Stream
 from pipeline.sources import Samples, field_samples, paper_text_samples, to_paper_text
 from pipeline.synthetic import assign_splits, generate
-from pipeline.table import file_sha256, merge_statistics, rows, write_shard
+from pipeline.table import merge_statistics, rows, write_shard
 
-FORMAT = "cablesquad-dataset/1"
+FORMAT = "cablesquad-dataset/2"  # 2: the split `val` is named `validation`
 MARKER = ".cablesquad-store"
+MANIFEST = "manifest.json"
 
 
-class StoreError(ValueError):
+class StoreError(UserError):
     """A store or version that cannot be used, with what is wrong."""
 
 
@@ -68,13 +70,9 @@ class Store:
         """Build a version; returns its manifest and whether it is new (False: the same inputs
         were built before and the existing version stands)."""
         self._ensure()
-        self._remove_abandoned_builds()
+        remove_abandoned(self.root)
         robot = recipe.robot()
-        staging = self.root / f".building-{uuid.uuid4().hex}"
-        owner = open(staging.with_name(staging.name + ".lock"), "w")
-        fcntl.flock(owner, fcntl.LOCK_EX)  # held while this build lives; the kernel lets go if it is killed
-        staging.mkdir()
-        try:
+        with staged_folder(self.root) as staging:
             shards = generate(recipe, staging, options.workers, progress) if options.synthetic else []
             inputs = []
             field = [field_samples(p, robot, options.max_gap_s, options.strict, options.recalibrate) for p in options.logs]
@@ -84,50 +82,23 @@ class Store:
             for path in options.paper_files:
                 samples = paper_text_samples(path)
                 inputs.append(samples.lineage)
-                split = assign_splits(np.random.default_rng([recipe.seed, 6]).permutation(len(samples.poses)), len(samples.poses),
-                                recipe.split.fractions)
+                order = np.random.default_rng([recipe.seed, Stream.PAPER_TEXT]).permutation(len(samples.poses))
+                split = assign_splits(order, len(samples.poses), recipe.split.fractions)
                 table = rows(samples.q, samples.lengths, samples.poses, "paper-txt", Path(path).name, 0, 1.0, split)
                 shards.append(write_shard(table, staging / f"paper-{len(inputs):05d}.parquet"))
             if not shards or not sum(s["rows"] for s in shards):
                 raise StoreError("nothing to build: no synthetic samples and no usable field or paper samples")
             manifest = _manifest(recipe, options, inputs, shards)
-            (staging / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
-            _fsync_tree(staging)
-            target = self.root / manifest["id"]
-            try:
-                os.rename(staging, target)
-            except OSError:
-                if (target / "manifest.json").exists():
-                    return self.manifest(manifest["id"]), False
-                raise
+            (staging / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+            if not publish(staging, self.root / manifest["id"]):
+                return self.manifest(manifest["id"]), False
             return manifest, True
-        finally:
-            if staging.exists():
-                shutil.rmtree(staging)
-            Path(owner.name).unlink(missing_ok=True)
-            owner.close()
-
-    def _remove_abandoned_builds(self) -> None:
-        """Staging folders of builds that were killed (their lock is free), so a crash leaves
-        nothing behind for long; builds running beside this one hold theirs and are left alone."""
-        for lock_path in self.root.glob(".building-*.lock"):
-            try:
-                lock = open(lock_path)
-            except FileNotFoundError:
-                continue  # that build just finished
-            with lock:
-                try:
-                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    continue
-                shutil.rmtree(lock_path.with_suffix(""), ignore_errors=True)
-                lock_path.unlink(missing_ok=True)
 
     def _field_shards(self, recipe: Recipe, field: list[Samples], options: BuildOptions, staging: Path) -> list[dict]:
         """One shard per log; each log (one field run) lands whole in one split."""
         if not field:
             return []
-        rng = np.random.default_rng([recipe.seed, 5])
+        rng = np.random.default_rng([recipe.seed, Stream.FIELD])
         keep = [np.arange(len(s.poses)) for s in field]
         total = sum(len(k) for k in keep)
         if options.max_field and total > options.max_field:
@@ -148,7 +119,7 @@ class Store:
     def versions(self, problems: list[str] | None = None) -> list[dict]:
         """Every version's manifest, by recipe name; a malformed one is left out and described
         in `problems` when that is given."""
-        folders = sorted(p for p in self.root.iterdir() if (p / "manifest.json").is_file() and not p.name.startswith(".")) \
+        folders = sorted(p for p in self.root.iterdir() if (p / MANIFEST).is_file() and not p.name.startswith(".")) \
             if self.root.exists() else []
         found = []
         for folder in folders:
@@ -163,7 +134,7 @@ class Store:
         """The version folder of an id or a unique id prefix."""
         if not prefix or any(c not in "0123456789abcdef" for c in prefix):
             raise StoreError(f"{prefix!r} is not a dataset id (hexadecimal)")
-        matches = [p for p in self.root.glob(f"{prefix}*") if (p / "manifest.json").is_file()] if self.root.exists() else []
+        matches = [p for p in self.root.glob(f"{prefix}*") if (p / MANIFEST).is_file()] if self.root.exists() else []
         if not matches:
             raise StoreError(f"no dataset {prefix!r} in {self.root}")
         if len(matches) > 1:
@@ -174,35 +145,41 @@ class Store:
         return read_manifest(self.resolve(prefix))
 
     def table(self, prefix: str, split: str | None = None) -> pa.Table:
-        """All shards of a version as one table (optionally one split)."""
+        """All shards of a version as one table (optionally only the rows of one split)."""
+        table = self._read(prefix)
+        return table if split is None else split_rows(table, split)
+
+    def splits(self, prefix: str) -> dict[str, pa.Table]:
+        """Every split of a version by its current name, from one read of the shards (a fit needs all of them)."""
+        table = self._read(prefix)
+        return {name: split_rows(table, name) for name in SPLITS}
+
+    def _read(self, prefix: str) -> pa.Table:
+        """Every shard of a version, each read and hashed once."""
         folder = self.resolve(prefix)
-        shards = self.manifest(prefix).get("shards")
+        shards = read_manifest(folder).get("shards")
         if not isinstance(shards, list) or not shards:
-            raise StoreError(f"{folder / 'manifest.json'}: no list of shards")
-        table = pa.concat_tables([pq.read_table(shard_path(folder, shard)) for shard in shards])
-        if split is not None:
-            table = table.filter(pc.equal(table.column("split"), split))
-        return table
+            raise StoreError(f"{folder / MANIFEST}: no list of shards")
+        return pa.concat_tables([read_shard(folder, shard) for shard in shards])
 
     def export(self, prefix: str, fmt: str, out: Path, split: str | None = None) -> int:
         """Write a version (or one split) as paper-txt, csv or parquet; returns the rows written."""
         table = self.table(prefix, split)
         if out.exists():
             raise StoreError(f"{out} exists; choose another path")
-        partial = out.with_name(out.name + ".partial")
-        if fmt == "paper-txt":
-            columns = {name: table.column(name).to_numpy() for name in table.column_names}
-            q = np.column_stack([columns[c] for c in ("u1", "u2", "u3", "u4", "alpha", "beta")])
-            lengths = np.column_stack([columns[c] for c in ("l1", "l2", "l3", "l4")])
-            poses = np.column_stack([columns[c] for c in ("x", "y", "phi")])
-            np.savetxt(partial, to_paper_text(q, lengths, poses), fmt="%.12g")
-        elif fmt == "csv":
-            pacsv.write_csv(table, partial)
-        elif fmt == "parquet":
-            pq.write_table(table, partial, compression="zstd")
-        else:
+        if fmt not in ("paper-txt", "csv", "parquet"):
             raise StoreError(f"unknown export format {fmt!r}; expected paper-txt, csv or parquet")
-        os.rename(partial, out)
+        with staged_file(out) as staging:
+            if fmt == "paper-txt":
+                columns = {name: table.column(name).to_numpy() for name in table.column_names}
+                q = np.column_stack([columns[c] for c in CONFIGURATION])
+                lengths = np.column_stack([columns[c] for c in LENGTHS])
+                poses = np.column_stack([columns[c] for c in POSE])
+                np.savetxt(staging, to_paper_text(q, lengths, poses), fmt="%.12g")
+            elif fmt == "csv":
+                pacsv.write_csv(table, staging)
+            else:
+                pq.write_table(table, staging, compression="zstd")
         return table.num_rows
 
 
@@ -215,7 +192,7 @@ INPUT_FIELDS = (("kind", str), ("path", str), ("sha256", str))
 def read_manifest(folder: Path) -> dict:
     """A version's manifest, refused unless it holds the fields the tools read, of their types,
     and names its own folder."""
-    path = folder / "manifest.json"
+    path = folder / MANIFEST
     try:
         manifest = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -227,36 +204,56 @@ def read_manifest(folder: Path) -> dict:
         for key, value in manifest[name].items():
             if not (isinstance(value, dict) and all(isinstance(v, (int, float, type(None))) for v in value.values())):
                 raise StoreError(f"{path}: not a valid manifest ({name}.{key} should map names to numbers, got {value!r})")
+    manifest["counts"] = {source: _current_split_names(counts, path) for source, counts in manifest["counts"].items()}
     if manifest["id"] != folder.name:
         raise StoreError(f"{path}: not a valid manifest (it names version {manifest['id']!r} but lies in {folder.name!r})")
     return manifest
 
 
+def _current_split_names(counts: dict, path: Path) -> dict:
+    """Counts per split under the splits' current names (manifests of format 1 say `val`)."""
+    try:
+        return {split_name(split): n for split, n in counts.items()}
+    except UserError as exc:
+        raise StoreError(f"{path}: not a valid manifest ({exc})") from None
+
+
 def _check_fields(record: object, fields: tuple, path: Path, prefix: str = "") -> None:
     for dotted, kind in fields:
-        try:
-            typed_field(record, dotted, kind, prefix + dotted)
-        except FieldError as exc:
-            raise StoreError(f"{path}: not a valid manifest ({exc})") from None
+        typed_field(record, dotted, kind, prefix + dotted, source=f"{path}: not a valid manifest", error=StoreError)
 
 
 def shard_path(folder: Path, entry: object) -> Path:
     """The file of a manifest's shard entry, refused unless it is a Parquet file directly in
-    the version folder whose bytes still match the manifest's hash (a tampered or hostile
-    manifest cannot make the store read anything else)."""
+    the version folder (a tampered or hostile manifest cannot make the store read anything else)."""
     name = entry.get("file") if isinstance(entry, dict) else None
     if not (isinstance(name, str) and name.endswith(".parquet") and Path(name).name == name and not name.startswith(".")):
-        raise StoreError(f"{folder / 'manifest.json'}: shard {name!r} is not a Parquet file name in the version folder")
+        raise StoreError(f"{folder / MANIFEST}: shard {name!r} is not a Parquet file name in the version folder")
     path = folder / name
     if not path.is_file():
         raise StoreError(f"{path}: shard missing")
-    if file_sha256(path) != entry.get("sha256"):
-        raise StoreError(f"{path}: shard does not match its hash in the manifest (changed since it was built)")
     return path
 
 
+def read_shard(folder: Path, entry: dict) -> pa.Table:
+    """A manifest's shard, parsed from the very bytes that matched the manifest's hash, so a shard changed since it
+    was built (or while it is read) is refused."""
+    path = shard_path(folder, entry)
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+        raise StoreError(f"{path}: shard does not match its hash in the manifest (changed since it was built)")
+    return pq.read_table(pa.BufferReader(data))
+
+
+def split_rows(table: pa.Table, split: str) -> pa.Table:
+    """The rows of one split, named as now or as before (shards of format 1 say `val`)."""
+    name = split_name(split)
+    names = [name, *(old for old, new in LEGACY.items() if new == name)]
+    return table.filter(pc.is_in(table.column("split"), value_set=pa.array(names, pa.string())))
+
+
 def _group_splits(sizes: list[int], fractions, rng: np.random.Generator) -> list[str]:
-    """A split per group: groups in seeded random order fill train, then val, then test, each
+    """A split per group: groups in seeded random order fill train, then validation, then test, each
     up to its share of the samples."""
     total = sum(sizes)
     targets = np.cumsum(fractions) * total
@@ -281,7 +278,7 @@ def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards:
         "recipe": {"name": recipe.name, "hash": recipe.content_hash, "content": recipe.content()},
         "robot": {"name": robot.config.name, "hash": robot.content_hash},
         "seed": recipe.seed,
-        "code_version": version("cablesquad"),
+        "code_version": software_version(),
         "options": {"synthetic": options.synthetic, "max_field": options.max_field, "field_weight": options.field_weight,
                     "max_gap_s": options.max_gap_s, "strict": options.strict, "recalibrate": options.recalibrate},
         "inputs": inputs,
@@ -319,13 +316,3 @@ def diff(a: dict, b: dict) -> dict:
                        for name in a["statistics"] if a["statistics"][name] != b["statistics"].get(name)},
     }
 
-
-def _fsync_tree(folder: Path) -> None:
-    for path in folder.iterdir():
-        with open(path, "rb") as stream:
-            os.fsync(stream.fileno())
-    descriptor = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)

@@ -15,9 +15,11 @@ from typing import Callable
 
 import numpy as np
 
+from cablesquad.errors import UserError
+from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
 from kinematics.workspace import grid_angles, grid_slice, random_poses
-from pipeline.recipe import SPLITS, Recipe
+from pipeline.recipe import Recipe, Stream
 from pipeline.table import rows, write_shard
 
 ROWS_PER_SHARD = 100_000
@@ -36,7 +38,7 @@ def configurations(recipe: Recipe, robot: Robot) -> np.ndarray:
     spec = recipe.configurations
     if spec.kind == "nominal":
         return nominal[None]
-    rng = np.random.default_rng([recipe.seed, 1])
+    rng = np.random.default_rng([recipe.seed, Stream.CONFIGURATIONS])
     u = np.clip(nominal[:4] + rng.uniform(*spec.u_offset_m, (spec.count, 4)), robot.u_limits[0], robot.u_limits[1])
     alpha = np.radians(rng.uniform(*spec.alpha_deg, spec.count))
     beta = np.radians(rng.uniform(*spec.beta_deg, spec.count))
@@ -45,7 +47,7 @@ def configurations(recipe: Recipe, robot: Robot) -> np.ndarray:
 
 def configuration_splits(recipe: Recipe, count: int) -> np.ndarray:
     """For split group `configuration`: the split of each configuration, by a seeded shuffle."""
-    order = np.random.default_rng([recipe.seed, 2]).permutation(count)
+    order = np.random.default_rng([recipe.seed, Stream.CONFIGURATION_SPLITS]).permutation(count)
     return assign_splits(order, count, recipe.split.fractions)
 
 
@@ -94,7 +96,7 @@ def _random_shard(job) -> dict:
     robot = recipe.robot()
     n = recipe.poses.per_configuration
     q = np.repeat(shard.configs, n, axis=0)
-    rng = np.random.default_rng([recipe.seed, 3, shard.index])
+    rng = np.random.default_rng([recipe.seed, Stream.RANDOM_POSES, shard.index])
     try:
         poses = random_poses(robot, q, seed=rng, min_tension_factor=recipe.poses.min_tension_factor,
                              min_cable_m=recipe.poses.min_cable_m)
@@ -121,7 +123,7 @@ def _grid(recipe: Recipe, robot: Robot, folder: Path, workers, progress) -> list
     poses = np.concatenate([p["poses"] for p in pieces])
     if not len(poses):
         raise EmptyWorkspace(f"recipe {recipe.name!r}: no grid pose lies inside the workspace")
-    rng = np.random.default_rng([recipe.seed, 4])
+    rng = np.random.default_rng([recipe.seed, Stream.GRID])
     if spec.limit and spec.limit < len(poses):
         poses = poses[np.sort(rng.choice(len(poses), spec.limit, replace=False))]
     split = assign_splits(rng.permutation(len(poses)), len(poses), recipe.split.fractions)
@@ -146,5 +148,5 @@ def _grid_slices(job) -> dict:
     return {"poses": np.concatenate(found) if found else np.empty((0, 3)), "rows": 0}
 
 
-class EmptyWorkspace(ValueError):
+class EmptyWorkspace(UserError):
     """A recipe whose workspace holds no pose."""

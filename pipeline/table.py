@@ -10,9 +10,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-# The network's input order (design brief, section 2), then the pose, then bookkeeping.
-INPUTS = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
-TARGETS = ("x", "y", "phi")
+from kinematics.names import INPUTS
+from kinematics.names import POSE as TARGETS
+
+# The network's inputs, then the pose, then bookkeeping.
 NUMERIC = INPUTS + TARGETS
 SCHEMA = pa.schema(
     [(name, pa.float64()) for name in NUMERIC]

@@ -11,20 +11,21 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from kinematics.paper import PAPER_ROBOT
+from cablesquad import paths
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.version import software_version
 from kinematics.robot import Robot
-from kinematics.yamlconfig import ConfigError
 from recorder.calibration import Calibration
 from recorder.info import describe
 from recorder.ingest import Ingest
+from recorder.log_format import FORMAT_VERSION
 from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
-from recorder.record import Listen, Recorder, default_stem
+from recorder.record import Listen, Recorder, default_stem, write_ready_file
 from recorder.salvage import salvage, write_salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
 from recorder.wire import Kind, check_key
 
 console = Console(stderr=True)
-VERSION = "0.1.0"
 
 
 def _imperfection_options(command):
@@ -33,13 +34,6 @@ def _imperfection_options(command):
         command = click.option(f"--{spec.name.replace('_', '-')}", spec.name, type=type(spec.default),
                                help=f"{spec.metadata['help'].capitalize()} [{spec.default}].")(command)
     return command
-
-
-def _robot(path: Path) -> Robot:
-    try:
-        return Robot.from_yaml(path)
-    except ConfigError as exc:
-        raise click.ClickException(str(exc)) from None
 
 
 def _key(path: Path | None) -> bytes | None:
@@ -55,6 +49,8 @@ def _key(path: Path | None) -> bytes | None:
                                    "e.g. from `openssl rand -hex 32`") from None
 
 
+robot_option = click.option("--robot", "robot_yaml", type=ConfigFile("robot"), default="paper-table3", show_default=True,
+                            help="Robot config (a file or a packaged name).")
 key_option = click.option("--auth-key-file", "key_file", type=click.Path(dir_okay=False, path_type=Path),
                           help="File with the shared key (hex, at least 16 bytes): frames carry a MAC (HMAC-SHA256) "
                                "and frames without a valid one are refused and counted.")
@@ -67,7 +63,7 @@ def _address(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings=CONTEXT_SETTINGS)
 def main() -> None:
     """Encoder streams from the robot into crash-safe MCAP logs, and the log reader other packages use."""
 
@@ -79,7 +75,7 @@ def main() -> None:
               help="line: the published one; zigzag: across it between the cables; walk: random, anchors climbing.")
 @click.option("--duration", default=10.0, show_default=True, help="Seconds of run.")
 @click.option("--speed", default=1.0, show_default=True, help="Times real time; 0 sends as fast as possible.")
-@click.option("--robot", "robot_yaml", type=click.Path(path_type=Path), default=PAPER_ROBOT, show_default=True)
+@robot_option
 @click.option("--encoder-rate", default=DEFAULT_RATES[Kind.ANCHOR], show_default=True, help="Hz per anchor base.")
 @click.option("--inclinometer-rate", default=DEFAULT_RATES[Kind.INCLINOMETER], show_default=True, help="Hz per inclinometer.")
 @click.option("--tracker-rate", default=DEFAULT_RATES[Kind.TRACKER], show_default=True, help="Hz of the reference tracker; 0: no tracker.")
@@ -88,10 +84,11 @@ def main() -> None:
 @click.option("--seed", default=0, show_default=True)
 @click.option("--truth", type=click.Path(path_type=Path), help="Write the true poses and configurations (.npz).")
 @key_option
+@reported
 def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder_rate, inclinometer_rate, tracker_rate,
              clean, seed, truth, key_file, **overrides) -> None:
     """Play the robot side of a field run: every source's frames, with imperfections, sent to a recorder."""
-    robot = _robot(robot_yaml)
+    robot = Robot.from_yaml(robot_yaml)
     chosen = {k: v for k, v in overrides.items() if v is not None}
     imperfections = Imperfections(**{**(vars(CLEAN) if clean else {}), **chosen})
     rates = {Kind.ANCHOR: encoder_rate, Kind.INCLINOMETER: inclinometer_rate, Kind.TRACKER: tracker_rate}
@@ -109,8 +106,9 @@ def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder
 
 
 @main.command()
-@click.option("--out", type=click.Path(path_type=Path), default=Path("logs"), show_default=True, help="Folder for the logs.")
-@click.option("--robot", "robot_yaml", type=click.Path(path_type=Path), default=PAPER_ROBOT, show_default=True)
+@click.option("--out", type=click.Path(path_type=Path), default=paths.logs_dir, show_default="$CABLESQUAD_HOME/logs",
+              help="Folder for the logs.")
+@robot_option
 @click.option("--bind", default="127.0.0.1", show_default=True, help="Interface to listen on (another one only when asked).")
 @click.option("--udp-port", type=int, default=7400, show_default=True, help="UDP port; -1 disables, 0 picks a free one.")
 @click.option("--tcp-port", type=int, default=-1, show_default=True, help="TCP port; -1 disables, 0 picks a free one.")
@@ -121,16 +119,19 @@ def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder
 @click.option("--split-size-mb", type=float, default=0, show_default=True, help="Start a new file past this size (0: never).")
 @click.option("--split-duration", type=float, default=0, show_default=True, help="Start a new file past this many seconds (0: never).")
 @click.option("--status/--no-status", default=True, show_default=True, help="Live status line on the terminal.")
+@click.option("--ready-file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Once listening, write the bound ports and the log path here as JSON (docs/log-format.md).")
 @key_option
+@reported
 def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, duration, split_size_mb, split_duration, status,
-           key_file) -> None:
+           ready_file, key_file) -> None:
     """Record a field run: listen for frames, write MCAP (flushed every second) until stopped."""
-    robot = _robot(robot_yaml)
+    robot = Robot.from_yaml(robot_yaml)
     key = _key(key_file)
     start = time.time()
     run = run_metadata(
         robot_name=robot.config.name, robot_config_hash=robot.content_hash, calibration=asdict(robot.config.encoders),
-        bridge_id=bridge, cable_ids=cables, operator_note=note, software_version=VERSION, log_format="1",
+        bridge_id=bridge, cable_ids=cables, operator_note=note, software_version=software_version(), log_format=FORMAT_VERSION,
         start_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)), start_time_ns=str(time.time_ns()),
     )
     listen = Listen(bind, None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port)
@@ -148,6 +149,8 @@ def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, dura
     for address in recorder.addresses:
         click.echo(f"listening on {address}" + (" (authenticated frames only)" if key else ""), err=True)
     click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
+    if ready_file is not None:
+        _write_ready(ready_file, recorder)
     live = status and console.is_terminal
     recorder.run(duration, _status_line if live else None)
     if live:
@@ -162,6 +165,15 @@ def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, dura
         raise click.ClickException(f"stopped recording: {recorder.failure}")
 
 
+def _write_ready(path: Path, recorder: Recorder) -> None:
+    """The ready file; when it cannot be written, the (still empty) log is closed properly and the run refused."""
+    try:
+        write_ready_file(path, recorder)
+    except OSError as exc:
+        recorder.close()
+        raise click.ClickException(f"cannot write the ready file {path}: {exc.strerror or exc}") from None
+
+
 def _status_line(recorder: Recorder) -> None:
     stats = recorder.ingest.stats.values()
     rate = sum(s.received_this_second for s in stats)
@@ -173,6 +185,7 @@ def _status_line(recorder: Recorder) -> None:
 @main.command()
 @click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the description as JSON.")
+@reported
 def info(log: Path, as_json: bool) -> None:
     """Topics, counts, duration, rates, loss and metadata of a log."""
     described = describe(log)
@@ -198,6 +211,7 @@ def info(log: Path, as_json: bool) -> None:
 @main.command()
 @click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), help="Where to write (default: LOG with .recovered.mcap).")
+@reported
 def recover(log: Path, out: Path | None) -> None:
     """Salvage a damaged or truncated log into a valid indexed MCAP, keeping every intact message."""
     out = out or log.with_suffix(".recovered.mcap")

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import math
 
-FORMAT_VERSION = "1"
+from kinematics.names import INPUTS
+
+FORMAT_VERSION = "1"  # run metadata `log_format` of every log written (docs/log-format.md)
 
 TOPIC_RAW = "/squad/raw"
 TOPIC_REJECTED = "/squad/rejected"
@@ -19,7 +21,7 @@ TOPIC_EVENTS = "/squad/events"
 TOPIC_ESTIMATED = "/squad/estimated_pose"
 TOPIC_NETWORK = "/squad/network_pose"
 
-JOINT_NAMES = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
+JOINT_NAMES = INPUTS  # the joints of every JointState message, in this order
 
 METADATA_RUN = "run"
 METADATA_END = "run_end"

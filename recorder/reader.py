@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 from mcap_ros2.decoder import DecoderFactory
 
+from recorder.ingest import CLOCK_JUMP_NS
 from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, stamp_ns
 from recorder.salvage import Salvage, salvage
 
-BACKWARDS_TOLERANCE_NS = 1_000_000_000  # as the recorder's clock-jump threshold: less is reordering
+BACKWARDS_TOLERANCE_NS = CLOCK_JUMP_NS  # a step back in time smaller than a clock jump is network reordering
 
 
 class DamagedLogWarning(UserWarning):

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import json
+import os
 import selectors
 import signal
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Callable
 
+from cablesquad.atomic import write_file
+from cablesquad.errors import CablesquadError
 from recorder.ingest import Ingest
 from recorder.mcap_log import LogSeries, run_metadata
 from recorder.wire import Reason, Rejection, StreamDecoder
@@ -16,6 +21,7 @@ from recorder.wire import Reason, Rejection, StreamDecoder
 FLUSH_PERIOD_S = 1.0
 UDP_BUFFER_BYTES = 8 * 1024 * 1024
 MAX_TCP_CLIENTS = 16
+READY_FILE_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -25,6 +31,18 @@ class Listen:
     bind: str = "127.0.0.1"
     udp_port: int | None = 7400
     tcp_port: int | None = None
+
+
+@dataclass(frozen=True)
+class Bound:
+    """One listening socket: its transport, interface and the port it got (a free one when 0 was asked)."""
+
+    transport: str
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.transport}://{self.host}:{self.port}"
 
 
 class SteadyClock:
@@ -38,8 +56,9 @@ class SteadyClock:
         return self.wall_ns + time.monotonic_ns() - self.monotonic_ns
 
 
-class LogWriteFailed(RuntimeError):
-    """The log file cannot be written (disk full, file size limit, I/O error)."""
+class LogWriteFailed(CablesquadError):
+    """The log file cannot be written (disk full, file size limit, I/O error); the recorder stops and
+    reports it, keeping what was flushed."""
 
 
 class Recorder:
@@ -51,7 +70,7 @@ class Recorder:
         self.clock = SteadyClock()
         self.selector = selectors.DefaultSelector()
         self.streams: dict[socket.socket, StreamDecoder] = {}
-        self.addresses: list[str] = []
+        self.addresses: list[Bound] = []
         self.running = False
         self.failure: str | None = None
         if listen.udp_port is not None:
@@ -60,7 +79,7 @@ class Recorder:
             udp.bind((listen.bind, listen.udp_port))
             udp.setblocking(False)
             self.selector.register(udp, selectors.EVENT_READ, self._read_udp)
-            self.addresses.append(f"udp://{listen.bind}:{udp.getsockname()[1]}")
+            self.addresses.append(Bound("udp", listen.bind, udp.getsockname()[1]))
         if listen.tcp_port is not None:
             server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -68,7 +87,7 @@ class Recorder:
             server.listen(MAX_TCP_CLIENTS)
             server.setblocking(False)
             self.selector.register(server, selectors.EVENT_READ, self._accept)
-            self.addresses.append(f"tcp://{listen.bind}:{server.getsockname()[1]}")
+            self.addresses.append(Bound("tcp", listen.bind, server.getsockname()[1]))
         if not self.addresses:
             raise ValueError("nothing to listen on: enable UDP, TCP or both")
 
@@ -85,7 +104,7 @@ class Recorder:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-            self._finish()
+            self.close()
 
     def _loop(self, start: float, next_flush: float, duration_s: float | None, on_second) -> None:
         while self.running:
@@ -101,7 +120,7 @@ class Recorder:
                 self._flush()
                 next_flush += FLUSH_PERIOD_S
 
-    def _finish(self) -> None:
+    def close(self) -> None:
         """Drain and close the file properly; after a write failure only close the sockets
         (the file ends at its last flush, which `recorder recover` reads)."""
         try:
@@ -180,6 +199,14 @@ class Recorder:
         for key in list(self.selector.get_map().values()):
             if key.data == self._read_udp:
                 self._read_udp(key.fileobj)
+
+
+def write_ready_file(path: Path, recorder: Recorder) -> None:
+    """Say where `recorder` listens and writes, as the JSON document of docs/log-format.md, written
+    atomically so that a script or a test waiting for it never reads half of it."""
+    document = {"version": READY_FILE_VERSION, "pid": os.getpid(), "listen": [asdict(bound) for bound in recorder.addresses],
+                "out": str(recorder.series.folder.absolute()), "log": str(recorder.series.paths[0].absolute())}
+    write_file(path, json.dumps(document, indent=2) + "\n")
 
 
 def default_stem(now: float | None = None) -> str:

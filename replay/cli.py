@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import shutil
 import time
-import uuid
 from pathlib import Path
 
 import click
@@ -13,39 +11,36 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from cablesquad.atomic import replace_folder, staged_folder
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.paths import datasets_dir, models_dir, replays_dir
+from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS
-from kinematics.artifact import ArtifactError
-from kinematics.cascade import CascadeEstimator, RobotMismatch
-from kinematics.cli_errors import reported
+from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.registry import ModelRegistry
 from kinematics.robot import Robot
-from kinematics.yamlconfig import ConfigError
-from pipeline.arrays import DataError, split_for_robot, text_arrays
-from pipeline.store import Store, StoreError
+from pipeline.arrays import split_for_robot, text_arrays
+from pipeline.store import Store
 from replay.figure import error_figure
 from replay.outputs import summary, write_mcap, write_parquet, write_summary
 from replay.paper import paper_experiment
-from replay.run import ReplayError, estimate, replay_log
+from replay.run import estimate, replay_log
 from replay.view import open_viewer, write_recording
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_ROBOT = ROOT / "configs" / "robot" / "paper-table3.yaml"
 console = Console(stderr=True)
-USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, RobotMismatch, ReplayError)
 
 model_option = click.option("--model", "model", default="champion", show_default=True,
                             help="Model version, unique prefix or alias in the registry.")
 registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
-                               default=ROOT / "models", show_default=True, help="Model registry folder.")
-robot_option = click.option("--robot", "robot_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_ROBOT,
-                            show_default=True, help="Robot config (the log's and the model's).")
+                               default=models_dir, show_default="$CABLESQUAD_HOME/models", help="Model registry folder.")
+store_option = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=datasets_dir,
+                            show_default="$CABLESQUAD_HOME/datasets", help="Dataset store folder.")
+robot_option = click.option("--robot", "robot_path", type=ConfigFile("robot"), default="paper-table3", show_default=True,
+                            help="Robot config (the log's and the model's; a file or a packaged name).")
 tolerance_option = click.option("--residual-tol-mm", default=1.0, show_default=True,
                                 help="RMS cable-length residual (mm) below which a refined pose is trusted; "
                                      "at least the encoders' noise.")
-
-
-user_errors = reported(*USER_ERRORS)
 
 
 def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm: float) -> CascadeEstimator:
@@ -53,7 +48,7 @@ def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm
     return CascadeEstimator(Robot.from_yaml(robot_path), network, residual_tol=residual_tol_mm * 1e-3)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings=CONTEXT_SETTINGS)
 def main() -> None:
     """The cascaded estimator over logs, audited in Rerun."""
 
@@ -62,7 +57,7 @@ def main() -> None:
 @click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @model_option
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              help="Output folder [replays/<log name>].")
+              help="Output folder [$CABLESQUAD_HOME/replays/<log name>].")
 @click.option("--warm-start/--no-warm-start", default=True, show_default=True,
               help="Start each solve from the previous pose (the network's guess when that fails).")
 @click.option("--baseline", is_flag=True, help="Also run the random-start Newton-Raphson baseline.")
@@ -72,7 +67,7 @@ def main() -> None:
 @tolerance_option
 @robot_option
 @registry_option
-@user_errors
+@reported
 def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residual_tol_mm, robot_path, registry_dir) -> None:
     """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure."""
     estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm)
@@ -83,7 +78,7 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residu
         console.print(f"[yellow]warning[/yellow]: {note}")
     result = replayed.result
     report = summary(result) | {"log": str(log), "model": estimator.network.version}
-    out_dir = out_dir or ROOT / "replays" / log.stem
+    out_dir = out_dir or replays_dir() / log.stem
     with console.status("writing outputs"):
         paths = _write_outputs(out_dir, lambda folder: {
             "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
@@ -104,14 +99,13 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residu
 @main.command()
 @model_option
 @click.option("--data", required=True, help="A paper-format text file, or a dataset id (with --store and --split).")
-@click.option("--split", type=click.Choice(["train", "validation", "test"]), default="test", show_default=True)
-@click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "datasets",
-              show_default=True, help="Dataset store folder.")
+@click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True)
+@store_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @tolerance_option
 @robot_option
 @registry_option
-@user_errors
+@reported
 def evaluate(model, data, split, store_dir, as_json, residual_tol_mm, robot_path, registry_dir) -> None:
     """The replay's evaluation on a paper text file or a dataset split, with the same summary."""
     estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm)
@@ -131,14 +125,13 @@ def evaluate(model, data, split, store_dir, as_json, residual_tol_mm, robot_path
 @main.command("paper-experiment")
 @model_option
 @click.option("--dataset", help="Dataset id whose validation split is the second test set [none].")
-@click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "datasets",
-              show_default=True, help="Dataset store folder.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "replays" / "paper",
-              show_default=True, help="Output folder for the report and figures.")
+@store_option
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=lambda: replays_dir() / "paper",
+              show_default="$CABLESQUAD_HOME/replays/paper", help="Output folder for the report and figures.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the random starts of the baseline.")
 @robot_option
 @registry_option
-@user_errors
+@reported
 def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_path, registry_dir) -> None:
     """The published evaluation with our code: 50-point trajectory (and a validation split),
     random-start Newton-Raphson vs network alone vs cascade, next to the paper's table 4."""
@@ -154,17 +147,9 @@ def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_pat
 def _write_outputs(out_dir: Path, write) -> dict[str, Path]:
     """Write into a hidden sibling folder and swap it into place, so a folder that exists is complete."""
     out_dir = out_dir.resolve()
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = out_dir.parent / f".{out_dir.name}.{uuid.uuid4().hex[:8]}"
-    staging.mkdir()
-    try:
+    with staged_folder(out_dir.parent) as staging:
         written = write(staging)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        staging.rename(out_dir)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
+        replace_folder(staging, out_dir)
     return {label: out_dir / path.name for label, path in written.items()}
 
 

@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 
 from kinematics.accuracy import AXES, axis_errors
 from kinematics.fk import Verdict
+from kinematics.names import INPUTS
 from recorder.log_format import ESTIMATE_TOPIC_SCHEMAS, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE, pose_message
 from recorder.mcap_log import LogWriter
 from replay.results import ReplayResult
@@ -54,8 +55,7 @@ def write_parquet(path: Path, result: ReplayResult) -> Path:
     """One row per sample: time, q, network and cascade poses, verdict, residual, iterations,
     solve time, start used, and reference and baseline where present."""
     columns: dict[str, np.ndarray] = {"time_ns": result.time_ns}
-    names = ("l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta")
-    columns |= {name: result.q[:, k] for k, name in enumerate(names)}
+    columns |= {name: result.q[:, k] for k, name in enumerate(INPUTS)}
     estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference,
                  "baseline": result.baseline}
     for label, poses in estimates.items():

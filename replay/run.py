@@ -8,13 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cablesquad.errors import UserError
 from kinematics.cascade import CascadeEstimator
 from kinematics.robot import Robot
 from recorder.reader import LogStreams, read_log_noting_damage, synchronise
 from replay.results import ReplayResult
 
 
-class ReplayError(ValueError):
+class ReplayError(UserError):
     """A log that cannot be replayed with the given model and robot, and why."""
 
 

@@ -6,18 +6,30 @@ set -euo pipefail
 BIN=${BIN:-.venv/bin}
 OUT=${DEMO_OUT:-demo-output}
 DURATION=${DEMO_DURATION:-30}
-PORT=${DEMO_PORT:-7410}
+PORT=${DEMO_PORT:-7410}  # 0: a free one
 RECIPE=${DEMO_RECIPE:-configs/dataset/demo.yaml}
 TRAIN=${DEMO_TRAIN:-configs/train/demo.yaml}
 START=$SECONDS
 rm -rf "$OUT" && mkdir -p "$OUT"
 step() { printf '\n\033[1m[%3ds] %s\033[0m\n' $((SECONDS - START)) "$*"; }
+wait_ready() {  # the recorder's ready file (docs/log-format.md) appears once it listens
+  for _ in $(seq 300); do
+    [ -e "$1" ] && return 0
+    kill -0 "$RECORDER" 2>/dev/null || { echo "the recorder stopped before it was listening" >&2; exit 1; }
+    sleep 0.1
+  done
+  echo "the recorder is not listening after 30 s" >&2
+  exit 1
+}
 
-step "1/5 recording a ${DURATION} s field run (simulated robot -> UDP 127.0.0.1:${PORT} -> MCAP)"
-"$BIN/recorder" record --out "$OUT/logs" --udp-port "$PORT" --bridge DEMO --cables C1,C2 --note "make demo" --no-status &
+step "1/5 recording a ${DURATION} s field run (simulated robot -> UDP on loopback -> MCAP)"
+READY="$OUT/recorder-ready.json"
+"$BIN/recorder" record --out "$OUT/logs" --udp-port "$PORT" --bridge DEMO --cables C1,C2 --note "make demo" --no-status \
+    --ready-file "$READY" &
 RECORDER=$!
 trap 'kill $RECORDER 2>/dev/null || true' EXIT
-sleep 2
+wait_ready "$READY"
+PORT=$("$BIN/python" -c 'import json, sys; print(json.load(open(sys.argv[1]))["listen"][0]["port"])' "$READY")
 "$BIN/recorder" simulate --to "127.0.0.1:${PORT}" --trajectory walk --duration "$DURATION"
 kill -INT $RECORDER && wait $RECORDER
 trap - EXIT

@@ -14,6 +14,15 @@ ROOT = Path(__file__).resolve().parent.parent
 PAPER_YAML = ROOT / "configs" / "robot" / "paper-table3.yaml"
 
 
+@pytest.fixture(autouse=True)
+def data_home(tmp_path_factory, monkeypatch) -> Path:
+    """A data home of the test's own ($CABLESQUAD_HOME, inherited by CLI subprocesses), so no test
+    writes into ~/.local/share or the checkout; beside tmp_path, so tests that watch tmp_path see only their own files."""
+    home = tmp_path_factory.mktemp("cablesquad-home")
+    monkeypatch.setenv("CABLESQUAD_HOME", str(home))
+    return home
+
+
 @pytest.fixture(autouse=True, scope="module")
 def no_recorder_left_running():
     """A failing test must not leave a `recorder record` subprocess behind."""
@@ -62,7 +71,7 @@ def small_store(tmp_path_factory) -> tuple[Path, str]:
     """A store holding one small dataset: 40 configurations x 100 poses around the published one."""
     from pipeline.recipe import load_recipe
     from pipeline.store import BuildOptions, Store
-    from tests.pipeline.conftest import write_recipe
+    from tests.pipeline.helpers import write_recipe
 
     folder = tmp_path_factory.mktemp("training-data")
     recipe = write_recipe(folder, "small", poses__per_configuration=100)

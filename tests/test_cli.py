@@ -12,8 +12,8 @@ import pytest
 BIN = Path(sys.executable).parent  # the console scripts installed beside this interpreter
 
 
-def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=120)
+def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
 @pytest.mark.parametrize("command", ["kinematics", "recorder", "pipeline", "training", "replay"])
@@ -61,3 +61,26 @@ def test_demo_refuses_a_robot_without_a_nominal_configuration(tmp_path):
     assert result.returncode == 1
     assert "has no nominal configuration" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_packaged_config_is_named_and_an_unknown_name_lists_the_packaged_ones(tmp_path):
+    checked = run("kinematics", "check", "paper-table3", cwd=tmp_path)
+    assert checked.returncode == 0 and "robot paper-table3" in checked.stdout, checked.stderr
+    unknown = run("kinematics", "check", "paper-table4", cwd=tmp_path)
+    assert unknown.returncode == 1 and "Traceback" not in unknown.stderr
+    assert unknown.stderr.strip().splitlines() == [
+        "Error: paper-table4: no such file, nor a packaged robot config (packaged: paper-table3)"]
+    recipe = run("pipeline", "build-dataset", "nightly", cwd=tmp_path)
+    assert recipe.returncode == 1 and "nor a packaged dataset config (packaged: demo, envelope, paper)" in recipe.stderr
+
+
+def test_defaults_live_under_the_data_home_whatever_the_folder(tmp_path, data_home):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    done = run("recorder", "record", "--duration", "0.5", "--udp-port", "0", "--robot", "paper-table3", cwd=elsewhere)
+    assert done.returncode == 0, done.stderr
+    assert [Path(p).parent for p in re.findall(r"^wrote (\S+) ", done.stdout, re.M)] == [data_home / "logs"]
+    assert list(elsewhere.iterdir()) == []
+    listed = run("training", "list", cwd=elsewhere)
+    assert listed.returncode == 0 and f"nomodelsin{data_home / 'models'}" in "".join(listed.stderr.split())  # rich wraps at 80
+    assert "$CABLESQUAD_HOME/models" in run("training", "list", "--help").stdout

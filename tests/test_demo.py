@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.pipeline.conftest import write_recipe
+from tests.pipeline.helpers import write_recipe
 from tests.training.helpers import write_train_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_demo_script_runs_the_whole_flow(tmp_path):
     out = tmp_path / "demo"
     env = os.environ | {"BIN": str(Path(sys.executable).parent), "DEMO_OUT": str(out), "DEMO_DURATION": "4",
-                        "DEMO_PORT": "7419", "DEMO_RECIPE": str(write_recipe(tmp_path, "demo", configurations__count=20)),
+                        "DEMO_PORT": "0", "DEMO_RECIPE": str(write_recipe(tmp_path, "demo", configurations__count=20)),
                         "DEMO_TRAIN": str(write_train_config(tmp_path, trainer__max_epochs=5))}
     done = subprocess.run(["bash", str(ROOT / "scripts" / "demo.sh")], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=600)

@@ -31,8 +31,8 @@ def model_dir(tmp_path_factory):
     import torch
 
     from kinematics.robot import Robot
+    from testkit.quick_model import train, write_artifact
     from tests.conftest import PAPER_YAML
-    from tests.kinematics.quick_model import train, write_artifact
 
     robot = Robot.from_yaml(PAPER_YAML)
     threads = torch.get_num_threads()

@@ -8,8 +8,9 @@ small ones under the same names, so most lines run verbatim. What is changed, an
   build printed, `<id-a>` the first build's, `<id-b>` the latest's; `<version>` and `3f2a9c` the
   latest model; `LOG` and the log file names of the examples the journey's recorded log;
   `samples.txt` the file `pipeline export` wrote;
-- an option or argument whose default lies in the checkout (store, registry, configs, output
-  folders) is given the same path inside the sandbox, so nothing is written to the checkout;
+- an option or argument whose default is a packaged config (a recipe, a training config) is
+  given the sandbox's file of that name, so the small configs are used; stores, registries and
+  outputs go to the test's own data home ($CABLESQUAD_HOME, tests/conftest.py);
 - `recorder record` runs in the background on a free port until its `recorder simulate` line
   has sent (3 s instead of 30), which is sent to that port instead of the example address; the
   authenticated run writes to `logs-auth/` so the journey's `logs/run_*_0.mcap` stays one file.
@@ -31,7 +32,9 @@ from pathlib import Path
 import click
 import yaml
 
-from tests.pipeline.conftest import write_recipe
+from cablesquad.cli import ConfigFile
+from testkit.recorder import start_recorder
+from tests.pipeline.helpers import write_recipe
 from tests.test_docs_commands import COMMANDS, ROOT, _groups
 from tests.training.helpers import SMALL_TRAIN
 
@@ -81,10 +84,9 @@ class Sandbox:
         given = {w.split("=", 1)[0] for w in words[2:]}
         positional = [w for w in words[2:] if not w.startswith("-")]
         for param in command.params:
-            default = param.default
-            if not (isinstance(default, Path) and ROOT in default.parents):
+            if not (isinstance(param.type, ConfigFile) and isinstance(param.default, str)):
                 continue
-            inside = str(self.root / default.relative_to(ROOT))
+            inside = str(self.root / "configs" / param.type.kind / f"{param.default}.yaml")
             if isinstance(param, click.Argument) and not positional:
                 words.append(inside)
             elif isinstance(param, click.Option) and not given & set(param.opts):
@@ -112,15 +114,8 @@ class Sandbox:
             if "--out" in argv:
                 del argv[argv.index("--out") : argv.index("--out") + 2]
             argv += ["--out", "logs-auth"]
-        self.recorder = subprocess.Popen([*argv, "--udp-port", "0", "--no-status"], cwd=self.root,
-                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        for output in self.recorder.stderr:
-            match = re.match(r"listening on udp://[\d.]+:(\d+)", output)
-            if match:
-                self.port = int(match.group(1))
-            if output.startswith("writing "):
-                return
-        raise AssertionError(f"recorder did not start: {self.recorder.stderr.read()}")
+        started = start_recorder(*argv[2:], "--udp-port", "0", "--no-status", cwd=self.root)
+        self.recorder, self.port = started.process, started.addresses["udp"][1]
 
     def to_recorder(self, argv: list[str]) -> list[str]:
         if "--to" in argv:

@@ -12,7 +12,7 @@ import yaml
 
 from kinematics.yamlconfig import ConfigError
 from pipeline.recipe import load_recipe
-from tests.pipeline.conftest import write_recipe
+from tests.pipeline.helpers import write_recipe
 from tests.training.helpers import write_train_config
 from training.config import load_train_config
 

@@ -1,4 +1,4 @@
-"""One minute of the soak (bench/soak.py; `make soak` runs the hour): a field run at twenty times
+"""One minute of the soak (testkit/soak.py; `make soak` runs the hour): a field run at twenty times
 the field rate is recorded with nothing lost and flat recorder memory, then replayed and built
 into a dataset, every tracker sample accounted for."""
 
@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import math
 
-from bench.soak import FIELD_SCALE, MINUTE_S, soak
 from recorder.simulate import DEFAULT_RATES
 from recorder.wire import Kind
+from testkit.soak import FIELD_SCALE, MINUTE_S, soak
 
 LEAK_BOUND_MB = 20.0  # 40 bytes kept per frame would show as 21 MB in this minute (528,000 frames)
 

@@ -5,46 +5,40 @@ from __future__ import annotations
 
 import datetime
 import json
-import subprocess
-from importlib.metadata import version as package_version
 from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
 
+from cablesquad.version import software_version
 from kinematics.artifact import CARD, FORMAT, WEIGHTS
-from pipeline.table import INPUTS, TARGETS, file_sha256
+from kinematics.names import INPUTS, POSE
+from pipeline.table import file_sha256
 from training.model import PoseNet
 
 STATE_DICT = "model.pth"
 
 
-def write_artifact(folder: Path, net: PoseNet, card: dict) -> str:
-    """Write the three files into `folder` (which must exist); returns the version, the first
-    12 hex digits of the weights' sha256. `card` supplies everything but format, version,
-    architecture, normalisation, files and times."""
+def write_artifact(folder: Path, net: PoseNet, card: dict) -> dict:
+    """Write the three files into `folder` (which must exist); returns the card written, whose version is the first
+    12 hex digits of the weights' sha256. `card` supplies everything but format, version, architecture,
+    normalisation, files and times."""
     state = net.export_state()
     save_file(state, folder / WEIGHTS, metadata={"format": FORMAT})
     torch.save(state, folder / STATE_DICT)
     hashes = {name: file_sha256(folder / name) for name in (WEIGHTS, STATE_DICT)}
     version = hashes[WEIGHTS][:12]
-    architecture = {"inputs": list(INPUTS), "outputs": list(TARGETS), "hidden": [layer.out_features for layer in net.layers[:-1]],
+    architecture = {"inputs": list(INPUTS), "outputs": list(POSE), "hidden": [layer.out_features for layer in net.layers[:-1]],
                     "activation": type(net.activation).__name__.lower(),
                     "normalisation": "batchnorm" if net.input_norm is not None else "standard"}
     full = {"format": FORMAT, "version": version, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "code_version": code_version(), "architecture": architecture,
+            "code_version": software_version(), "architecture": architecture,
             "normalisation": {k: state[k].double().tolist() for k in ("input_mean", "input_std", "output_mean", "output_std")},
             **card, "files": hashes}
-    (folder / CARD).write_text(json.dumps(full, indent=2, sort_keys=True))
-    return version
+    write_card(folder, full)
+    return full
 
 
-def code_version() -> str:
-    """The package version plus the git commit it runs from, where there is one."""
-    base = package_version("cablesquad")
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                                text=True, timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return base
-    return f"{base}+git.{commit}"
+def write_card(folder: Path, card: dict) -> None:
+    """Write the model card of the artifact being staged in `folder` (a registry's staging folder)."""
+    (folder / CARD).write_text(json.dumps(card, indent=2, sort_keys=True))

@@ -9,62 +9,54 @@ import click
 from rich.console import Console
 from rich.table import Column, Table
 
+from cablesquad import paths
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError, card_field
-from kinematics.cascade import CascadeEstimator, RobotMismatch
-from kinematics.cli_errors import reported
+from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
-from kinematics.yamlconfig import ConfigError
-from pipeline.arrays import DataError, split_for_robot, text_arrays
-from pipeline.store import Store, StoreError
+from pipeline.arrays import split_for_robot, text_arrays
+from pipeline.store import Store
 from training.config import load_train_config
-from training.registry import RegistryBusy, WritableRegistry
+from training.registry import WritableRegistry
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = ROOT / "configs" / "train" / "default.yaml"
-DEFAULT_RETRAIN = ROOT / "configs" / "retrain" / "nightly.yaml"
-DEFAULT_ROBOT = ROOT / "configs" / "robot" / "paper-table3.yaml"
-DEFAULT_STORE = ROOT / "datasets"
-DEFAULT_REGISTRY = ROOT / "models"
 console = Console(stderr=True)
-USER_ERRORS = (ConfigError, DataError, ArtifactError, StoreError, LookupError, RobotMismatch, RegistryBusy)
 
 registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
-                               default=DEFAULT_REGISTRY, show_default=True, help="Model registry folder.")
-store_option = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_STORE,
-                            show_default=True, help="Dataset store folder.")
-robot_option = click.option("--robot", "robot_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_ROBOT,
-                            show_default=True, help="Robot config the model serves (must be the dataset's).")
+                               default=paths.models_dir, show_default="$CABLESQUAD_HOME/models", help="Model registry folder.")
+store_option = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=paths.datasets_dir,
+                            show_default="$CABLESQUAD_HOME/datasets", help="Dataset store folder.")
+robot_option = click.option("--robot", "robot_path", type=ConfigFile("robot"), default="paper-table3", show_default=True,
+                            help="Robot config the model serves (must be the dataset's; a file or a packaged name).")
+logs_option = click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=paths.training_logs_dir,
+                           show_default="$CABLESQUAD_HOME/training-logs", help="Where the training logger writes.")
 
 
-user_errors = reported(*USER_ERRORS)
-
-
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings=CONTEXT_SETTINGS)
 def main() -> None:
     """Lightning training of the pose network, model artifacts, registry and scheduled retraining."""
 
 
 @main.command()
 @click.option("--dataset", required=True, help="Dataset version id (or unique prefix) from `pipeline list`.")
-@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_CONFIG,
-              show_default=True, help="Training config (configs/train/*.yaml).")
+@click.option("--config", "config_path", type=ConfigFile("train"), default="default", show_default=True,
+              help="Training config: a file or a packaged name (configs/train/*.yaml).")
 @click.option("--max-epochs", type=int, help="Override the config's epoch count.")
 @click.option("--max-minutes", type=float, help="Override the config's wall-clock cap (0: none).")
 @click.option("--devices", type=int, help="Override the number of devices (processes on CPU).")
 @click.option("--num-nodes", type=int, help="Override the number of nodes (torchrun / SLURM).")
 @click.option("--strategy", type=click.Choice(["auto", "ddp", "ddp_spawn"]), help="Override the strategy.")
 @click.option("--logger", type=click.Choice(["csv", "tensorboard", "mlflow", "none"]), help="Override the logger.")
-@click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "logs" / "training",
-              show_default=True, help="Where the logger writes.")
+@logs_option
 @click.option("--fine-tune", "fine_tune", help="Start from this registered version's weights instead of from scratch.")
 @click.option("--promote", is_flag=True, help="Make the new version the champion.")
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs and schedulers).")
 @robot_option
 @store_option
 @registry_option
-@user_errors
+@reported
 def fit(dataset, config_path, max_epochs, max_minutes, devices, num_nodes, strategy, logger, log_dir, fine_tune, promote,
         no_progress, robot_path, store_dir, registry_dir) -> None:
     """Train the pose network on DATASET, export the artifact, register it and print its version."""
@@ -89,7 +81,7 @@ def fit(dataset, config_path, max_epochs, max_minutes, devices, num_nodes, strat
 
 @main.command("list")
 @registry_option
-@user_errors
+@reported
 def list_models(registry_dir) -> None:
     """The registered model versions, oldest first, with their validation accuracy."""
     registry = WritableRegistry(registry_dir)
@@ -121,7 +113,7 @@ def _listing_row(card: dict, folder: Path) -> tuple[str, ...]:
 @click.argument("version")
 @click.option("--json", "as_json", is_flag=True, help="The whole model card as JSON.")
 @registry_option
-@user_errors
+@reported
 def show(version, as_json, registry_dir) -> None:
     """The model card of VERSION (a version, unique prefix or alias such as `champion`)."""
     card = PoseNetwork(WritableRegistry(registry_dir).resolve(version)).card
@@ -139,7 +131,7 @@ def show(version, as_json, registry_dir) -> None:
 @main.command()
 @click.argument("version")
 @registry_option
-@user_errors
+@reported
 def promote(version, registry_dir) -> None:
     """Make VERSION the champion (the alias moves atomically)."""
     registry = WritableRegistry(registry_dir)
@@ -152,14 +144,14 @@ def promote(version, registry_dir) -> None:
 @main.command()
 @click.argument("version")
 @click.option("--dataset", help="Dataset version id to evaluate on.")
-@click.option("--split", type=click.Choice(["train", "validation", "test"]), default="test", show_default=True)
+@click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True)
 @click.option("--paper-txt", "paper_txt", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="A 13-column paper text file to evaluate on instead.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
 @robot_option
 @store_option
 @registry_option
-@user_errors
+@reported
 def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir, registry_dir) -> None:
     """Network alone and cascade of VERSION on a dataset split or a paper text file."""
     if (dataset is None) == (paper_txt is None):
@@ -176,14 +168,13 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
 
 
 @main.command()
-@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_RETRAIN,
-              show_default=True, help="Retraining config (configs/retrain/*.yaml).")
-@click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=ROOT / "logs" / "training",
-              show_default=True, help="Where the training logger writes.")
+@click.option("--config", "config_path", type=ConfigFile("retrain"), default="nightly", show_default=True,
+              help="Retraining config: a file or a packaged name (configs/retrain/*.yaml).")
+@logs_option
 @click.option("--progress/--no-progress", default=False, show_default=True, help="Progress bar (off for schedulers).")
 @store_option
 @registry_option
-@user_errors
+@reported
 def retrain(config_path, log_dir, progress, store_dir, registry_dir) -> None:
     """The scheduled job: new field logs -> new dataset -> challenger -> gates -> promotion.
 
@@ -205,7 +196,7 @@ def _number(value: float | None, spec: str) -> str:
 def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
     table = Table("split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade",
                   title=title)
-    order = {"train": 0, "validation": 1, "test": 2}
+    order = {name: k for k, name in enumerate(SPLITS)}
     for split, m in sorted(metrics.items(), key=lambda item: order.get(item[0], 3)):
         axes = [f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}"
                 for a in AXES]

@@ -11,7 +11,7 @@ from pathlib import Path
 import lightning as L
 import torch
 
-from pipeline.arrays import Arrays, dataset_id, load_split
+from pipeline.arrays import Arrays, dataset_id, load_splits
 from pipeline.store import Store
 
 
@@ -45,15 +45,15 @@ class ShuffledBatches:
 
 
 class DatasetModule(L.LightningDataModule):
-    """Train and validation splits of one dataset version from the store."""
+    """The splits of one dataset version from the store, read once: train and validation to fit, all three to measure."""
 
     def __init__(self, store_dir: Path, dataset: str, batch_size: int, seed: int) -> None:
         super().__init__()
         self.store = Store(store_dir)
         self.dataset = dataset_id(self.store, dataset)
         self.batch_size, self.seed = batch_size, seed
-        self.train = load_split(self.store, self.dataset, "train")
-        self.validation = load_split(self.store, self.dataset, "validation")
+        self.splits = load_splits(self.store, self.dataset)
+        self.train, self.validation = self.splits["train"], self.splits["validation"]
 
     def _tensors(self, samples: Arrays) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.as_tensor(samples.q, dtype=torch.float32), torch.as_tensor(samples.poses, dtype=torch.float32)

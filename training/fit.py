@@ -7,7 +7,6 @@ runtime, i.e. on exactly what a control computer will run.
 from __future__ import annotations
 
 import datetime
-import json
 import logging
 import time
 import warnings
@@ -18,12 +17,14 @@ import lightning as L
 import torch
 from safetensors.torch import load_file
 
+from cablesquad.errors import UserError
 from kinematics.accuracy import evaluate_estimator
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
-from pipeline.arrays import DataError, load_split, require_robot
-from training.artifact import CARD, WEIGHTS, write_artifact
+from pipeline.arrays import require_robot
+from pipeline.store import Store
+from training.artifact import WEIGHTS, write_artifact, write_card
 from training.config import TrainConfig
 from training.data import DatasetModule
 from training.model import PoseRegressor
@@ -57,8 +58,8 @@ def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, l
     started = time.perf_counter()
     _quiet_lightning()
     L.seed_everything(config.seed, workers=True, verbose=False)
+    require_robot(Store(store_dir), dataset, robot.content_hash, repr(robot.config.name))  # before the data is read
     data = DatasetModule(store_dir, dataset, config.optim.batch_size, config.seed)
-    require_robot(data.store, data.dataset, robot.content_hash, repr(robot.config.name))
     module = PoseRegressor(config.model, config.optim)
     module.net.set_statistics(data.train.q, data.train.poses)
     if init_from is not None:
@@ -77,17 +78,15 @@ def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, l
 
 
 def export(trained: Trained, folder: Path) -> tuple[str, dict]:
-    """Write the artifact into `folder`, measure it through the numpy runtime on every split,
-    and store the metrics in its card; returns the version and the metrics."""
-    version = write_artifact(folder, trained.module.net, trained.card)
+    """Write the artifact into `folder`, measure it through the numpy runtime on every split, and complete its card
+    with the metrics (the runtime loads an artifact from its folder, card included); returns the version and the metrics."""
+    card = write_artifact(folder, trained.module.net, trained.card)
     estimator = CascadeEstimator(trained.robot, PoseNetwork(folder))
-    data = trained.data
-    splits = {"train": data.train, "validation": data.validation, "test": load_split(data.store, data.dataset, "test")}
-    metrics = {name: evaluate_estimator(estimator, s.q, s.poses, cascade=name != "train") for name, s in splits.items()}
+    metrics = {name: evaluate_estimator(estimator, s.q, s.poses, cascade=name != "train")
+               for name, s in trained.data.splits.items()}
     _check_finite(metrics)
-    stored = json.loads((folder / CARD).read_text())
-    (folder / CARD).write_text(json.dumps(stored | {"metrics": metrics}, indent=2, sort_keys=True))
-    return version, metrics
+    write_card(folder, card | {"metrics": metrics})
+    return card["version"], metrics
 
 
 def fit(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, registry: WritableRegistry, *,
@@ -112,7 +111,7 @@ def fit(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, regist
 def _check_finite(metrics: dict) -> None:
     for split, values in metrics.items():
         if values["nonfinite_predictions"]:
-            raise DataError(f"the trained network gives non-finite predictions on the {split} split; nothing registered")
+            raise UserError(f"the trained network gives non-finite predictions on the {split} split; nothing registered")
 
 
 def _quiet_lightning() -> None:
@@ -141,7 +140,7 @@ def _logger(kind: str, log_dir: Path, name: str):
     try:
         __import__(package)
     except ImportError:
-        raise DataError(f"logger {kind!r} needs the {package!r} package: .venv/bin/pip install {package}") from None
+        raise UserError(f"logger {kind!r} needs the {package!r} package: .venv/bin/pip install {package}") from None
     if kind == "tensorboard":
         return L.pytorch.loggers.TensorBoardLogger(log_dir, name=name)
     return L.pytorch.loggers.MLFlowLogger(experiment_name=name, tracking_uri=f"file:{log_dir / 'mlruns'}")
@@ -151,11 +150,11 @@ def _fine_tune_start(folder: Path, module: PoseRegressor, robot: Robot) -> dict[
     """The champion's weights and normalisation as the starting point (its statistics are
     kept, so the weights mean what they meant); refused when the architectures or robots differ."""
     if PoseNetwork(folder).robot_hash != robot.content_hash:  # verifies format and hashes before the weights are read
-        raise DataError(f"cannot fine-tune from {folder.name}: it was trained for another robot config than "
+        raise UserError(f"cannot fine-tune from {folder.name}: it was trained for another robot config than "
                         f"{robot.config.name!r} ({robot.content_hash[:12]})")
     state = load_file(folder / WEIGHTS)
     own = module.net.export_state()
     if set(state) != set(own) or any(state[k].shape != own[k].shape for k in own) or module.net.input_norm is not None:
-        raise DataError(f"cannot fine-tune from {folder.name}: its architecture differs from the config's "
+        raise UserError(f"cannot fine-tune from {folder.name}: its architecture differs from the config's "
                         "(or the config uses batch normalisation, which the artifact has folded away)")
     return state

@@ -12,10 +12,11 @@ import torch
 from torch import nn
 
 from kinematics.accuracy import CONSTANT_STD, regression_metrics
+from kinematics.names import INPUTS, POSE
 from training.config import ModelConfig, OptimConfig
 
 ACTIVATION = {"sigmoid": nn.Sigmoid, "tanh": nn.Tanh, "silu": nn.SiLU, "gelu": nn.GELU}
-N_INPUTS, N_OUTPUTS = 10, 3
+N_INPUTS, N_OUTPUTS = len(INPUTS), len(POSE)
 
 
 class PoseNet(nn.Module):

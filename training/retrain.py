@@ -11,13 +11,16 @@ from pathlib import Path
 
 import pyarrow.compute as pc
 
+from cablesquad.atomic import write_file
+from cablesquad.errors import UserError
+from kinematics import yamlconfig as cfg
 from kinematics.accuracy import evaluate_estimator
 from kinematics.cascade import CascadeEstimator
 from kinematics.fk import RESIDUAL_TOL_M
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import load_yaml
-from pipeline.arrays import Arrays, DataError, load_split, table_arrays
+from pipeline.arrays import Arrays, load_split, table_arrays
 from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
@@ -33,37 +36,21 @@ class RetrainConfig:
     """What the job watches and how it trains and judges (`configs/retrain/*.yaml`; paths
     relative to the file)."""
 
-    name: str
-    logs: Path
-    recipe: Path
-    train: Path
-    robot: Path
-    start: str
-    benchmark_recipe: Path
-    benchmark_split: str
-    r2_tolerance: float
-    field_residual_tol_m: float
+    name: str = cfg.string()
+    logs: Path = cfg.path()
+    recipe: Path = cfg.path()
+    train: Path = cfg.path()
+    robot: Path = cfg.path()
+    start: str = cfg.choice("scratch", "fine-tune")
+    benchmark_recipe: Path = cfg.path(key="benchmark.recipe")
+    benchmark_split: str = cfg.choice("validation", "test", key="benchmark.split")
+    r2_tolerance: float = cfg.number(minimum=0.0, below=1.0, key="gates.r2_tolerance")
+    field_residual_tol_mm: float = cfg.number(positive=True)
 
 
 def load_retrain_config(path: str | Path) -> RetrainConfig:
     """Read and validate a retraining config."""
-    path = Path(path)
-    root = load_yaml(path)
-    root.check_keys({"name", "logs", "recipe", "train", "robot", "start", "benchmark", "gates", "field_residual_tol_mm"})
-    bench, gates = root.section("benchmark"), root.section("gates")
-    bench.check_keys({"recipe", "split"})
-    gates.check_keys({"r2_tolerance"})
-    tolerance = gates.number("r2_tolerance")
-    if not 0 <= tolerance < 1:
-        raise gates.error("r2_tolerance", f"expected a value in [0, 1), got {tolerance}")
-
-    def resolve(section, key: str) -> Path:
-        return (path.parent / section.string(key)).resolve()
-
-    return RetrainConfig(root.string("name"), resolve(root, "logs"), resolve(root, "recipe"), resolve(root, "train"),
-                         resolve(root, "robot"), root.choice("start", ("scratch", "fine-tune")),
-                         resolve(bench, "recipe"), bench.choice("split", ("validation", "test")), tolerance,
-                         root.number("field_residual_tol_mm", positive=True) * 1e-3)
+    return cfg.read(RetrainConfig, load_yaml(path))
 
 
 @dataclass(frozen=True)
@@ -83,7 +70,7 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
         champion = registry.aliases().get("champion")
         known = _champion_inputs(registry, store, champion)
         if not config.logs.is_dir():
-            raise DataError(f"log folder {config.logs} does not exist")
+            raise UserError(f"log folder {config.logs} does not exist")
         logs = sorted(config.logs.glob("**/*.mcap"))
         fresh = [p for p in logs if file_sha256(p) not in known]
         if not fresh:
@@ -134,7 +121,7 @@ def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Arrays:
 def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path | None, evaluation: dict[str, Arrays]) -> dict:
     """Metrics of both models on the benchmark (exact lengths) and on the new logs (measured
     lengths: refined poses are trusted down to the encoders' noise), and the gates."""
-    tolerance = {"benchmark": RESIDUAL_TOL_M, "new logs": config.field_residual_tol_m}
+    tolerance = {"benchmark": RESIDUAL_TOL_M, "new logs": config.field_residual_tol_mm * 1e-3}
     results = {}
     for name, samples in evaluation.items():
         models = {"challenger": challenger, "champion": champion}
@@ -162,8 +149,8 @@ def _now() -> str:
 def _write_report(folder: Path, report: dict) -> tuple[Path, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"retrain-{report['created'].replace(':', '')}-{report['challenger']}"
-    stem.with_suffix(".json").write_text(json.dumps(report, indent=2, sort_keys=True))
-    stem.with_suffix(".md").write_text(_markdown(report))
+    write_file(stem.with_suffix(".json"), json.dumps(report, indent=2, sort_keys=True))
+    write_file(stem.with_suffix(".md"), _markdown(report))
     return stem.with_suffix(".md"), stem.with_suffix(".json")
 
 

@@ -8,7 +8,7 @@ import torch
 
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
-from tests.kinematics.quick_model import train, write_artifact
+from testkit.quick_model import train, write_artifact
 
 
 @pytest.fixture(scope="session")

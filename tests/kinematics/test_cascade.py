@@ -12,8 +12,8 @@ from kinematics import Robot, Verdict
 from kinematics.cascade import NETWORK, WARM, CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.paper import published_trajectory
+from testkit.quick_model import nominal_samples
 from tests.conftest import PAPER_YAML
-from tests.kinematics.quick_model import nominal_samples
 
 POSE_TOL = 1e-9  # metres and radians (1e-6 mm): exact lengths and a converged refinement
 

@@ -19,7 +19,7 @@ from safetensors.numpy import load_file, save_file
 from kinematics.activations import ACTIVATIONS, erf
 from kinematics.artifact import ArtifactError, read_safetensors
 from kinematics.network import PoseNetwork
-from tests.kinematics.quick_model import forward, initial_state, nominal_samples, write_artifact
+from testkit.quick_model import forward, initial_state, nominal_samples, write_artifact
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from kinematics.records import FieldError, typed_field
+from cablesquad.errors import UserError
+from kinematics.records import typed_field
 
 RECORD = {"seed": 3, "robot": {"name": "paper", "hash": None}, "flag": True, "inputs": []}
 
@@ -23,11 +24,11 @@ def test_a_nested_field_of_its_type_is_returned():
     ("inputs", (dict, str), "field 'inputs' must be of type dict or str, got []"),
 ])
 def test_a_missing_or_mistyped_field_is_named(dotted, kind, message):
-    with pytest.raises(FieldError) as caught:
+    with pytest.raises(UserError) as caught:
         typed_field(RECORD, dotted, kind)
     assert str(caught.value) == message
 
 
 def test_the_message_uses_the_name_given():
-    with pytest.raises(FieldError, match=r"missing field 'inputs\[\]\.sha256'"):
+    with pytest.raises(UserError, match=r"missing field 'inputs\[\]\.sha256'"):
         typed_field({}, "sha256", str, "inputs[].sha256")

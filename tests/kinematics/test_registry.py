@@ -7,7 +7,7 @@ import json
 import pytest
 
 from kinematics.artifact import ArtifactError
-from kinematics.registry import ModelRegistry
+from kinematics.registry import ModelRegistry, UnknownVersion
 
 
 def add_version(root, version: str, created: str) -> None:
@@ -42,21 +42,21 @@ def test_resolve_a_full_version_a_unique_prefix_or_an_alias(registry):
 
 
 def test_unknown_ambiguous_and_dangling_names_say_what_exists(registry):
-    with pytest.raises(LookupError, match="several versions: 3f2b00000000, 3f2a9c01b7d4"):
+    with pytest.raises(UnknownVersion, match="several versions: 3f2b00000000, 3f2a9c01b7d4"):
         registry.resolve("3f2")
-    with pytest.raises(LookupError, match=r"no version or alias 'nope' \(versions: 3f2b00000000, 3f2a9c01b7d4, a1b2c3d4e5f6; "
+    with pytest.raises(UnknownVersion, match=r"no version or alias 'nope' \(versions: 3f2b00000000, 3f2a9c01b7d4, a1b2c3d4e5f6; "
                                           r"aliases: champion -> 3f2a9c01b7d4, old -> 0000deadbeef\)"):
         registry.resolve("nope")
-    with pytest.raises(LookupError, match="alias 'old' points to version '0000deadbeef', which is not in the registry"):
+    with pytest.raises(UnknownVersion, match="alias 'old' points to version '0000deadbeef', which is not in the registry"):
         registry.resolve("old")
-    with pytest.raises(LookupError, match="no version or alias ''"):
+    with pytest.raises(UnknownVersion, match="no version or alias ''"):
         registry.resolve("")
 
 
 def test_an_empty_or_missing_registry(tmp_path):
     missing = ModelRegistry(tmp_path / "none")
     assert missing.versions() == [] and missing.aliases() == {}
-    with pytest.raises(LookupError, match="the registry has no versions"):
+    with pytest.raises(UnknownVersion, match="the registry has no versions"):
         missing.resolve("champion")
 
 

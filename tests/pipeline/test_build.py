@@ -17,7 +17,7 @@ from pipeline.sources import SourceError
 from pipeline.store import BuildOptions, Store, StoreError
 from pipeline.synthetic import EmptyWorkspace
 from tests.conftest import PAPER_YAML
-from tests.pipeline.conftest import write_recipe
+from tests.pipeline.helpers import as_format_1, write_recipe
 
 BIN = __import__("pathlib").Path(sys.executable).parent
 
@@ -44,7 +44,7 @@ def test_synthetic_samples_are_exact_ik_inside_the_workspace(tmp_path):
     for group, split in zip(table.column("group").to_pylist(), table.column("split").to_pylist()):
         groups.setdefault(group, set()).add(split)
     assert all(len(s) == 1 for s in groups.values()) and len(groups) == 40
-    assert manifest["counts"]["synthetic"] == {"train": 800, "val": 100, "test": 100}
+    assert manifest["counts"]["synthetic"] == {"train": 800, "validation": 100, "test": 100}
 
 
 def test_same_inputs_same_id_bit_for_bit_and_seed_changes_it(tmp_path):
@@ -64,9 +64,21 @@ def test_grid_recipe_matches_its_lattice_and_splits_per_sample(tmp_path):
                         poses={"kind": "grid", "step_m": 0.04, "step_deg": 10.0, "min_tension_factor": 0.0, "min_cable_m": 0.0,
                                "limit": 300}, split={"fractions": [0.8, 0.1, 0.1], "group": "sample"})
     manifest, _ = Store(tmp_path / "s").build(load_recipe(path), BuildOptions())
-    assert manifest["rows"] == 300 and manifest["counts"]["synthetic"] == {"train": 240, "val": 30, "test": 30}
+    assert manifest["rows"] == 300 and manifest["counts"]["synthetic"] == {"train": 240, "validation": 30, "test": 30}
     poses = columns(Store(tmp_path / "s").table(manifest["id"]), ("x", "y"))
     assert np.allclose(poses / 0.04, np.round(poses / 0.04), atol=1e-9)
+
+
+def test_a_version_of_format_1_reads_its_val_split_as_validation(tmp_path):
+    store = Store(tmp_path / "s")
+    manifest, _ = store.build(load_recipe(write_recipe(tmp_path)), BuildOptions(workers=1))
+    assert manifest["format"] == "cablesquad-dataset/2" and set(store.table(manifest["id"]).column("split").to_pylist()) == {
+        "train", "validation", "test"}
+    as_format_1(tmp_path / "s" / manifest["id"])
+    old = store.manifest(manifest["id"])
+    assert old["format"] == "cablesquad-dataset/1" and old["counts"] == manifest["counts"]
+    assert store.table(manifest["id"], "validation").num_rows == manifest["counts"]["synthetic"]["validation"] == 100
+    assert store.table(manifest["id"], "test").num_rows == 100
 
 
 def test_field_logs_become_samples_one_run_per_split(tmp_path, field_logs):
@@ -153,12 +165,12 @@ def test_a_build_killed_halfway_leaves_the_store_as_it_was(tmp_path):
     build = subprocess.Popen([str(BIN / "pipeline"), "build-dataset", str(big), "--store", str(store), "--workers", "1"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while not any(store.glob(".building-*/synthetic-*.parquet")) and time.monotonic() < deadline:
+    while not any(store.glob(".staging-*/synthetic-*.parquet")) and time.monotonic() < deadline:
         time.sleep(0.05)  # kill it once it has written part of its data
     build.kill()
     build.communicate(timeout=30)
-    assert any(store.glob(".building-*/synthetic-*.parquet")), "the build was not caught halfway"
+    assert any(store.glob(".staging-*/synthetic-*.parquet")), "the build was not caught halfway"
     assert [v["id"] for v in Store(store).versions()] == [first]
     assert Store(store).table(first).num_rows == Store(store).manifest(first)["rows"]  # shards still match their hashes
     Store(store).build(load_recipe(write_recipe(tmp_path, "again")), BuildOptions(workers=1))
-    assert not list(store.glob(".building-*"))
+    assert not list(store.glob(".staging-*"))

@@ -18,7 +18,7 @@ from pipeline.recipe import load_recipe
 from pipeline.sources import SourceError, field_samples, to_paper_text
 from pipeline.store import BuildOptions, Store
 from tests.conftest import PAPER_YAML, random_configs
-from tests.pipeline.conftest import record_run, write_recipe
+from tests.pipeline.helpers import record_run, write_recipe
 
 NOISE_M = 1e-5  # the encoders' resolution
 

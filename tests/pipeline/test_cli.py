@@ -12,7 +12,7 @@ import pytest
 
 from kinematics.yamlconfig import ConfigError
 from pipeline.recipe import load_recipe
-from tests.pipeline.conftest import write_recipe
+from tests.pipeline.helpers import write_recipe
 
 BIN = Path(sys.executable).parent
 
@@ -54,7 +54,7 @@ def test_build_list_show_diff_export_and_reimport(tmp_path):
     # %.12g in cm and degrees keeps 12 significant digits: at most 5e-12 relative.
     assert np.allclose(np.sort(back[:, numeric], axis=0), np.sort(original[:, numeric], axis=0), rtol=5e-12, atol=1e-15)
     parquet = tmp_path / "a.parquet"
-    assert pipeline("export", a, "--format", "parquet", "--split", "val", "--out", parquet, "--store", store).returncode == 0
+    assert pipeline("export", a, "--format", "parquet", "--split", "validation", "--out", parquet, "--store", store).returncode == 0
     again = pipeline("export", a, "--format", "csv", "--out", csv_a, "--store", store)
     assert again.returncode == 1 and "exists" in again.stderr
 

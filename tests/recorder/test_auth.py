@@ -67,7 +67,7 @@ def test_a_forged_frame_is_not_recorded(tmp_path):
             time.sleep(0.001)
     time.sleep(0.3)
     (log,), stderr = recorder.stop()
-    assert any("authenticated frames only" in line for line in recorder.banner)
+    assert "authenticated frames only" in stderr
     recorded = {decode(data, KEY).sequence for _, data in raw_frames(log)}
     assert recorded == set(range(20))
     rejected = json.loads(stderr.split("rejected: ", 1)[1].splitlines()[0].replace("'", '"'))

@@ -3,7 +3,6 @@ writing cleanly, says why, exits 1, and the log recovers with what was flushed."
 
 from __future__ import annotations
 
-import re
 import resource
 import socket
 import subprocess
@@ -13,6 +12,7 @@ from pathlib import Path
 
 from recorder.reader import raw_frames
 from recorder.wire import decode, encode
+from testkit.recorder import start_recorder
 
 BIN = Path(sys.executable).parent
 LIMIT_BYTES = 64_000
@@ -23,21 +23,15 @@ def _limited() -> None:
 
 
 def test_a_full_disk_stops_the_recorder_cleanly_and_the_log_recovers(tmp_path):
-    process = subprocess.Popen([str(BIN / "recorder"), "record", "--out", str(tmp_path), "--udp-port", "0", "--no-status"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_limited)
-    port = None
-    for line in process.stderr:
-        match = re.match(r"listening on udp://[\d.]+:(\d+)", line)
-        port = int(match.group(1)) if match else port
-        if line.startswith("writing "):
-            break
+    recorder = start_recorder("--out", str(tmp_path), "--udp-port", "0", "--no-status", preexec_fn=_limited)
+    process, address = recorder.process, recorder.addresses["udp"]
     sent = 0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
         deadline = time.monotonic() + 20
         while process.poll() is None and time.monotonic() < deadline:
             for _ in range(200):
                 sender.sendto(encode(1 + sent % 4, sent, time.time_ns(), (sent * 7919 % 100_000, sent * 104729 % 300_000)),
-                              ("127.0.0.1", port))
+                              address)
                 sent += 1
             time.sleep(0.01)
     out, err = process.communicate(timeout=30)

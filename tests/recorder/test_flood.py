@@ -10,10 +10,10 @@ import sys
 import threading
 import time
 
-from bench.recorder_bench import rss_kb
 from recorder.info import describe
 from recorder.reader import raw_frames
 from recorder.wire import Frame, decode, encode
+from testkit.memory import rss_kb
 from tests.conftest import ROOT
 from tests.recorder.helpers import RecorderProcess
 

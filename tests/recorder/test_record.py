@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import signal
+import socket
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from recorder.info import describe
 from recorder.reader import DamagedLogWarning, decode_topics, raw_frames, read_log, synchronise
 from recorder.salvage import salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, Imperfections, make_truth, schedule, send
-from recorder.wire import SOURCES, Frame, decode
+from recorder.wire import SOURCES, Frame, decode, encode
 from tests.conftest import PAPER_YAML
 from tests.recorder.helpers import BIN, RecorderProcess, record
 
@@ -183,7 +185,7 @@ def test_runs_split_by_size(tmp_path, robot):
 
 
 def test_the_recorder_listens_on_loopback_unless_told_otherwise(tmp_path):
-    """The banner reports the bound socket's own address (getsockname), so this is where it listens."""
+    """The ready file, like the banner, reports the bound socket's own port (getsockname), so this is where it listens."""
     default = RecorderProcess(tmp_path / "default")
     assert {host for host, _ in default.addresses.values()} == {"127.0.0.1"} and set(default.addresses) == {"udp", "tcp"}
     default.stop()
@@ -192,20 +194,45 @@ def test_the_recorder_listens_on_loopback_unless_told_otherwise(tmp_path):
     everywhere.stop()
 
 
+def test_the_ready_file_names_the_free_ports_picked_and_frames_sent_there_are_recorded(tmp_path):
+    """`--ready-file` with `--udp-port 0 --tcp-port 0` (docs/log-format.md, version 1)."""
+    recorder = RecorderProcess(tmp_path)
+    ready = recorder.ready
+    assert set(ready) == {"version", "pid", "listen", "out", "log"} and ready["version"] == 1
+    assert ready["pid"] == recorder.process.pid and ready["out"] == str(tmp_path)
+    assert [(b["transport"], b["host"]) for b in ready["listen"]] == [("udp", "127.0.0.1"), ("tcp", "127.0.0.1")]
+    udp, tcp = recorder.addresses["udp"], recorder.addresses["tcp"]
+    assert udp[1] > 0 and tcp[1] > 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        sender.sendto(encode(1, 0, time.time_ns(), (74_000, 56_635)), udp)
+    with socket.create_connection(tcp, timeout=10) as sender:
+        sender.sendall(encode(2, 0, time.time_ns(), (74_000, 56_635)))
+    time.sleep(0.3)
+    paths, err = recorder.stop()
+    assert paths == [Path(ready["log"])]
+    assert f"listening on udp://127.0.0.1:{udp[1]}" in err and f"listening on tcp://127.0.0.1:{tcp[1]}" in err
+    assert sorted(frame_ids(b for _, b in raw_frames(paths[0]))) == [(1, 0), (2, 0)]
+
+
+def test_a_ready_file_that_cannot_be_written_refuses_the_run_and_closes_the_log(tmp_path):
+    run = subprocess.run([str(BIN / "recorder"), "record", "--out", str(tmp_path), "--udp-port", "0", "--no-status",
+                          "--ready-file", str(tmp_path / "missing" / "ready.json")], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1 and "cannot write the ready file" in run.stderr and "Traceback" not in run.stderr
+    assert describe(next(tmp_path.glob("*.mcap")))["complete"]
+
+
 def test_the_recorder_clock_being_set_back_does_not_fold_the_timeline(tmp_path, robot, monkeypatch):
     """The recorder's wall clock is stepped back 30 s mid-run (NTP on a field laptop that just
     found a network): receive times keep running forward, so the log's timeline stays whole."""
-    import socket
     import threading
 
     from recorder.ingest import Ingest
     from recorder.mcap_log import LogSeries, SplitPolicy
     from recorder.record import Listen, Recorder
-    from recorder.wire import encode
 
     series = LogSeries(tmp_path, "run", PAPER_YAML.read_bytes(), {"robot_config_hash": robot.content_hash}, SplitPolicy())
     recorder = Recorder(Listen("127.0.0.1", 0, None), Ingest(Calibration(robot.config)), series)
-    port = int(recorder.addresses[0].rsplit(":", 1)[1])
+    port = recorder.addresses[0].port
     real = time.time_ns
 
     def send_and_step_the_clock() -> None:

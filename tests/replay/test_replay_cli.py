@@ -21,7 +21,7 @@ from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.log_format import TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE
 from tests.conftest import PAPER_YAML
-from tests.pipeline.conftest import record_run
+from tests.pipeline.helpers import record_run
 from tests.replay.test_view import Recording
 
 BIN = Path(sys.executable).parent
@@ -165,8 +165,8 @@ def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
     assert report["cascade_convergence"] == card["metrics"]["validation"]["cascade_convergence"]
     np.testing.assert_allclose(report["network"]["x"]["error_max"], card["metrics"]["validation"]["axes"]["x"]["error_max"],
                                rtol=1e-9)
-    text = tmp_path / "val.txt"
-    Store(model["store"]).export(model["dataset"], "paper-txt", text, "val")
+    text = tmp_path / "validation.txt"
+    Store(model["store"]).export(model["dataset"], "paper-txt", text, "validation")
     on_text = replay("evaluate", "--data", text, "--registry", model["registry"])
     assert on_text.returncode == 0, on_text.stderr
     assert "cascade" in on_text.stdout

@@ -10,10 +10,10 @@ import numpy as np
 import torch
 
 from kinematics.network import PoseNetwork
+from pipeline.arrays import load_split
 from pipeline.store import Store
 from tests.training.helpers import training
 from training.config import ModelConfig
-from training.data import load_split
 from training.model import PoseNet
 
 

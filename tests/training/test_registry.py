@@ -14,7 +14,7 @@ from pipeline.recipe import load_recipe
 from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
 from tests.conftest import PAPER_YAML
-from tests.pipeline.conftest import write_recipe
+from tests.pipeline.helpers import as_format_1, write_recipe
 from tests.training.helpers import training, write_train_config
 
 
@@ -103,6 +103,17 @@ def test_empty_split_is_refused(tmp_path):
     recipe = write_recipe(tmp_path, "noval", configurations__count=4, split__fractions=[1.0, 0.0, 0.0])
     manifest, _ = Store(tmp_path / "store").build(load_recipe(recipe), BuildOptions(workers=1))
     _refused(_fit(tmp_path / "store", manifest["id"], tmp_path), "validation split is empty")
+
+
+def test_fit_finds_the_validation_split_of_a_format_1_dataset(small_store, tmp_path):
+    shutil.copytree(small_store[0], tmp_path / "store")
+    dataset = small_store[1]
+    validation = Store(small_store[0]).manifest(dataset)["counts"]["synthetic"]["validation"]
+    as_format_1(tmp_path / "store" / dataset)  # its shards and manifest say `val`
+    done = _fit(tmp_path / "store", dataset, tmp_path, write_train_config(tmp_path, trainer__max_epochs=1))
+    assert done.returncode == 0, done.stderr
+    card = json.loads((tmp_path / "models" / done.stdout.split()[-1] / "card.json").read_text())
+    assert card["metrics"]["validation"]["samples"] == validation > 0
 
 
 def test_nan_in_data_is_refused(small_store, tmp_path):

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from tests.conftest import PAPER_YAML
-from tests.pipeline.conftest import record_run, write_recipe
+from tests.pipeline.helpers import record_run, write_recipe
 from tests.training.helpers import BIN, training, write_train_config
 from training.registry import WritableRegistry
 
