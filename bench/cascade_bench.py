@@ -86,10 +86,17 @@ def bench_one_sample(estimators: dict[str, CascadeEstimator], model: TorchPoseNe
         ratio = b50 / p50
         goal50, met50 = ("<= 60 us, >= 10x faster", p50 <= 60 and ratio >= 10) if k == 0 else ("(reported)", True)
         goal99, met99 = ("<= 200 us", p99 <= 200) if k == 0 else ("(reported)", True)
-        out += [Row(f"cascade ({name}), one sample, p50 of {len(q)}", f"{p50:.0f} us", f"{b50:.0f} us (torch + scipy)", ratio,
-                    goal50, met50),
-                Row(f"cascade ({name}), one sample, p99", f"{p99:.0f} us", f"{b99:.0f} us (torch + scipy)", b99 / p99,
-                    goal99, met99)]
+        out += [
+            Row(
+                f"cascade ({name}), one sample, p50 of {len(q)}",
+                f"{p50:.0f} us",
+                f"{b50:.0f} us (torch + scipy)",
+                ratio,
+                goal50,
+                met50,
+            ),
+            Row(f"cascade ({name}), one sample, p99", f"{p99:.0f} us", f"{b99:.0f} us (torch + scipy)", b99 / p99, goal99, met99),
+        ]
     return out
 
 
@@ -107,8 +114,16 @@ def bench_batch(estimators: dict[str, CascadeEstimator], model: TorchPoseNet, q:
         assert np.abs(result.poses[converged] - poses[converged]).max() < 1e-9
         ours = len(q) / best_of(lambda: estimator.estimate(q), repeats=3)
         goal, met = (">= 100,000 samples/s", ours >= 1e5) if k == 0 else ("(reported)", True)
-        rows.append(Row(f"cascade ({name}), batch of {len(q)}", f"{ours / 1e3:.0f} k samples/s ({converged.mean():.3%} converged)",
-                        f"{base:,.0f} samples/s (torch + scipy per sample)", ours / base, goal, met))
+        rows.append(
+            Row(
+                f"cascade ({name}), batch of {len(q)}",
+                f"{ours / 1e3:.0f} k samples/s ({converged.mean():.3%} converged)",
+                f"{base:,.0f} samples/s (torch + scipy per sample)",
+                ours / base,
+                goal,
+                met,
+            )
+        )
     return rows
 
 
@@ -118,8 +133,10 @@ def run() -> list[Row]:
     state = train(robot, hidden=PUBLISHED, activation="sigmoid", steps=8000, batch=512, lr=1e-2)
     with tempfile.TemporaryDirectory() as folder:
         artifact = write_artifact(Path(folder) / "model", state, "sigmoid", robot)
-        estimators = {name: CascadeEstimator(robot, PoseNetwork(artifact, dtype=dtype))
-                      for name, dtype in (("float32, default", np.float32), ("float64 opt-in", np.float64))}
+        estimators = {
+            name: CascadeEstimator(robot, PoseNetwork(artifact, dtype=dtype))
+            for name, dtype in (("float32, default", np.float32), ("float64 opt-in", np.float64))
+        }
     model = TorchPoseNet(state).eval()
     q, poses = nominal_samples(robot, 36_000, seed=7)
     return [*bench_one_sample(estimators, model, q[:5000], poses[:5000]), *bench_batch(estimators, model, q, poses)]

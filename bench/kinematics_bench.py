@@ -29,10 +29,13 @@ def samples(robot: Robot, n: int, seed: int):
     """Poses in the workspace of configurations around the published one, and near-truth guesses."""
     rng = np.random.default_rng(seed)
     nominal = robot.nominal_configuration()
-    configs = np.column_stack([
-        np.clip(nominal[:4] + rng.uniform(-0.25, 0.25, (n, 4)), 0.0, None),
-        np.radians(rng.uniform(28.0, 38.0, n)), np.radians(rng.uniform(40.0, 50.0, n)),
-    ])
+    configs = np.column_stack(
+        [
+            np.clip(nominal[:4] + rng.uniform(-0.25, 0.25, (n, 4)), 0.0, None),
+            np.radians(rng.uniform(28.0, 38.0, n)),
+            np.radians(rng.uniform(40.0, 50.0, n)),
+        ]
+    )
     poses = random_poses(robot, configs, seed=rng, min_cable_m=0.05)
     guesses = poses + np.column_stack([rng.uniform(-0.02, 0.02, (n, 2)), np.radians(rng.uniform(-5, 5, n))])
     return poses, configs, robot.inverse(poses, configs), guesses
@@ -40,8 +43,10 @@ def samples(robot: Robot, n: int, seed: int):
 
 def scipy_refine(robot: Robot, lengths, config, initial) -> np.ndarray:
     fit = least_squares(
-        lambda k: robot.inverse(k[None], config)[0] - lengths, initial,
-        jac=lambda k: robot.jacobian(k[None], config)[0], method="lm",
+        lambda k: robot.inverse(k[None], config)[0] - lengths,
+        initial,
+        jac=lambda k: robot.jacobian(k[None], config)[0],
+        method="lm",
     )
     return fit.x
 
@@ -53,8 +58,14 @@ def bench_batch_ik(robot: Robot) -> Row:
     assert np.allclose(robot.inverse(poses[:1000], configs[:1000]), straightforward_inverse(robot, poses[:1000], configs[:1000]))
     ours = n / best_of(lambda: robot.inverse(poses, configs))
     base = n / best_of(lambda: straightforward_inverse(robot, poses, configs), repeats=3)
-    return Row("batch IK, 1M poses", f"{ours / 1e6:.2f} M poses/s", f"{base / 1e6:.2f} M poses/s",
-               ours / base, ">= 2 M poses/s", ours >= 2e6)
+    return Row(
+        "batch IK, 1M poses",
+        f"{ours / 1e6:.2f} M poses/s",
+        f"{base / 1e6:.2f} M poses/s",
+        ours / base,
+        ">= 2 M poses/s",
+        ours >= 2e6,
+    )
 
 
 def bench_batch_refine(robot: Robot) -> Row:
@@ -68,8 +79,14 @@ def bench_batch_refine(robot: Robot) -> Row:
     for i in range(subset):
         scipy_refine(robot, lengths[i], configs[i], guesses[i])
     base = (time.perf_counter() - start) * n / subset
-    return Row(f"FK refinement, {n} near-truth samples", f"{ours * 1e3:.0f} ms",
-               f"{base:.1f} s (scipy per sample, {subset} timed)", base / ours, "< 100 ms", ours < 0.1)
+    return Row(
+        f"FK refinement, {n} near-truth samples",
+        f"{ours * 1e3:.0f} ms",
+        f"{base:.1f} s (scipy per sample, {subset} timed)",
+        base / ours,
+        "< 100 ms",
+        ours < 0.1,
+    )
 
 
 def bench_one_sample(robot: Robot, passes: int = 3) -> list[Row]:
@@ -96,7 +113,14 @@ def bench_one_sample(robot: Robot, passes: int = 3) -> list[Row]:
         results.append((b50 / p50, p50, p99, b50, b99))
     ratio, p50, p99, b50, b99 = sorted(results)[len(results) // 2]
     return [
-        Row("FK refinement, one sample, p50", f"{p50:.0f} us", f"{b50:.0f} us (scipy)", ratio, ">= 10x faster than scipy", ratio >= 10),
+        Row(
+            "FK refinement, one sample, p50",
+            f"{p50:.0f} us",
+            f"{b50:.0f} us (scipy)",
+            ratio,
+            ">= 10x faster than scipy",
+            ratio >= 10,
+        ),
         Row("FK refinement, one sample, p99", f"{p99:.0f} us", f"{b99:.0f} us (scipy)", b99 / p99, "(reported)", True),
     ]
 

@@ -34,8 +34,17 @@ def run() -> list[Row]:
     paper = packaged_config("dataset", "paper")
     parallel, manifest = timed_build(paper, None)
     serial, _ = timed_build(paper, 1)
-    rows.insert(0, Row(f"paper recipe build ({manifest['rows']:,} samples)", f"{parallel:.1f} s, all cores",
-                       f"{serial:.1f} s, one core", serial / parallel, "< 10 s", parallel < 10))
+    rows.insert(
+        0,
+        Row(
+            f"paper recipe build ({manifest['rows']:,} samples)",
+            f"{parallel:.1f} s, all cores",
+            f"{serial:.1f} s, one core",
+            serial / parallel,
+            "< 10 s",
+            parallel < 10,
+        ),
+    )
     return rows
 
 
@@ -49,8 +58,12 @@ def ten_million() -> Row:
         path = Path(folder) / "ten-million.yaml"
         path.write_text(yaml.safe_dump(recipe))
         start = time.perf_counter()
-        build = subprocess.Popen([str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
-                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        build = subprocess.Popen(
+            [str(BIN / "pipeline"), "build-dataset", str(path), "--store", str(Path(folder) / "store")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
         main_peak = 0.0
         worker_samples = []
         while build.poll() is None:
@@ -63,9 +76,14 @@ def ten_million() -> Row:
     typical = float(np.median(worker_samples)) if worker_samples else 0.0
     peak = max(worker_samples, default=0.0)
     flat = bool(worker_samples) and peak < 1.25 * typical
-    return Row(f"envelope recipe, {manifest['rows']:,} samples ({dataset[:12]})",
-               f"{seconds:.0f} s; RSS main {main_peak:.0f} MB peak, workers {typical:.0f} MB median, {peak:.0f} MB peak",
-               "-", 180.0 / seconds, "< 180 s, flat memory", seconds < 180 and flat)
+    return Row(
+        f"envelope recipe, {manifest['rows']:,} samples ({dataset[:12]})",
+        f"{seconds:.0f} s; RSS main {main_peak:.0f} MB peak, workers {typical:.0f} MB median, {peak:.0f} MB peak",
+        "-",
+        180.0 / seconds,
+        "< 180 s, flat memory",
+        seconds < 180 and flat,
+    )
 
 
 def _rss_mb(pid: int) -> float:

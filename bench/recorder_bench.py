@@ -100,11 +100,28 @@ def run() -> list[Row]:
             break
         best = int(reached)
     return [
-        Row(f"recorder, {SUSTAINED_RATE} frames/s for {SUSTAINED_S:.0f} s on loopback",
-            f"{logged}/{sent} logged ({achieved:,.0f} frames/s sent)", f"UDP sink ceiling {ceiling:,.0f} /s",
-            achieved / ceiling, "zero loss at >= 20,000 frames/s", sustained_ok and achieved >= 0.98 * SUSTAINED_RATE),
-        Row("recorder, highest zero-loss rate of the ramp", f"{best:,} frames/s", f"UDP sink ceiling {ceiling:,.0f} /s",
-            best / ceiling, "(reported)", True),
-        Row("recorder memory over the minute", f"{rss_early / 1024:.0f} MB after 5 s, {rss_end / 1024:.0f} MB at the end",
-            "-", rss_end / rss_early, "flat (ratio near 1)", rss_end < 1.2 * rss_early),
+        Row(
+            f"recorder, {SUSTAINED_RATE} frames/s for {SUSTAINED_S:.0f} s on loopback",
+            f"{logged}/{sent} logged ({achieved:,.0f} frames/s sent)",
+            f"UDP sink ceiling {ceiling:,.0f} /s",
+            achieved / ceiling,
+            "zero loss at >= 20,000 frames/s",
+            sustained_ok and achieved >= 0.98 * SUSTAINED_RATE,
+        ),
+        Row(
+            "recorder, highest zero-loss rate of the ramp",
+            f"{best:,} frames/s",
+            f"UDP sink ceiling {ceiling:,.0f} /s",
+            best / ceiling,
+            "(reported)",
+            True,
+        ),
+        Row(
+            "recorder memory over the minute",
+            f"{rss_early / 1024:.0f} MB after 5 s, {rss_end / 1024:.0f} MB at the end",
+            "-",
+            rss_end / rss_early,
+            "flat (ratio near 1)",
+            rss_end < 1.2 * rss_early,
+        ),
     ]

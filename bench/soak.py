@@ -20,8 +20,22 @@ def model_for_soak(folder: Path) -> Path:
     store, registry = folder / "train-store", folder / "models"
     build = [str(BIN / "pipeline"), "build-dataset", str(ROOT / "configs/dataset/demo.yaml"), "--store", str(store)]
     made = subprocess.run(build, capture_output=True, text=True, check=True)
-    fit = [str(BIN / "training"), "fit", "--dataset", made.stdout.split()[-1], "--config", str(ROOT / "configs/train/demo.yaml"),
-           "--store", str(store), "--registry", str(registry), "--logs", str(folder / "train-logs"), "--no-progress", "--promote"]
+    fit = [
+        str(BIN / "training"),
+        "fit",
+        "--dataset",
+        made.stdout.split()[-1],
+        "--config",
+        str(ROOT / "configs/train/demo.yaml"),
+        "--store",
+        str(store),
+        "--registry",
+        str(registry),
+        "--logs",
+        str(folder / "train-logs"),
+        "--no-progress",
+        "--promote",
+    ]
     subprocess.run(fit, capture_output=True, text=True, check=True)
     return registry
 
@@ -29,8 +43,11 @@ def model_for_soak(folder: Path) -> Path:
 @click.command()
 @click.option("--minutes", default=60.0, show_default=True, help="Length of the simulated field run.")
 @click.option("--out", type=click.Path(path_type=Path), help="Keep logs, replays and store here (default: a temporary folder).")
-@click.option("--registry", type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="Model registry to replay with (default: train the demo model first).")
+@click.option(
+    "--registry",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="Model registry to replay with (default: train the demo model first).",
+)
 def main(minutes: float, out: Path | None, registry: Path | None) -> None:
     """Soak the recorder, replay and pipeline for MINUTES at twenty times the field rate; print the figures as JSON."""
     with tempfile.TemporaryDirectory() as scratch:

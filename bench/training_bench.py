@@ -42,12 +42,20 @@ def run() -> list[Row]:
     r2, r2_paper, r2_env = (r.metrics["validation"]["r2"] for r in (ours, published, wide))
     conv, conv_env = ours.metrics["validation"]["cascade_convergence"], wide.metrics["validation"]["cascade_convergence"]
     return [
-        Row("training, paper recipe: validation R^2 (default.yaml)",
+        Row(
+            "training, paper recipe: validation R^2 (default.yaml)",
             f"{r2:.6f} in {ours.seconds / 60:.1f} min ({ours.epochs} epochs); cascade {conv:.2%}",
             f"paper.yaml, same {budget:.1f} min: {r2_paper:.6f} ({published.epochs} epochs); published {PUBLISHED_VAL_R2}",
-            (1 - r2_paper) / (1 - r2), ">= 0.999 in <= 10 min", r2 >= 0.999 and ours.seconds <= 600),
-        Row("training, envelope recipe: validation R^2 (default.yaml)",
+            (1 - r2_paper) / (1 - r2),
+            ">= 0.999 in <= 10 min",
+            r2 >= 0.999 and ours.seconds <= 600,
+        ),
+        Row(
+            "training, envelope recipe: validation R^2 (default.yaml)",
             f"{r2_env:.6f} in {wide.seconds / 60:.1f} min ({wide.epochs} epochs); cascade {conv_env:.2%}",
-            f"published (one configuration): {PUBLISHED_VAL_R2}", (1 - PUBLISHED_VAL_R2) / (1 - r2_env),
-            "state what it reaches; cascade 100%", conv_env == 1.0),
+            f"published (one configuration): {PUBLISHED_VAL_R2}",
+            (1 - PUBLISHED_VAL_R2) / (1 - r2_env),
+            "state what it reaches; cascade 100%",
+            conv_env == 1.0,
+        ),
     ]

@@ -19,12 +19,14 @@ CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 
 def reported(command: F) -> F:
     """Decorate a click command so that a `UserError` or `Busy` becomes a ClickException with its message."""
+
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return command(*args, **kwargs)
         except (UserError, Busy) as exc:
             raise click.ClickException(str(exc)) from None
+
     return wrapper  # type: ignore[return-value]
 
 

@@ -21,8 +21,9 @@ def software_version() -> str:
     if not (SOURCE / ".git").exists() or not (SOURCE / "pyproject.toml").is_file():
         return base  # an installed wheel: site-packages may lie inside somebody else's repository
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=SOURCE, capture_output=True, text=True,
-                                timeout=5, check=True).stdout.strip()
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=SOURCE, capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return base
     return f"{base}+git.{commit}" if commit else base

@@ -46,8 +46,12 @@ def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str,
     out = {}
     for k, axis in enumerate(AXES):
         e = error[:, k]
-        out[axis] = {"unit": UNITS[axis], "error_mean": float(e.mean()), "error_std": float(e.std()),
-                     "error_max": float(np.abs(e).max())}
+        out[axis] = {
+            "unit": UNITS[axis],
+            "error_mean": float(e.mean()),
+            "error_std": float(e.std()),
+            "error_max": float(np.abs(e).max()),
+        }
     return out
 
 
@@ -64,15 +68,19 @@ def _checked(predicted: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.n
 def split_report(guesses: np.ndarray, refined: np.ndarray, converged: np.ndarray, truth: np.ndarray) -> dict:
     """Metrics of one split: the network alone, the cascade's convergence rate, and the error
     of the cascade over the samples it converged on (the others have no pose to measure)."""
-    report = {**regression_metrics(guesses, truth), "axes": axis_errors(guesses, truth), "samples": int(len(truth)),
-              "nonfinite_predictions": int(np.sum(~np.all(np.isfinite(guesses), axis=1))),
-              "cascade_convergence": float(np.mean(converged))}
+    report = {
+        **regression_metrics(guesses, truth),
+        "axes": axis_errors(guesses, truth),
+        "samples": len(truth),
+        "nonfinite_predictions": int(np.sum(~np.all(np.isfinite(guesses), axis=1))),
+        "cascade_convergence": float(np.mean(converged)),
+    }
     if converged.any():
         report["cascade_axes"] = axis_errors(refined[converged], truth[converged])
     return report
 
 
-def evaluate_estimator(estimator: "CascadeEstimator", q: np.ndarray, truth: np.ndarray, *, cascade: bool = True) -> dict:
+def evaluate_estimator(estimator: CascadeEstimator, q: np.ndarray, truth: np.ndarray, *, cascade: bool = True) -> dict:
     """`split_report` of an estimator on samples q (N, 10) with known poses; without `cascade`
     the network alone (the cheap measure for a large training split)."""
     if not cascade:

@@ -12,8 +12,8 @@ computed at import from `math.erfc` (absolute error below 2e-15 on the real line
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.polynomial import chebyshev

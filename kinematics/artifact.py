@@ -32,6 +32,7 @@ def parse_safetensors(data: bytes, source: str | Path) -> dict[str, np.ndarray]:
     """Tensors of a safetensors file's bytes, in their stored dtype (F32 or F64); `source`
     names the file in errors. Refuses a header that lies about its length, unknown dtypes,
     and offsets that leave the data buffer, overlap or leave bytes unclaimed."""
+
     def fail(problem: str) -> ArtifactError:
         return ArtifactError(f"{source}: {problem}")
 
@@ -56,8 +57,10 @@ def parse_safetensors(data: bytes, source: str | Path) -> dict[str, np.ndarray]:
             raise fail(f"tensor {name!r}: data_offsets [{begin}, {end}] are out of range (data buffer of {len(buffer)} bytes)")
         count = math.prod(shape)
         if end - begin != count * dtype.itemsize:
-            raise fail(f"tensor {name!r}: shape {shape} of {dtype.itemsize}-byte values needs "
-                       f"{count * dtype.itemsize} bytes, data_offsets give {end - begin}")
+            raise fail(
+                f"tensor {name!r}: shape {shape} of {dtype.itemsize}-byte values needs "
+                f"{count * dtype.itemsize} bytes, data_offsets give {end - begin}"
+            )
         spans.append((begin, end, name, dtype, shape))
     spans.sort(key=lambda s: s[:2])
     covered, previous = 0, None
@@ -69,8 +72,10 @@ def parse_safetensors(data: bytes, source: str | Path) -> dict[str, np.ndarray]:
         covered, previous = end, name
     if covered != len(buffer):
         raise fail(f"data bytes {covered}..{len(buffer)} belong to no tensor")
-    return {name: np.frombuffer(buffer, dtype, math.prod(shape), begin).reshape(shape).copy()
-            for begin, _, name, dtype, shape in spans}
+    return {
+        name: np.frombuffer(buffer, dtype, math.prod(shape), begin).reshape(shape).copy()
+        for begin, _, name, dtype, shape in spans
+    }
 
 
 def _entry(name, entry, fail):

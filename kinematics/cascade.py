@@ -82,8 +82,10 @@ class CascadeEstimator:
     def __init__(self, robot: Robot, network: PoseNetwork, *, residual_tol: float = RESIDUAL_TOL_M, max_iter: int = 200) -> None:
         if network.robot_hash != robot.content_hash:
             trained_for = network.card.get("robot", {}).get("name", "?")
-            raise RobotMismatch(f"network {network.version} was trained for robot {trained_for!r} (content hash "
-                             f"{network.robot_hash}), not for robot {robot.config.name!r} (content hash {robot.content_hash})")
+            raise RobotMismatch(
+                f"network {network.version} was trained for robot {trained_for!r} (content hash "
+                f"{network.robot_hash}), not for robot {robot.config.name!r} (content hash {robot.content_hash})"
+            )
         self.robot = robot
         self.network = network
         self.residual_tol = residual_tol
@@ -107,8 +109,16 @@ class CascadeEstimator:
 
     def _wide(self, q: np.ndarray, guesses: np.ndarray):
         """The refinement with the wide retry radius, for samples whose near search failed."""
-        return refine(self.robot, q[:, :4], q[:, 4:], guesses, residual_tol=self.residual_tol, max_iter=self.max_iter,
-                      retry_radius_m=WIDE_RETRY_M, retry_radius_deg=WIDE_RETRY_DEG)
+        return refine(
+            self.robot,
+            q[:, :4],
+            q[:, 4:],
+            guesses,
+            residual_tol=self.residual_tol,
+            max_iter=self.max_iter,
+            retry_radius_m=WIDE_RETRY_M,
+            retry_radius_deg=WIDE_RETRY_DEG,
+        )
 
     def estimate_one(self, q: np.ndarray) -> CascadeSample:
         """The pose for one q (10,), the control loop's path: scalar refinement, no batch overhead."""
@@ -154,19 +164,24 @@ class CascadeEstimator:
     def _refine_one(self, q: np.ndarray, initial: np.ndarray):
         """(pose, residual, iterations, verdict) of one sample's refinement; a solve that ends
         in a wrong local minimum goes through `fk.refine`, which retries around the guess."""
-        x, residual, iterations, verdict = levenberg_marquardt_one(self.robot, q[:4], q[4:], initial,
-                                                                   self.residual_tol, self.max_iter)
+        x, residual, iterations, verdict = levenberg_marquardt_one(
+            self.robot, q[:4], q[4:], initial, self.residual_tol, self.max_iter
+        )
         if verdict in RETRIED and iterations < self.max_iter:
-            fk = refine(self.robot, q[None, :4], q[None, 4:], initial[None],
-                        residual_tol=self.residual_tol, max_iter=self.max_iter)
+            fk = refine(
+                self.robot, q[None, :4], q[None, 4:], initial[None], residual_tol=self.residual_tol, max_iter=self.max_iter
+            )
             return fk.poses[0], float(fk.residual[0]), int(fk.iterations[0]), VERDICTS[fk.verdict[0]]
         pose = np.array(x) if verdict == Verdict.CONVERGED else NO_POSE.copy()
         return pose, residual, iterations, VERDICTS[verdict]
 
 
 def _within_reach(x, previous) -> bool:
-    return (abs(x[0] - previous[0]) <= WARM_REACH[0] and abs(x[1] - previous[1]) <= WARM_REACH[1]
-            and abs(x[2] - previous[2]) <= WARM_REACH[2])
+    return (
+        abs(x[0] - previous[0]) <= WARM_REACH[0]
+        and abs(x[1] - previous[1]) <= WARM_REACH[1]
+        and abs(x[2] - previous[2]) <= WARM_REACH[2]
+    )
 
 
 def _as_inputs(q: np.ndarray) -> np.ndarray:

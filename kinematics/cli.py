@@ -33,10 +33,17 @@ def check(robot_yaml: Path) -> None:
 
 
 @main.command()
-@click.option("--robot", "robot_yaml", type=ConfigFile("robot"), default="paper-table3", show_default=True,
-              help="Robot config with a nominal configuration (a file or a packaged name).")
-@click.option("--points", default=50, show_default=True, type=click.IntRange(2, 100_000),
-              help="Points along the published trajectory.")
+@click.option(
+    "--robot",
+    "robot_yaml",
+    type=ConfigFile("robot"),
+    default="paper-table3",
+    show_default=True,
+    help="Robot config with a nominal configuration (a file or a packaged name).",
+)
+@click.option(
+    "--points", default=50, show_default=True, type=click.IntRange(2, 100_000), help="Points along the published trajectory."
+)
 @click.option("--seed", default=0, show_default=True, help="Seed of the initial guesses.")
 @reported
 def demo(robot_yaml: Path, points: int, seed: int) -> None:
@@ -57,8 +64,12 @@ def demo(robot_yaml: Path, points: int, seed: int) -> None:
     t = np.linspace(0.0, 50.0, points)
     for i in range(points):
         table.add_row(
-            f"{t[i]:.1f}", f"{truth[i, 0] * 100:.2f}", f"{truth[i, 1] * 100:.2f}", f"{tf[i]:.3f}",
-            _outcome(refined, i, truth[i]), _outcome(baseline, i, truth[i]),
+            f"{t[i]:.1f}",
+            f"{truth[i, 0] * 100:.2f}",
+            f"{truth[i, 1] * 100:.2f}",
+            f"{tf[i]:.3f}",
+            _outcome(refined, i, truth[i]),
+            _outcome(baseline, i, truth[i]),
         )
     console.print(table)
     outside = int(np.sum(~(tf > 0)))

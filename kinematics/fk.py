@@ -150,12 +150,29 @@ def _refine_batch(robot, lengths, configs, initial, residual_tol, max_iter, offs
     pending = np.arange(todo.size)
     for k, offset in enumerate((np.zeros(3), *offsets)):
         if k and pending.size <= SCALAR_RETRIES_BELOW:
-            _retry_one_by_one(robot, todo[pending], lengths, configs, initial, residual_tol, max_iter, offsets[k - 1:],
-                              x, residual, iterations, verdict)
+            _retry_one_by_one(
+                robot,
+                todo[pending],
+                lengths,
+                configs,
+                initial,
+                residual_tol,
+                max_iter,
+                offsets[k - 1 :],
+                x,
+                residual,
+                iterations,
+                verdict,
+            )
             break
         xs, its, stationary, cost, normal = lm.levenberg_marquardt(
-            robot, l[:, pending], (ax[:, pending], ay[:, pending]), start[:, pending] + offset[:, None],
-            lo[:, pending], hi[:, pending], max_iter,
+            robot,
+            l[:, pending],
+            (ax[:, pending], ay[:, pending]),
+            start[:, pending] + offset[:, None],
+            lo[:, pending],
+            hi[:, pending],
+            max_iter,
         )
         v, res = lm.verdicts(robot, xs, cost, normal, stationary, lo[:, pending], hi[:, pending], residual_tol, bounded=True)
         rows = todo[pending]
@@ -173,8 +190,9 @@ def _refine_batch(robot, lengths, configs, initial, residual_tol, max_iter, offs
     return _result(x, residual, iterations, verdict)
 
 
-def _retry_one_by_one(robot, rows, lengths, configs, initial, residual_tol, max_iter, offsets,
-                      x, residual, iterations, verdict) -> None:
+def _retry_one_by_one(
+    robot, rows, lengths, configs, initial, residual_tol, max_iter, offsets, x, residual, iterations, verdict
+) -> None:
     """Retries of a few samples on the scalar path, where numpy's per-call cost would dominate."""
     for row in rows:
         xs, res, its, v = _retries_one(robot, lengths[row], configs[row], initial[row], residual_tol, max_iter, offsets)

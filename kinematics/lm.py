@@ -145,8 +145,13 @@ def solve(normal, lam, free) -> np.ndarray:
     cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         inv_det = 1.0 / (a * ca + b * cb + c * cc)
-        return np.stack([(ca * g0 + cb * g1 + cc * g2) * inv_det, (cb * g0 + cd * g1 + ce * g2) * inv_det,
-                         (cc * g0 + ce * g1 + cf * g2) * inv_det])
+        return np.stack(
+            [
+                (ca * g0 + cb * g1 + cc * g2) * inv_det,
+                (cb * g0 + cd * g1 + ce * g2) * inv_det,
+                (cc * g0 + ce * g1 + cf * g2) * inv_det,
+            ]
+        )
 
 
 def smallest_scaled_eigenvalue(normal, radius: float) -> np.ndarray:

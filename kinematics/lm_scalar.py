@@ -9,8 +9,17 @@ from __future__ import annotations
 import math
 
 from kinematics.lm import (
-    CONVERGED, EPS, INVALID_INPUT, ROUNDING, LAMBDA_MAX, LAMBDA_START, LEFT_WORKSPACE, NOT_CONVERGED, SINGULAR,
-    SINGULAR_TOL, STEP_TOL,
+    CONVERGED,
+    EPS,
+    INVALID_INPUT,
+    LAMBDA_MAX,
+    LAMBDA_START,
+    LEFT_WORKSPACE,
+    NOT_CONVERGED,
+    ROUNDING,
+    SINGULAR,
+    SINGULAR_TOL,
+    STEP_TOL,
 )
 from kinematics.robot import Robot
 

@@ -46,8 +46,9 @@ class PoseNetwork:
         version = card_field(card, "version", str, folder)
         digest = hashlib.sha256(files[WEIGHTS]).hexdigest()
         if version != digest[:12]:
-            raise ArtifactError(f"{folder / CARD}: version {version!r} is not the first 12 hex digits of "
-                                f"the sha256 of {WEIGHTS} ({digest[:12]})")
+            raise ArtifactError(
+                f"{folder / CARD}: version {version!r} is not the first 12 hex digits of the sha256 of {WEIGHTS} ({digest[:12]})"
+            )
         name = card_field(card, "architecture.activation", str, folder)
         if name not in ACTIVATIONS:
             raise ArtifactError(f"{folder / CARD}: unknown activation {name!r} (expected one of {', '.join(ACTIVATIONS)})")
@@ -99,8 +100,10 @@ class PoseNetwork:
         """Buffers with a trailing 1, so each layer is one `np.dot` with the bias as a last column."""
         sources = [np.ones(a.shape[1] + 1, dtype=self.dtype) for a, _ in folded]
         self._centred = sources[0][:-1]
-        self._steps = [(np.ascontiguousarray(np.column_stack([a, c])), source, target[:-1])
-                       for (a, c), source, target in zip(folded[:-1], sources, sources[1:])]
+        self._steps = [
+            (np.ascontiguousarray(np.column_stack([a, c])), source, target[:-1])
+            for (a, c), source, target in zip(folded[:-1], sources, sources[1:])
+        ]
         a, c = folded[-1]
         self._final = (np.ascontiguousarray(np.column_stack([a, c])), sources[-1])
         self._pose = np.empty(len(OUTPUTS), dtype=self.dtype)
@@ -167,7 +170,9 @@ def _checked_tensors(tensors: dict[str, np.ndarray], path: Path):
         if i == n - 1 and w.shape[0] != len(OUTPUTS):
             raise ArtifactError(f"{path}: layers.{i}.weight has shape {w.shape}; the last layer must give the 3 pose outputs")
         if b.shape != (w.shape[0],):
-            raise ArtifactError(f"{path}: layers.{i}.bias has shape {b.shape}, expected ({w.shape[0]},) to match layers.{i}.weight")
+            raise ArtifactError(
+                f"{path}: layers.{i}.bias has shape {b.shape}, expected ({w.shape[0]},) to match layers.{i}.weight"
+            )
         layers.append((w.astype(float), b.astype(float)))
         width = w.shape[0]
     return layers, {name: tensors[name].astype(float) for name in NORMALISATION}

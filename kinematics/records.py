@@ -6,8 +6,15 @@ from __future__ import annotations
 from cablesquad.errors import UserError
 
 
-def typed_field(record: object, dotted: str, kind: type | tuple[type, ...], name: str | None = None, *, source: str = "",
-                error: type[UserError] = UserError) -> object:
+def typed_field(
+    record: object,
+    dotted: str,
+    kind: type | tuple[type, ...],
+    name: str | None = None,
+    *,
+    source: str = "",
+    error: type[UserError] = UserError,
+) -> object:
     """record["a"]["b"] for "a.b", refused unless present and of `kind` (a JSON true/false is
     never taken for a number). `name` is how the field is called in the message (default `dotted`);
     a refusal is `error`, its message led by `source` (the record's file) when given."""

@@ -60,8 +60,10 @@ class ModelRegistry:
             return self.root / name
         if name in aliases:
             if aliases[name] not in versions:
-                raise UnknownVersion(f"{self.root / ALIASES}: alias {name!r} points to version {aliases[name]!r}, "
-                                     f"which is not in the registry ({_listing(versions, {})})")
+                raise UnknownVersion(
+                    f"{self.root / ALIASES}: alias {name!r} points to version {aliases[name]!r}, "
+                    f"which is not in the registry ({_listing(versions, {})})"
+                )
             return self.root / aliases[name]
         matches = [v for v in versions if name and v.startswith(name)]
         if len(matches) == 1:

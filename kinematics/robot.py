@@ -55,7 +55,7 @@ class Robot:
         self.attachments_list = [tuple(p) for p in self.attachments.tolist()]
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "Robot":
+    def from_yaml(cls, path: str | Path) -> Robot:
         """Load and validate `configs/robot/*.yaml`; raises ConfigError naming file and key."""
         return cls(load_robot_config(path))
 
@@ -110,12 +110,14 @@ class Robot:
         for start in range(0, len(poses), WORKSPACE_BLOCK):
             block = slice(start, start + WORKSPACE_BLOCK)
             anchors = self.anchor_xy(configs[block])
-            out[block] = self.in_workspace_at(np.ascontiguousarray(poses[block].T), anchors, self.bounds_of_anchors(anchors),
-                                              min_tension_factor, min_cable_m)
+            out[block] = self.in_workspace_at(
+                np.ascontiguousarray(poses[block].T), anchors, self.bounds_of_anchors(anchors), min_tension_factor, min_cable_m
+            )
         return out
 
-    def in_workspace_at(self, poses: np.ndarray, anchors, bounds, min_tension_factor: float = 0.0,
-                        min_cable_m: float | None = None) -> np.ndarray:
+    def in_workspace_at(
+        self, poses: np.ndarray, anchors, bounds, min_tension_factor: float = 0.0, min_cable_m: float | None = None
+    ) -> np.ndarray:
         """`in_workspace` for component-major poses (3, N) with anchors (`anchor_xy`) and
         bounds (`bounds_of_anchors`) already at hand, as samplers that reuse them need."""
         lengths, jx, jy, jp = length_jacobian(*self.cable_vectors(poses, anchors))
@@ -180,8 +182,10 @@ class Robot:
             return (
                 np.all(np.isfinite(configs), axis=1)
                 & np.all((u >= self.accepted_u[0]) & (u <= self.accepted_u[1]), axis=1)
-                & (alpha >= self.accepted_alpha[0]) & (alpha <= self.accepted_alpha[1])
-                & (beta >= self.accepted_beta[0]) & (beta <= self.accepted_beta[1])
+                & (alpha >= self.accepted_alpha[0])
+                & (alpha <= self.accepted_alpha[1])
+                & (beta >= self.accepted_beta[0])
+                & (beta <= self.accepted_beta[1])
             )
 
     def valid_lengths(self, lengths: np.ndarray) -> np.ndarray:
@@ -190,13 +194,13 @@ class Robot:
         with np.errstate(invalid="ignore"):
             return np.all(np.isfinite(lengths) & (lengths >= lo) & (lengths <= hi), axis=1)
 
-    def forward(self, lengths: np.ndarray, configs: np.ndarray, initial: np.ndarray, **options) -> "FKResult":
+    def forward(self, lengths: np.ndarray, configs: np.ndarray, initial: np.ndarray, **options) -> FKResult:
         """FK refinement (Levenberg-Marquardt within the pose bounds) from initial guesses; see `kinematics.fk.refine`."""
         from kinematics.fk import refine
 
         return refine(self, lengths, configs, initial, **options)
 
-    def forward_random_start(self, lengths: np.ndarray, configs: np.ndarray, seed: int = 0, **options) -> "FKResult":
+    def forward_random_start(self, lengths: np.ndarray, configs: np.ndarray, seed: int = 0, **options) -> FKResult:
         """Baseline FK: Gauss-Newton from one random guess per sample; see `kinematics.fk.random_start`."""
         from kinematics.fk import random_start
 
@@ -219,8 +223,14 @@ def tension_factor(jx, jy, jp) -> np.ndarray:
     def det(a, b, c):
         return a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
 
-    n = np.stack([det(cols[1], cols[2], cols[3]), -det(cols[0], cols[2], cols[3]),
-                  det(cols[0], cols[1], cols[3]), -det(cols[0], cols[1], cols[2])])
+    n = np.stack(
+        [
+            det(cols[1], cols[2], cols[3]),
+            -det(cols[0], cols[2], cols[3]),
+            det(cols[0], cols[1], cols[3]),
+            -det(cols[0], cols[1], cols[2]),
+        ]
+    )
     largest = np.max(n, axis=0)
     smallest = np.min(n, axis=0)
     flip = -smallest > largest

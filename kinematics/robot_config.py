@@ -76,8 +76,10 @@ def _holds_the_platform(points: tuple[tuple[float, float], ...]) -> str | None:
     for i in range(4):
         for j in range(i + 1, 4):
             if np.linalg.norm(points[i] - points[j]) < MIN_ATTACHMENT_SPACING_M:
-                return (f"B_{i + 1} and B_{j + 1} coincide (closer than {MIN_ATTACHMENT_SPACING_M} m); "
-                        "expected four distinct attachment points")
+                return (
+                    f"B_{i + 1} and B_{j + 1} coincide (closer than {MIN_ATTACHMENT_SPACING_M} m); "
+                    "expected four distinct attachment points"
+                )
     spread = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
     if spread[1] < MIN_ATTACHMENT_SPACING_M * 1e-3 * max(spread[0], 1.0):
         return "attachment points are collinear; the platform's rotation could not be controlled"

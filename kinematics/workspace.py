@@ -22,8 +22,9 @@ def grid_poses(
     """Every pose of a regular grid (multiples of the steps) inside the workspace of one
     configuration (6,), as in the published data set (0.5 cm, 0.5 deg). Shape (M, 3). Built
     one phi slice at a time (`grid_slice`), so memory holds the result and one slice."""
-    slices = [grid_slice(robot, config, phi, step_m, min_tension_factor, min_cable_m)
-              for phi in grid_angles(robot, config, step_deg)]
+    slices = [
+        grid_slice(robot, config, phi, step_m, min_tension_factor, min_cable_m) for phi in grid_angles(robot, config, step_deg)
+    ]
     return np.concatenate(slices) if slices else np.empty((0, 3))
 
 
@@ -34,13 +35,21 @@ def grid_angles(robot: Robot, config: np.ndarray, step_deg: float) -> np.ndarray
     return np.radians(_multiples(np.degrees(lo[0, 2]), np.degrees(hi[0, 2]), step_deg))
 
 
-def grid_slice(robot: Robot, config: np.ndarray, phi: float, step_m: float = 0.005,
-               min_tension_factor: float = 0.0, min_cable_m: float | None = None) -> np.ndarray:
+def grid_slice(
+    robot: Robot,
+    config: np.ndarray,
+    phi: float,
+    step_m: float = 0.005,
+    min_tension_factor: float = 0.0,
+    min_cable_m: float | None = None,
+) -> np.ndarray:
     """The grid poses at one phi inside the workspace, x-major then y, shape (M, 3)."""
     _check_grid(config, step_m)
     lo, hi = robot.pose_bounds(config)
-    gx, gy = (g.ravel() for g in np.meshgrid(_multiples(lo[0, 0], hi[0, 0], step_m), _multiples(lo[0, 1], hi[0, 1], step_m),
-                                             indexing="ij"))
+    gx, gy = (
+        g.ravel()
+        for g in np.meshgrid(_multiples(lo[0, 0], hi[0, 0], step_m), _multiples(lo[0, 1], hi[0, 1], step_m), indexing="ij")
+    )
     poses = np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
     return poses[robot.in_workspace(poses, config, min_tension_factor, min_cable_m)]
 

@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from cablesquad.errors import UserError
+from cablesquad.paths import packaged_config
 
 
 class ConfigError(UserError):
@@ -29,7 +30,7 @@ class ConfigError(UserError):
         super().__init__(f"{source}: {key or '<top level>'}: {message}")
 
 
-def load_yaml(path: str | Path) -> "Section":
+def load_yaml(path: str | Path) -> Section:
     """Read a YAML file whose top level is a mapping."""
     import yaml
 
@@ -88,7 +89,7 @@ class Section:
             raise self.error(key, "missing required key")
         return self.data[key]
 
-    def section(self, key: str) -> "Section":
+    def section(self, key: str) -> Section:
         return Section(self._value(key), self.source, self._key(key))
 
     def string(self, key: str) -> str:
@@ -223,6 +224,7 @@ def _spec(get: Callable[[Section, str], Any], key: str | None, default: Any, che
 # field's name), `default` (the key is optional and this is its value when absent) and `check`
 # (a function of the value that returns what was expected when the value is refused, else None).
 
+
 def string(*, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
     """A non-empty string."""
     return _spec(Section.string, key, default, check)
@@ -233,14 +235,30 @@ def choice(*allowed: str, key: str | None = None, default: Any = MISSING, check:
     return _spec(lambda section, k: section.choice(k, allowed), key, default, check)
 
 
-def count(*, minimum: int = 1, maximum: int | None = None, expected: str | None = None,
-          key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+def count(
+    *,
+    minimum: int = 1,
+    maximum: int | None = None,
+    expected: str | None = None,
+    key: str | None = None,
+    default: Any = MISSING,
+    check: Check | None = None,
+) -> Any:
     """A whole number in [minimum, maximum]; `expected` words the lower bound in a refusal."""
     return _spec(lambda section, k: section.count(k, minimum=minimum, maximum=maximum, expected=expected), key, default, check)
 
 
-def number(*, positive: bool = False, nonzero: bool = False, minimum: float | None = None, below: float | None = None,
-           expected: str | None = None, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+def number(
+    *,
+    positive: bool = False,
+    nonzero: bool = False,
+    minimum: float | None = None,
+    below: float | None = None,
+    expected: str | None = None,
+    key: str | None = None,
+    default: Any = MISSING,
+    check: Check | None = None,
+) -> Any:
     """A finite number, at least `minimum` and (with a minimum) less than `below` where given;
     `expected` words those bounds in a refusal."""
 
@@ -268,8 +286,15 @@ def _tuples(value: Any) -> Any:
     return tuple(map(_tuples, value)) if isinstance(value, list) else value
 
 
-def interval(*, low: float = -math.inf, high: float = math.inf, strict: bool = True,
-             key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+def interval(
+    *,
+    low: float = -math.inf,
+    high: float = math.inf,
+    strict: bool = True,
+    key: str | None = None,
+    default: Any = MISSING,
+    check: Check | None = None,
+) -> Any:
     """A [min, max] pair within [low, high], min < max (min <= max where not `strict`)."""
     return _spec(lambda section, k: section.interval(k, low=low, high=high, strict=strict), key, default, check)
 
@@ -284,15 +309,37 @@ def path(*, key: str | None = None, default: Any = MISSING, check: Check | None 
     return _spec(lambda section, k: (Path(section.source).parent / section.string(k)).resolve(), key, default, check)
 
 
-def section(cls: type, *, reader: Callable[[Section], Any] | None = None,
-            key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+def config_file(kind: str, *, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A config file written relative to this one, or the bare name of a packaged one of `kind`
+    (`robot: paper-table3`), so a user's own file can refer to what an installed wheel ships."""
+
+    def get(section: Section, k: str) -> Path:
+        value = section.string(k)
+        written = Path(section.source).parent / value
+        packaged = packaged_config(kind, value)
+        if not written.exists() and "/" not in value and not Path(value).suffix and packaged.is_file():
+            return packaged
+        return written.resolve()
+
+    return _spec(get, key, default, check)
+
+
+def section(
+    cls: type,
+    *,
+    reader: Callable[[Section], Any] | None = None,
+    key: str | None = None,
+    default: Any = MISSING,
+    check: Check | None = None,
+) -> Any:
     """A nested mapping read as the dataclass `cls` (by `reader` where its keys depend on a value in it)."""
     build = reader or (lambda inner: read(cls, inner))
     return _spec(lambda outer, k: build(outer.section(k)), key, default, check)
 
 
-def sections(cls: type, names: Sequence[str], *, key: str | None = None, default: Any = MISSING,
-             check: Check | None = None) -> Any:
+def sections(
+    cls: type, names: Sequence[str], *, key: str | None = None, default: Any = MISSING, check: Check | None = None
+) -> Any:
     """A mapping with exactly the keys `names`, each a nested mapping read as the dataclass `cls`."""
 
     def get(outer: Section, k: str) -> dict[str, Any]:

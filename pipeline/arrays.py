@@ -34,8 +34,9 @@ def load_split(store: Store, dataset: str, split: str) -> Arrays:
 
 def load_splits(store: Store, dataset: str) -> dict[str, Arrays]:
     """Every split of a dataset version from one read of its shards, by split name."""
-    return {name: table_arrays(table, f"dataset {dataset[:16]}: the {name} split")
-            for name, table in store.splits(dataset).items()}
+    return {
+        name: table_arrays(table, f"dataset {dataset[:16]}: the {name} split") for name, table in store.splits(dataset).items()
+    }
 
 
 def table_arrays(table: pa.Table, what: str) -> Arrays:
@@ -72,8 +73,10 @@ def require_robot(store: Store, dataset: str, robot_hash: str, robot_name: str =
     """Refuse a dataset built for another robot config than `robot_hash`."""
     built_for = dataset_robot(store, dataset)
     if built_for["hash"] != robot_hash:
-        raise DataError(f"dataset {dataset[:16]} was built for robot {built_for['name']!r} ({built_for['hash'][:12]}), "
-                        f"not for {robot_name + ' ' if robot_name else ''}({robot_hash[:12]})")
+        raise DataError(
+            f"dataset {dataset[:16]} was built for robot {built_for['name']!r} ({built_for['hash'][:12]}), "
+            f"not for {robot_name + ' ' if robot_name else ''}({robot_hash[:12]})"
+        )
 
 
 def split_for_robot(store: Store, dataset: str, split: str, robot_hash: str) -> Arrays:

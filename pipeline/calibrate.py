@@ -15,7 +15,10 @@ from kinematics.robot import Robot
 from kinematics.robot_config import EncoderScale, RobotConfig
 
 NAMES = (
-    "alpha base x", "alpha base y", "beta base x", "beta base y",
+    "alpha base x",
+    "alpha base y",
+    "beta base x",
+    "beta base y",
     *(f"B{i} {c}" for i in range(1, 5) for c in "xy"),
     *(f"l{i} offset" for i in range(1, 5)),
 )
@@ -41,18 +44,25 @@ class Calibration:
 def parameters(config: RobotConfig) -> np.ndarray:
     """The 16 calibrated values of a config: base points, attachments, length offsets (m)."""
     offsets = [o / t for o, t in zip(config.encoders.winch.offset_ticks, config.encoders.winch.ticks_per_m)]
-    return np.array([*config.stay_cables["alpha"].base_m, *config.stay_cables["beta"].base_m,
-                     *np.ravel(config.attachments_m), *offsets])
+    return np.array(
+        [*config.stay_cables["alpha"].base_m, *config.stay_cables["beta"].base_m, *np.ravel(config.attachments_m), *offsets]
+    )
 
 
 def with_parameters(config: RobotConfig, theta: np.ndarray) -> RobotConfig:
     """`config` with the 16 values of `theta` in place."""
-    cables = {name: dataclasses.replace(config.stay_cables[name], base_m=tuple(map(float, theta[2 * k : 2 * k + 2])))
-              for k, name in enumerate(("alpha", "beta"))}
+    cables = {
+        name: dataclasses.replace(config.stay_cables[name], base_m=tuple(map(float, theta[2 * k : 2 * k + 2])))
+        for k, name in enumerate(("alpha", "beta"))
+    }
     winch = config.encoders.winch
     winch = EncoderScale(winch.ticks_per_m, tuple(float(d * t) for d, t in zip(theta[12:16], winch.ticks_per_m)))
-    return dataclasses.replace(config, stay_cables=cables, attachments_m=tuple(tuple(map(float, p)) for p in theta[4:12].reshape(4, 2)),
-                               encoders=dataclasses.replace(config.encoders, winch=winch))
+    return dataclasses.replace(
+        config,
+        stay_cables=cables,
+        attachments_m=tuple(tuple(map(float, p)) for p in theta[4:12].reshape(4, 2)),
+        encoders=dataclasses.replace(config.encoders, winch=winch),
+    )
 
 
 def residuals(config: RobotConfig, theta: np.ndarray, q, lengths, poses) -> np.ndarray:
@@ -70,8 +80,15 @@ def calibrate(config: RobotConfig, q: np.ndarray, lengths: np.ndarray, poses: np
     if len(poses) < 8:
         raise UserError(f"calibration needs at least 8 samples with reference poses, got {len(poses)}")
     start = parameters(config)
-    fit = least_squares(lambda theta: residuals(config, theta, q, lengths, poses).ravel(), start, method="trf",
-                        bounds=(start - SEARCH_M, start + SEARCH_M), x_scale=0.01, xtol=1e-12, ftol=1e-12)
+    fit = least_squares(
+        lambda theta: residuals(config, theta, q, lengths, poses).ravel(),
+        start,
+        method="trf",
+        bounds=(start - SEARCH_M, start + SEARCH_M),
+        x_scale=0.01,
+        xtol=1e-12,
+        ftol=1e-12,
+    )
     dof = max(fit.fun.size - start.size, 1)
     sigma2 = float(fit.fun @ fit.fun) / dof
     _, singular, vt = np.linalg.svd(fit.jac, full_matrices=False)
@@ -96,14 +113,24 @@ def robot_yaml(config: RobotConfig) -> str:
         "pose_limits": {"phi_deg": list(config.phi_deg)},
         "platform_mass_kg": config.platform_mass_kg,
         "encoders": {
-            "winch": {"ticks_per_m": list(config.encoders.winch.ticks_per_m), "offset_ticks": list(config.encoders.winch.offset_ticks)},
-            "wheel": {"ticks_per_m": list(config.encoders.wheel.ticks_per_m), "offset_ticks": list(config.encoders.wheel.offset_ticks)},
+            "winch": {
+                "ticks_per_m": list(config.encoders.winch.ticks_per_m),
+                "offset_ticks": list(config.encoders.winch.offset_ticks),
+            },
+            "wheel": {
+                "ticks_per_m": list(config.encoders.wheel.ticks_per_m),
+                "offset_ticks": list(config.encoders.wheel.offset_ticks),
+            },
             "inclinometer_offset_deg": list(config.encoders.inclinometer_offset_deg),
         },
     }
     if config.nominal is not None:
-        data["nominal"] = {"u_m": list(config.nominal.u_m), "alpha_deg": config.nominal.alpha_deg, "beta_deg": config.nominal.beta_deg}
+        data["nominal"] = {
+            "u_m": list(config.nominal.u_m),
+            "alpha_deg": config.nominal.alpha_deg,
+            "beta_deg": config.nominal.beta_deg,
+        }
     return yaml.safe_dump(data, sort_keys=False)
 
 
-__all__ = ["Calibration", "NAMES", "calibrate", "robot_yaml"]
+__all__ = ["NAMES", "Calibration", "calibrate", "robot_yaml"]

@@ -26,8 +26,14 @@ from pipeline.store import BuildOptions, Store, diff
 from recorder.reader import BACKWARDS_TOLERANCE_NS
 
 console = Console(stderr=True)
-store_option = click.option("--store", "store_dir", type=click.Path(path_type=Path), default=paths.datasets_dir,
-                            show_default="$CABLESQUAD_HOME/datasets", help="Dataset store folder.")
+store_option = click.option(
+    "--store",
+    "store_dir",
+    type=click.Path(path_type=Path),
+    default=paths.datasets_dir,
+    show_default="$CABLESQUAD_HOME/datasets",
+    help="Dataset store folder.",
+)
 
 
 def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:
@@ -50,21 +56,32 @@ def main() -> None:
 
 @main.command("build-dataset")
 @click.argument("recipe", type=ConfigFile("dataset"), default="paper")
-@click.option("--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Field log (.mcap) or folder of logs; repeatable.")
-@click.option("--paper-txt", "papers", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="13-column paper text file (cm, degrees); repeatable.")
+@click.option(
+    "--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Field log (.mcap) or folder of logs; repeatable."
+)
+@click.option(
+    "--paper-txt",
+    "papers",
+    multiple=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="13-column paper text file (cm, degrees); repeatable.",
+)
 @click.option("--no-synthetic", is_flag=True, help="Only field and paper samples, none simulated from the recipe.")
 @click.option("--max-field", default=0, show_default=True, help="At most this many field samples (seeded draw; 0: all).")
 @click.option("--field-weight", default=1.0, show_default=True, help="Training weight of each field sample.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a field sample may be interpolated across.")
 @click.option("--strict", is_flag=True, help="Refuse damaged logs instead of reading what is intact.")
-@click.option("--recalibrate", is_flag=True,
-              help="Convert logs recorded with another robot file using the recipe robot's calibration (else refused).")
+@click.option(
+    "--recalibrate",
+    is_flag=True,
+    help="Convert logs recorded with another robot file using the recipe robot's calibration (else refused).",
+)
 @click.option("--workers", type=int, help="Processes for synthetic generation [all cores].")
 @store_option
 @reported
-def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers,
-                  store_dir) -> None:
+def build_dataset(
+    recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers, store_dir
+) -> None:
     """Build an immutable dataset version from RECIPE (a file or a packaged name; default: paper,
     the published data set), field logs and paper text files, and print its id."""
     parsed = load_recipe(recipe)
@@ -81,8 +98,10 @@ def build_dataset(recipe, logs, papers, no_synthetic, max_field, field_weight, m
         elif entry.get("damaged"):
             console.print(f"[yellow]warning[/yellow]: {entry['path']} was not closed properly; its intact part was used")
         if entry.get("backwards"):
-            console.print(f"[yellow]warning[/yellow]: {entry['path']}: time goes backwards; {entry['backwards']} measurements "
-                          f"stamped more than {BACKWARDS_TOLERANCE_NS / 1e9:g} s before ones already logged were left out")
+            console.print(
+                f"[yellow]warning[/yellow]: {entry['path']}: time goes backwards; {entry['backwards']} measurements "
+                f"stamped more than {BACKWARDS_TOLERANCE_NS / 1e9:g} s before ones already logged were left out"
+            )
     _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
     console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")
@@ -126,17 +145,21 @@ def show(dataset_id, as_json, store_dir) -> None:
         click.echo(json.dumps(manifest, indent=2, sort_keys=True))
         return
     out = Console()
-    out.print(f"[bold]{manifest['id']}[/bold]  recipe {manifest['recipe']['name']} ({manifest['recipe']['hash'][:12]}), "
-              f"robot {manifest['robot']['name']} ({manifest['robot']['hash'][:12]}), seed {manifest['seed']}, "
-              f"code {manifest['code_version']}")
+    out.print(
+        f"[bold]{manifest['id']}[/bold]  recipe {manifest['recipe']['name']} ({manifest['recipe']['hash'][:12]}), "
+        f"robot {manifest['robot']['name']} ({manifest['robot']['hash'][:12]}), seed {manifest['seed']}, "
+        f"code {manifest['code_version']}"
+    )
     _print_counts(manifest, out)
     stats = Table("column", "mean", "std", "min", "max")
     for name, s in manifest["statistics"].items():
         stats.add_row(name, *(f"{s[k]:.6g}" if s.get(k) is not None else "-" for k in ("mean", "std", "min", "max")))
     out.print(stats)
     for entry in manifest["inputs"]:
-        out.print(f"input {entry['kind']} {entry['path']} sha256 {entry['sha256'][:12]} "
-                  + (f"skipped: {entry['skipped']}" if entry.get("skipped") else f"{entry.get('samples', 0)} samples"))
+        out.print(
+            f"input {entry['kind']} {entry['path']} sha256 {entry['sha256'][:12]} "
+            + (f"skipped: {entry['skipped']}" if entry.get("skipped") else f"{entry.get('samples', 0)} samples")
+        )
 
 
 @main.command("diff")
@@ -165,9 +188,16 @@ def export(dataset_id, fmt, split, out, store_dir) -> None:
 
 @main.command()
 @click.argument("robot_yaml", type=ConfigFile("robot"))
-@click.option("--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Log with reference poses, or a folder; repeatable.")
-@click.option("--paper-txt", "papers", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="13-column paper text file with reference poses; repeatable.")
+@click.option(
+    "--log", "logs", multiple=True, type=click.Path(path_type=Path), help="Log with reference poses, or a folder; repeatable."
+)
+@click.option(
+    "--paper-txt",
+    "papers",
+    multiple=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="13-column paper text file with reference poses; repeatable.",
+)
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a log sample may be interpolated across.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Calibrated robot file to write.")
 @reported
@@ -189,9 +219,11 @@ def calibrate(robot_yaml, logs, papers, max_gap, out) -> None:
         table.add_row(name, f"{before:+.6f}", f"{after:+.6f}", f"{std:.2e}{flag}")
     console.print(table)
     for label, residual in (("before", result.residual_before), ("after", result.residual_after)):
-        console.print(f"residual {label}: RMS {np.sqrt(np.mean(residual ** 2)):.3e} m, max {residual.max():.3e} m per sample")
+        console.print(f"residual {label}: RMS {np.sqrt(np.mean(residual**2)):.3e} m, max {residual.max():.3e} m per sample")
     if result.poorly_determined:
-        console.print(f"[yellow]poorly determined by these samples[/yellow]: {', '.join(result.poorly_determined)}; "
-                      "add runs with other configurations")
+        console.print(
+            f"[yellow]poorly determined by these samples[/yellow]: {', '.join(result.poorly_determined)}; "
+            "add runs with other configurations"
+        )
     write_file(out, calibrated_yaml(result.robot))
     click.echo(f"wrote {out}")

@@ -103,7 +103,7 @@ def _robot_file(path: Path) -> str | None:
 @dataclass(frozen=True)
 class Recipe:
     name: str = cfg.string()
-    robot_path: Path = cfg.path(key="robot", check=_robot_file)
+    robot_path: Path = cfg.config_file("robot", key="robot", check=_robot_file)
     seed: int = cfg.count(minimum=0, expected="a non-negative integer")
     configurations: Configurations = cfg.section(Configurations, reader=_configurations)
     poses: Poses = cfg.section(Poses, reader=_poses)
@@ -136,8 +136,10 @@ def load_recipe(path: str | Path) -> Recipe:
     if recipe.configurations.kind == "random" and recipe.poses.kind == "random":
         total = recipe.configurations.count * recipe.poses.per_configuration
         if total > MAX_SAMPLES:
-            raise root.error("poses", f"configurations.count x poses.per_configuration is {total:,} samples, "
-                                      f"at most {MAX_SAMPLES:,} fit in one build")
+            raise root.error(
+                "poses",
+                f"configurations.count x poses.per_configuration is {total:,} samples, at most {MAX_SAMPLES:,} fit in one build",
+            )
     recipe.robot()
     return recipe
 

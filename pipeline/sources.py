@@ -49,11 +49,18 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
     logged_hash = streams.run.get("robot_config_hash")
     converted = logged_hash != robot.content_hash
     if converted and not recalibrate:
-        raise SourceError(f"{path}: recorded with robot config {str(logged_hash)[:12]}..., the recipe's robot is "
-                          f"{robot.content_hash[:12]}... (--recalibrate converts the log with the recipe's calibration)")
-    lineage = {"kind": "log", "path": str(path), "sha256": file_sha256(path), "damaged": damaged,
-               "recalibrated_from": logged_hash if converted else None,
-               "backwards": sum(count for count, _ in streams.backwards.values())}
+        raise SourceError(
+            f"{path}: recorded with robot config {str(logged_hash)[:12]}..., the recipe's robot is "
+            f"{robot.content_hash[:12]}... (--recalibrate converts the log with the recipe's calibration)"
+        )
+    lineage = {
+        "kind": "log",
+        "path": str(path),
+        "sha256": file_sha256(path),
+        "damaged": damaged,
+        "recalibrated_from": logged_hash if converted else None,
+        "backwards": sum(count for count, _ in streams.backwards.values()),
+    }
     if not streams.has_reference:
         return Samples(*_empty(), {**lineage, "skipped": "no reference pose in the log"})
     q10, valid = synchronise(streams, streams.reference_times, max_gap_s)
@@ -91,21 +98,29 @@ def paper_text_samples(path: Path) -> Samples:
     except (OSError, ValueError) as exc:
         raise SourceError(f"{path}: not a 13-column paper text file ({exc})") from None
     if table.shape[1] != PAPER_COLUMNS:
-        raise SourceError(f"{path}: expected {PAPER_COLUMNS} columns (l1..l4, u1..u4, alpha, beta, x, y, phi), got {table.shape[1]}")
+        raise SourceError(
+            f"{path}: expected {PAPER_COLUMNS} columns (l1..l4, u1..u4, alpha, beta, x, y, phi), got {table.shape[1]}"
+        )
     bad = ~np.all(np.isfinite(table), axis=1)
     if bad.any():
         raise SourceError(f"{path}: row {int(np.flatnonzero(bad)[0]) + 1} holds a non-finite value")
     lengths, u = table[:, 0:4] / 100.0, table[:, 4:8] / 100.0
     q = np.column_stack([u, np.radians(table[:, 8:10])])
     poses = np.column_stack([table[:, 10:12] / 100.0, np.radians(table[:, 12])])
-    return Samples(q, lengths, poses, np.zeros(len(table), dtype=np.int64),
-                   {"kind": "paper-txt", "path": str(path), "sha256": file_sha256(path), "samples": len(table)})
+    return Samples(
+        q,
+        lengths,
+        poses,
+        np.zeros(len(table), dtype=np.int64),
+        {"kind": "paper-txt", "path": str(path), "sha256": file_sha256(path), "samples": len(table)},
+    )
 
 
 def to_paper_text(q: np.ndarray, lengths: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """The 13 paper columns in cm and degrees."""
-    return np.column_stack([lengths * 100.0, q[:, :4] * 100.0, np.degrees(q[:, 4:6]), poses[:, :2] * 100.0,
-                            np.degrees(poses[:, 2])])
+    return np.column_stack(
+        [lengths * 100.0, q[:, :4] * 100.0, np.degrees(q[:, 4:6]), poses[:, :2] * 100.0, np.degrees(poses[:, 2])]
+    )
 
 
 def _empty():

@@ -9,10 +9,11 @@ their files.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pyarrow as pa
@@ -104,23 +105,34 @@ class Store:
         if options.max_field and total > options.max_field:
             chosen = np.sort(rng.choice(total, options.max_field, replace=False))
             offsets = np.cumsum([0] + [len(k) for k in keep])
-            keep = [chosen[(chosen >= a) & (chosen < b)] - a for a, b in zip(offsets[:-1], offsets[1:])]
+            keep = [chosen[(chosen >= a) & (chosen < b)] - a for a, b in itertools.pairwise(offsets)]
         splits = _group_splits([len(k) for k in keep], recipe.split.fractions, rng)
         out = []
         for index, (samples, rows_kept, split) in enumerate(zip(field, keep, splits)):
             if not len(rows_kept):
                 continue
             run = samples.lineage["sha256"][:16]
-            table = rows(samples.q[rows_kept], samples.lengths[rows_kept], samples.poses[rows_kept], "field", f"log-{run}",
-                         samples.time_ns[rows_kept], options.field_weight, np.full(len(rows_kept), split, dtype=object))
+            table = rows(
+                samples.q[rows_kept],
+                samples.lengths[rows_kept],
+                samples.poses[rows_kept],
+                "field",
+                f"log-{run}",
+                samples.time_ns[rows_kept],
+                options.field_weight,
+                np.full(len(rows_kept), split, dtype=object),
+            )
             out.append(write_shard(table, staging / f"field-{index:05d}.parquet"))
         return out
 
     def versions(self, problems: list[str] | None = None) -> list[dict]:
         """Every version's manifest, by recipe name; a malformed one is left out and described
         in `problems` when that is given."""
-        folders = sorted(p for p in self.root.iterdir() if (p / MANIFEST).is_file() and not p.name.startswith(".")) \
-            if self.root.exists() else []
+        folders = (
+            sorted(p for p in self.root.iterdir() if (p / MANIFEST).is_file() and not p.name.startswith("."))
+            if self.root.exists()
+            else []
+        )
         found = []
         for folder in folders:
             try:
@@ -183,9 +195,20 @@ class Store:
         return table.num_rows
 
 
-MANIFEST_FIELDS = (("id", str), ("recipe.name", str), ("recipe.hash", str), ("robot.name", str), ("robot.hash", str),
-                   ("seed", int), ("code_version", str), ("rows", int), ("counts", dict), ("statistics", dict),
-                   ("inputs", list), ("shards", list))
+MANIFEST_FIELDS = (
+    ("id", str),
+    ("recipe.name", str),
+    ("recipe.hash", str),
+    ("robot.name", str),
+    ("robot.hash", str),
+    ("seed", int),
+    ("code_version", str),
+    ("rows", int),
+    ("counts", dict),
+    ("statistics", dict),
+    ("inputs", list),
+    ("shards", list),
+)
 INPUT_FIELDS = (("kind", str), ("path", str), ("sha256", str))
 
 
@@ -279,8 +302,14 @@ def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards:
         "robot": {"name": robot.config.name, "hash": robot.content_hash},
         "seed": recipe.seed,
         "code_version": software_version(),
-        "options": {"synthetic": options.synthetic, "max_field": options.max_field, "field_weight": options.field_weight,
-                    "max_gap_s": options.max_gap_s, "strict": options.strict, "recalibrate": options.recalibrate},
+        "options": {
+            "synthetic": options.synthetic,
+            "max_field": options.max_field,
+            "field_weight": options.field_weight,
+            "max_gap_s": options.max_gap_s,
+            "strict": options.strict,
+            "recalibrate": options.recalibrate,
+        },
         "inputs": inputs,
         "rows": sum(s["rows"] for s in shards),
         "counts": counts,
@@ -292,8 +321,9 @@ def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards:
 
 
 def content_id(manifest: dict) -> str:
-    """sha256 of the manifest's canonical JSON, without the id itself."""
-    body = {k: v for k, v in manifest.items() if k != "id"}
+    """sha256 of the manifest's canonical JSON, without the id itself and without the code
+    version (a checkout's version names its git commit; what the code made is in the shard hashes)."""
+    body = {k: v for k, v in manifest.items() if k not in ("id", "code_version")}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
@@ -301,18 +331,25 @@ def diff(a: dict, b: dict) -> dict:
     """What changed from version a to version b: inputs, recipe, counts, column statistics."""
     inputs_a = {i["sha256"]: i for i in a["inputs"]}
     inputs_b = {i["sha256"]: i for i in b["inputs"]}
-    recipe = {k: (a["recipe"]["content"].get(k), b["recipe"]["content"].get(k))
-              for k in sorted(set(a["recipe"]["content"]) | set(b["recipe"]["content"]))
-              if a["recipe"]["content"].get(k) != b["recipe"]["content"].get(k)}
+    recipe = {
+        k: (a["recipe"]["content"].get(k), b["recipe"]["content"].get(k))
+        for k in sorted(set(a["recipe"]["content"]) | set(b["recipe"]["content"]))
+        if a["recipe"]["content"].get(k) != b["recipe"]["content"].get(k)
+    }
     return {
         "inputs_added": [inputs_b[h]["path"] for h in inputs_b.keys() - inputs_a.keys()],
         "inputs_removed": [inputs_a[h]["path"] for h in inputs_a.keys() - inputs_b.keys()],
         "recipe": recipe,
         "robot": None if a["robot"]["hash"] == b["robot"]["hash"] else (a["robot"]["hash"], b["robot"]["hash"]),
         "rows": (a["rows"], b["rows"]),
-        "counts": {source: (a["counts"].get(source), b["counts"].get(source))
-                   for source in sorted(set(a["counts"]) | set(b["counts"])) if a["counts"].get(source) != b["counts"].get(source)},
-        "statistics": {name: {k: (a["statistics"][name].get(k), b["statistics"][name].get(k)) for k in ("mean", "std")}
-                       for name in a["statistics"] if a["statistics"][name] != b["statistics"].get(name)},
+        "counts": {
+            source: (a["counts"].get(source), b["counts"].get(source))
+            for source in sorted(set(a["counts"]) | set(b["counts"]))
+            if a["counts"].get(source) != b["counts"].get(source)
+        },
+        "statistics": {
+            name: {k: (a["statistics"][name].get(k), b["statistics"][name].get(k)) for k in ("mean", "std")}
+            for name in a["statistics"]
+            if a["statistics"][name] != b["statistics"].get(name)
+        },
     }
-

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -59,7 +59,9 @@ def assign_splits(order: np.ndarray, n: int, fractions) -> np.ndarray:
     return names
 
 
-def generate(recipe: Recipe, folder: Path, workers: int | None = None, progress: Callable[[int], None] | None = None) -> list[dict]:
+def generate(
+    recipe: Recipe, folder: Path, workers: int | None = None, progress: Callable[[int], None] | None = None
+) -> list[dict]:
     """Write the recipe's synthetic samples as Parquet shards in `folder`; returns their
     manifest entries in shard order."""
     robot = recipe.robot()
@@ -98,8 +100,9 @@ def _random_shard(job) -> dict:
     q = np.repeat(shard.configs, n, axis=0)
     rng = np.random.default_rng([recipe.seed, Stream.RANDOM_POSES, shard.index])
     try:
-        poses = random_poses(robot, q, seed=rng, min_tension_factor=recipe.poses.min_tension_factor,
-                             min_cable_m=recipe.poses.min_cable_m)
+        poses = random_poses(
+            robot, q, seed=rng, min_tension_factor=recipe.poses.min_tension_factor, min_cable_m=recipe.poses.min_cable_m
+        )
     except ValueError as exc:
         raise EmptyWorkspace(f"recipe {recipe.name!r}: {exc}") from None
     config_index = np.repeat(np.arange(shard.first_config, shard.first_config + len(shard.configs)), n)

@@ -39,8 +39,13 @@ def write_shard(table: pa.Table, path: Path) -> dict:
     """Write one Parquet shard deterministically; returns its entry for the manifest."""
     pq.write_table(table, path, compression="zstd", write_statistics=True, store_schema=True)
     splits = pc.value_counts(table.column("split")).to_pylist()
-    return {"file": path.name, "rows": table.num_rows, "sha256": file_sha256(path), "stats": statistics(table),
-            "splits": {item["values"]: item["counts"] for item in splits}}
+    return {
+        "file": path.name,
+        "rows": table.num_rows,
+        "sha256": file_sha256(path),
+        "stats": statistics(table),
+        "splits": {item["values"]: item["counts"] for item in splits},
+    }
 
 
 def file_sha256(path: Path) -> str:
@@ -56,8 +61,13 @@ def statistics(table: pa.Table) -> dict:
     out = {}
     for name in NUMERIC:
         v = table.column(name).to_numpy()
-        out[name] = {"count": int(v.size), "sum": float(v.sum()), "sumsq": float((v * v).sum()),
-                     "min": float(v.min()) if v.size else None, "max": float(v.max()) if v.size else None}
+        out[name] = {
+            "count": int(v.size),
+            "sum": float(v.sum()),
+            "sumsq": float((v * v).sum()),
+            "min": float(v.min()) if v.size else None,
+            "max": float(v.max()) if v.size else None,
+        }
     return out
 
 
@@ -72,6 +82,11 @@ def merge_statistics(parts: list[dict]) -> dict:
             continue
         mean = sum(i["sum"] for i in items) / count
         var = max(sum(i["sumsq"] for i in items) / count - mean * mean, 0.0)
-        out[name] = {"count": count, "mean": mean, "std": var**0.5,
-                     "min": min(i["min"] for i in items), "max": max(i["max"] for i in items)}
+        out[name] = {
+            "count": count,
+            "mean": mean,
+            "std": var**0.5,
+            "min": min(i["min"] for i in items),
+            "max": max(i["max"] for i in items),
+        }
     return out

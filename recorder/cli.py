@@ -31,8 +31,12 @@ console = Console(stderr=True)
 def _imperfection_options(command):
     """One option per field of `Imperfections`, e.g. --noise-ticks, defaulting to its value."""
     for spec in reversed(fields(Imperfections)):
-        command = click.option(f"--{spec.name.replace('_', '-')}", spec.name, type=type(spec.default),
-                               help=f"{spec.metadata['help'].capitalize()} [{spec.default}].")(command)
+        command = click.option(
+            f"--{spec.name.replace('_', '-')}",
+            spec.name,
+            type=type(spec.default),
+            help=f"{spec.metadata['help'].capitalize()} [{spec.default}].",
+        )(command)
     return command
 
 
@@ -45,15 +49,26 @@ def _key(path: Path | None) -> bytes | None:
     except OSError as exc:
         raise click.ClickException(f"cannot read the key file {path}: {exc.strerror or exc}") from None
     except (UnicodeDecodeError, ValueError) as exc:
-        raise click.ClickException(f"{path}: not a usable key ({exc}); expected hex text, "
-                                   "e.g. from `openssl rand -hex 32`") from None
+        raise click.ClickException(
+            f"{path}: not a usable key ({exc}); expected hex text, e.g. from `openssl rand -hex 32`"
+        ) from None
 
 
-robot_option = click.option("--robot", "robot_yaml", type=ConfigFile("robot"), default="paper-table3", show_default=True,
-                            help="Robot config (a file or a packaged name).")
-key_option = click.option("--auth-key-file", "key_file", type=click.Path(dir_okay=False, path_type=Path),
-                          help="File with the shared key (hex, at least 16 bytes): frames carry a MAC (HMAC-SHA256) "
-                               "and frames without a valid one are refused and counted.")
+robot_option = click.option(
+    "--robot",
+    "robot_yaml",
+    type=ConfigFile("robot"),
+    default="paper-table3",
+    show_default=True,
+    help="Robot config (a file or a packaged name).",
+)
+key_option = click.option(
+    "--auth-key-file",
+    "key_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="File with the shared key (hex, at least 16 bytes): frames carry a MAC (HMAC-SHA256) "
+    "and frames without a valid one are refused and counted.",
+)
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -71,22 +86,43 @@ def main() -> None:
 @main.command()
 @click.option("--to", "target", default="127.0.0.1:7400", show_default=True, help="HOST:PORT of the recorder.")
 @click.option("--transport", type=click.Choice(["udp", "tcp"]), default="udp", show_default=True)
-@click.option("--trajectory", type=click.Choice(TRAJECTORIES), default="line", show_default=True,
-              help="line: the published one; zigzag: across it between the cables; walk: random, anchors climbing.")
+@click.option(
+    "--trajectory",
+    type=click.Choice(TRAJECTORIES),
+    default="line",
+    show_default=True,
+    help="line: the published one; zigzag: across it between the cables; walk: random, anchors climbing.",
+)
 @click.option("--duration", default=10.0, show_default=True, help="Seconds of run.")
 @click.option("--speed", default=1.0, show_default=True, help="Times real time; 0 sends as fast as possible.")
 @robot_option
 @click.option("--encoder-rate", default=DEFAULT_RATES[Kind.ANCHOR], show_default=True, help="Hz per anchor base.")
 @click.option("--inclinometer-rate", default=DEFAULT_RATES[Kind.INCLINOMETER], show_default=True, help="Hz per inclinometer.")
-@click.option("--tracker-rate", default=DEFAULT_RATES[Kind.TRACKER], show_default=True, help="Hz of the reference tracker; 0: no tracker.")
+@click.option(
+    "--tracker-rate", default=DEFAULT_RATES[Kind.TRACKER], show_default=True, help="Hz of the reference tracker; 0: no tracker."
+)
 @click.option("--clean", is_flag=True, help="No imperfections at all (each can also be set below).")
 @_imperfection_options
 @click.option("--seed", default=0, show_default=True)
 @click.option("--truth", type=click.Path(path_type=Path), help="Write the true poses and configurations (.npz).")
 @key_option
 @reported
-def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder_rate, inclinometer_rate, tracker_rate,
-             clean, seed, truth, key_file, **overrides) -> None:
+def simulate(
+    target,
+    transport,
+    trajectory,
+    duration,
+    speed,
+    robot_yaml,
+    encoder_rate,
+    inclinometer_rate,
+    tracker_rate,
+    clean,
+    seed,
+    truth,
+    key_file,
+    **overrides,
+) -> None:
     """Play the robot side of a field run: every source's frames, with imperfections, sent to a recorder."""
     robot = Robot.from_yaml(robot_yaml)
     chosen = {k: v for k, v in overrides.items() if v is not None}
@@ -106,8 +142,13 @@ def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder
 
 
 @main.command()
-@click.option("--out", type=click.Path(path_type=Path), default=paths.logs_dir, show_default="$CABLESQUAD_HOME/logs",
-              help="Folder for the logs.")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=paths.logs_dir,
+    show_default="$CABLESQUAD_HOME/logs",
+    help="Folder for the logs.",
+)
 @robot_option
 @click.option("--bind", default="127.0.0.1", show_default=True, help="Interface to listen on (another one only when asked).")
 @click.option("--udp-port", type=int, default=7400, show_default=True, help="UDP port; -1 disables, 0 picks a free one.")
@@ -117,27 +158,54 @@ def simulate(target, transport, trajectory, duration, speed, robot_yaml, encoder
 @click.option("--note", default="", help="Operator note.")
 @click.option("--duration", type=float, help="Stop after this many seconds (default: until Ctrl-C or SIGTERM).")
 @click.option("--split-size-mb", type=float, default=0, show_default=True, help="Start a new file past this size (0: never).")
-@click.option("--split-duration", type=float, default=0, show_default=True, help="Start a new file past this many seconds (0: never).")
+@click.option(
+    "--split-duration", type=float, default=0, show_default=True, help="Start a new file past this many seconds (0: never)."
+)
 @click.option("--status/--no-status", default=True, show_default=True, help="Live status line on the terminal.")
-@click.option("--ready-file", type=click.Path(dir_okay=False, path_type=Path),
-              help="Once listening, write the bound ports and the log path here as JSON (docs/log-format.md).")
+@click.option(
+    "--ready-file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Once listening, write the bound ports and the log path here as JSON (docs/log-format.md).",
+)
 @key_option
 @reported
-def record(out, robot_yaml, bind, udp_port, tcp_port, bridge, cables, note, duration, split_size_mb, split_duration, status,
-           ready_file, key_file) -> None:
+def record(
+    out,
+    robot_yaml,
+    bind,
+    udp_port,
+    tcp_port,
+    bridge,
+    cables,
+    note,
+    duration,
+    split_size_mb,
+    split_duration,
+    status,
+    ready_file,
+    key_file,
+) -> None:
     """Record a field run: listen for frames, write MCAP (flushed every second) until stopped."""
     robot = Robot.from_yaml(robot_yaml)
     key = _key(key_file)
     start = time.time()
     run = run_metadata(
-        robot_name=robot.config.name, robot_config_hash=robot.content_hash, calibration=asdict(robot.config.encoders),
-        bridge_id=bridge, cable_ids=cables, operator_note=note, software_version=software_version(), log_format=FORMAT_VERSION,
-        start_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)), start_time_ns=str(time.time_ns()),
+        robot_name=robot.config.name,
+        robot_config_hash=robot.content_hash,
+        calibration=asdict(robot.config.encoders),
+        bridge_id=bridge,
+        cable_ids=cables,
+        operator_note=note,
+        software_version=software_version(),
+        log_format=FORMAT_VERSION,
+        start_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)),
+        start_time_ns=str(time.time_ns()),
     )
     listen = Listen(bind, None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port)
     try:
-        series = LogSeries(out, default_stem(start), Path(robot_yaml).read_bytes(), run,
-                           SplitPolicy(int(split_size_mb * 1e6), split_duration))
+        series = LogSeries(
+            out, default_stem(start), Path(robot_yaml).read_bytes(), run, SplitPolicy(int(split_size_mb * 1e6), split_duration)
+        )
         series.writer(time.time_ns())
     except OSError as exc:
         raise click.ClickException(f"cannot write logs to {out}: {exc.strerror or exc}") from None
@@ -193,7 +261,11 @@ def info(log: Path, as_json: bool) -> None:
         click.echo(json.dumps(described, indent=2, sort_keys=True))
         return
     out = Console()
-    state = "complete" if described["complete"] else f"DAMAGED ({described['unreadable_bytes']} bytes unreadable; run `recorder recover`)"
+    state = (
+        "complete"
+        if described["complete"]
+        else f"DAMAGED ({described['unreadable_bytes']} bytes unreadable; run `recorder recover`)"
+    )
     out.print(f"[bold]{log}[/bold]: {state}, {described['duration_s']} s")
     table = Table("topic", "type", "messages", "rate Hz")
     for topic, t in sorted(described["topics"].items()):
@@ -221,7 +293,10 @@ def recover(log: Path, out: Path | None) -> None:
     if not (found.schemas or found.metadata or found.attachments):
         raise click.ClickException(f"{log}: no readable MCAP records (not an MCAP log, or damaged from the start)")
     write_salvage(found, out)
-    click.echo(f"{log}: {'complete' if found.complete else 'not closed properly'}; "
-               f"{len(found.messages)} messages kept ({found.partial_chunk_messages} from a chunk cut short), "
-               f"{found.unreadable_bytes} bytes at the end unreadable", err=True)
+    click.echo(
+        f"{log}: {'complete' if found.complete else 'not closed properly'}; "
+        f"{len(found.messages)} messages kept ({found.partial_chunk_messages} from a chunk cut short), "
+        f"{found.unreadable_bytes} bytes at the end unreadable",
+        err=True,
+    )
     click.echo(f"wrote {out}")

@@ -36,10 +36,21 @@ def _summary(path: Path) -> dict | None:
     for channel in summary.channels.values():
         count = stats.channel_message_counts.get(channel.id, 0)
         schema = summary.schemas.get(channel.schema_id)
-        topics[channel.topic] = {"messages": count, "rate_hz": round(count / span, 2) if span else None,
-                                 "type": schema.name if schema else ""}
-    return {"path": str(path), "complete": True, "unreadable_bytes": 0, "duration_s": round(span, 3), "topics": topics,
-            "run": meta.get(METADATA_RUN, {}), "end": meta.get(METADATA_END, {}), "attachments": attachments}
+        topics[channel.topic] = {
+            "messages": count,
+            "rate_hz": round(count / span, 2) if span else None,
+            "type": schema.name if schema else "",
+        }
+    return {
+        "path": str(path),
+        "complete": True,
+        "unreadable_bytes": 0,
+        "duration_s": round(span, 3),
+        "topics": topics,
+        "run": meta.get(METADATA_RUN, {}),
+        "end": meta.get(METADATA_END, {}),
+        "attachments": attachments,
+    }
 
 
 def _describe_salvage(path: Path) -> dict:
@@ -48,8 +59,11 @@ def _describe_salvage(path: Path) -> dict:
     for channel in found.channels.values():
         times = [m.log_time for m in found.messages if m.channel_id == channel.id]
         span = (max(times) - min(times)) / 1e9 if len(times) > 1 else 0.0
-        topics[channel.topic] = {"messages": len(times), "rate_hz": round(len(times) / span, 2) if span else None,
-                                 "type": found.schemas[channel.schema_id].name if channel.schema_id in found.schemas else ""}
+        topics[channel.topic] = {
+            "messages": len(times),
+            "rate_hz": round(len(times) / span, 2) if span else None,
+            "type": found.schemas[channel.schema_id].name if channel.schema_id in found.schemas else "",
+        }
     times = [m.log_time for m in found.messages]
     meta = {m.name: {k: _maybe_json(v) for k, v in m.metadata.items()} for m in found.metadata}
     return {

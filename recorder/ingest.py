@@ -160,8 +160,12 @@ class Ingest:
         """Records for one decoded (or rejected) frame."""
         if isinstance(frame, Rejection):
             self.rejected[frame.reason.value] += 1
-            raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": frame.reason.value,
-                   "data": data[:REJECTED_KEEP_BYTES]}
+            raw = {
+                "receive_stamp": stamp(receive_ns),
+                "transport": transport,
+                "reason": frame.reason.value,
+                "data": data[:REJECTED_KEEP_BYTES],
+            }
             return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
         stats = self.stats[frame.source.id]
         silent = stats.silence_before(receive_ns)
@@ -179,14 +183,28 @@ class Ingest:
         """/squad/events records for a source that came back after a silence or whose clock jumped."""
         events = []
         if silent is not None:
-            events.append(event(receive_ns, frame.source.name, "silence",
-                                f"no frames for {silent / 1e9:.3f} s; back at sequence {frame.sequence}",
-                                silent_s=f"{silent / 1e9:.3f}", since=str(receive_ns - silent), sequence=str(frame.sequence)))
+            events.append(
+                event(
+                    receive_ns,
+                    frame.source.name,
+                    "silence",
+                    f"no frames for {silent / 1e9:.3f} s; back at sequence {frame.sequence}",
+                    silent_s=f"{silent / 1e9:.3f}",
+                    since=str(receive_ns - silent),
+                    sequence=str(frame.sequence),
+                )
+            )
         if jump is not None:
-            events.append(event(receive_ns, frame.source.name, "clock_jump",
-                                f"source clock jumped {jump / 1e9:+.3f} s; stamps follow the receive clock "
-                                f"from sequence {frame.sequence}",
-                                jump_s=f"{jump / 1e9:+.3f}", sequence=str(frame.sequence)))
+            events.append(
+                event(
+                    receive_ns,
+                    frame.source.name,
+                    "clock_jump",
+                    f"source clock jumped {jump / 1e9:+.3f} s; stamps follow the receive clock from sequence {frame.sequence}",
+                    jump_s=f"{jump / 1e9:+.3f}",
+                    sequence=str(frame.sequence),
+                )
+            )
         return events
 
     def _measurement(self, frame: Frame, receive_ns: int, published_ns: int) -> tuple:
@@ -210,33 +228,66 @@ class Ingest:
             source = SOURCES[source_id]
             offset = stats.offset_ns()
             values = {
-                "received": stats.received, "lost": stats.lost, "duplicates": stats.duplicates,
-                "reordered": stats.reordered, "sequence_jumps": stats.jumps, "silences": stats.silences,
-                "clock_jumps": stats.clock_jumps, "rate_hz": stats.received_this_second,
+                "received": stats.received,
+                "lost": stats.lost,
+                "duplicates": stats.duplicates,
+                "reordered": stats.reordered,
+                "sequence_jumps": stats.jumps,
+                "silences": stats.silences,
+                "clock_jumps": stats.clock_jumps,
+                "rate_hz": stats.received_this_second,
                 "clock_offset_ms": f"{offset / 1e6:.3f}" if math.isfinite(offset) else "unknown",
             }
             level = 0 if stats.received_this_second else 3
-            statuses.append({"level": level, "name": f"recorder/{source.name}", "message": "ok" if level == 0 else "no data",
-                             "hardware_id": source.name, "values": [{"key": k, "value": str(v)} for k, v in values.items()]})
+            statuses.append(
+                {
+                    "level": level,
+                    "name": f"recorder/{source.name}",
+                    "message": "ok" if level == 0 else "no data",
+                    "hardware_id": source.name,
+                    "values": [{"key": k, "value": str(v)} for k, v in values.items()],
+                }
+            )
             stats.roll_second()
-        statuses.append({"level": 1 if self.rejected else 0, "name": "recorder/rejected", "message": "",
-                         "hardware_id": "recorder",
-                         "values": [{"key": k, "value": str(v)} for k, v in sorted(self.rejected.items())]})
+        statuses.append(
+            {
+                "level": 1 if self.rejected else 0,
+                "name": "recorder/rejected",
+                "message": "",
+                "hardware_id": "recorder",
+                "values": [{"key": k, "value": str(v)} for k, v in sorted(self.rejected.items())],
+            }
+        )
         return TOPIC_DIAGNOSTICS, {"header": {"stamp": stamp(now_ns), "frame_id": "recorder"}, "status": statuses}, now_ns, now_ns
 
     def summary(self) -> dict:
         """Counters per source and rejections, for the end-of-run metadata and the printout."""
         return {
-            "sources": {SOURCES[i].name: {"received": s.received, "lost": s.lost, "duplicates": s.duplicates, "reordered": s.reordered,
-                                     "sequence_jumps": s.jumps, "silences": s.silences, "silent_s": round(s.silent_ns / 1e9, 3),
-                                     "clock_jumps": s.clock_jumps}
-                        for i, s in self.stats.items() if s.received or s.duplicates},
+            "sources": {
+                SOURCES[i].name: {
+                    "received": s.received,
+                    "lost": s.lost,
+                    "duplicates": s.duplicates,
+                    "reordered": s.reordered,
+                    "sequence_jumps": s.jumps,
+                    "silences": s.silences,
+                    "silent_s": round(s.silent_ns / 1e9, 3),
+                    "clock_jumps": s.clock_jumps,
+                }
+                for i, s in self.stats.items()
+                if s.received or s.duplicates
+            },
             "rejected": dict(self.rejected),
         }
 
 
 def event(now_ns: int, source: str, kind: str, message: str, **values: str) -> tuple:
     """One /squad/events record: a DiagnosticArray holding a single WARN status about `source`."""
-    status = {"level": 1, "name": f"recorder/{source}/{kind}", "message": message, "hardware_id": source,
-              "values": [{"key": k, "value": v} for k, v in values.items()]}
+    status = {
+        "level": 1,
+        "name": f"recorder/{source}/{kind}",
+        "message": message,
+        "hardware_id": source,
+        "values": [{"key": k, "value": v} for k, v in values.items()],
+    }
     return TOPIC_EVENTS, {"header": {"stamp": stamp(now_ns), "frame_id": "recorder"}, "status": [status]}, now_ns, now_ns

@@ -62,9 +62,11 @@ SCHEMAS = {
         "std_msgs/Header header\ndiagnostic_msgs/DiagnosticStatus[] status\n",
         ("std_msgs/Header", _HEADER),
         ("builtin_interfaces/Time", _TIME),
-        ("diagnostic_msgs/DiagnosticStatus",
-         "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\n"
-         "string hardware_id\ndiagnostic_msgs/KeyValue[] values\n"),
+        (
+            "diagnostic_msgs/DiagnosticStatus",
+            "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\n"
+            "string hardware_id\ndiagnostic_msgs/KeyValue[] values\n",
+        ),
         ("diagnostic_msgs/KeyValue", "string key\nstring value\n"),
     ),
 }
@@ -86,9 +88,13 @@ ESTIMATE_TOPIC_SCHEMAS = {topic: "geometry_msgs/msg/PoseStamped" for topic in (T
 
 def pose_message(stamp_ns_: int, frame_id: str, x: float, y: float, phi: float) -> dict:
     """geometry_msgs/PoseStamped of a planar pose: position (x, y, 0), rotation by phi about z."""
-    return {"header": {"stamp": stamp(stamp_ns_), "frame_id": frame_id},
-            "pose": {"position": {"x": x, "y": y, "z": 0.0},
-                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(phi / 2), "w": math.cos(phi / 2)}}}
+    return {
+        "header": {"stamp": stamp(stamp_ns_), "frame_id": frame_id},
+        "pose": {
+            "position": {"x": x, "y": y, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(phi / 2), "w": math.cos(phi / 2)},
+        },
+    }
 
 
 def stamp(ns: int) -> dict:

@@ -23,8 +23,9 @@ class LogWriter:
     """One MCAP file (ros2 profile, CDR messages). `flush()` closes the open chunk and fsyncs,
     bounding what a crash or power loss can take to what arrived since."""
 
-    def __init__(self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int,
-                 topics: dict[str, str] = TOPIC_SCHEMAS) -> None:
+    def __init__(
+        self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int, topics: dict[str, str] = TOPIC_SCHEMAS
+    ) -> None:
         self.path = path
         self.file = open(path, "xb")
         self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)

@@ -45,8 +45,12 @@ def read_log(path: str | Path) -> LogStreams:
     path = Path(path)
     found = salvage(path)
     if not found.complete:
-        warnings.warn(f"{path}: log not closed properly; {found.unreadable_bytes} bytes at the end unreadable, "
-                      f"{len(found.messages)} messages read", DamagedLogWarning, stacklevel=2)
+        warnings.warn(
+            f"{path}: log not closed properly; {found.unreadable_bytes} bytes at the end unreadable, "
+            f"{len(found.messages)} messages read",
+            DamagedLogWarning,
+            stacklevel=2,
+        )
     decoded = decode_topics(found, (TOPIC_JOINTS, TOPIC_REFERENCE))
     joints = {name: ([], []) for name in JOINT_NAMES}
     for message in decoded.get(TOPIC_JOINTS, []):
@@ -57,8 +61,9 @@ def read_log(path: str | Path) -> LogStreams:
                 joints[name][1].append(value)
     reference = decoded.get(TOPIC_REFERENCE, [])
     ref_t = np.array([stamp_ns(m.header.stamp) for m in reference], dtype=np.int64)
-    ref_pose = np.array([[m.pose.position.x, m.pose.position.y, 2.0 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)]
-                         for m in reference]).reshape(-1, 3)
+    ref_pose = np.array(
+        [[m.pose.position.x, m.pose.position.y, 2.0 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)] for m in reference]
+    ).reshape(-1, 3)
     run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), {})
     robot_yaml = next((a.data for a in found.attachments if a.name == ATTACHMENT_ROBOT), b"")
     backwards = {}
@@ -140,4 +145,3 @@ def synchronise(streams: LogStreams, times_ns: np.ndarray, max_gap_s: float = 0.
         q[:, k] = np.interp(times_ns, t, v)
     q[~valid] = np.nan
     return q, valid
-

@@ -8,9 +8,9 @@ import selectors
 import signal
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 from cablesquad.atomic import write_file
 from cablesquad.errors import CablesquadError
@@ -91,7 +91,7 @@ class Recorder:
         if not self.addresses:
             raise ValueError("nothing to listen on: enable UDP, TCP or both")
 
-    def run(self, duration_s: float | None = None, on_second: Callable[["Recorder"], None] | None = None) -> None:
+    def run(self, duration_s: float | None = None, on_second: Callable[[Recorder], None] | None = None) -> None:
         self.running = True
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         previous[signal.SIGXFSZ] = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a size limit is an error, not death
@@ -204,8 +204,13 @@ class Recorder:
 def write_ready_file(path: Path, recorder: Recorder) -> None:
     """Say where `recorder` listens and writes, as the JSON document of docs/log-format.md, written
     atomically so that a script or a test waiting for it never reads half of it."""
-    document = {"version": READY_FILE_VERSION, "pid": os.getpid(), "listen": [asdict(bound) for bound in recorder.addresses],
-                "out": str(recorder.series.folder.absolute()), "log": str(recorder.series.paths[0].absolute())}
+    document = {
+        "version": READY_FILE_VERSION,
+        "pid": os.getpid(),
+        "listen": [asdict(bound) for bound in recorder.addresses],
+        "out": str(recorder.series.folder.absolute()),
+        "log": str(recorder.series.paths[0].absolute()),
+    }
     write_file(path, json.dumps(document, indent=2) + "\n")
 
 

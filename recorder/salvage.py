@@ -47,7 +47,7 @@ def salvage(path: Path) -> Salvage:
     if not data.startswith(MAGIC):
         found.unreadable_bytes = len(data)
         return found
-    end = _records(memoryview(data)[len(MAGIC):], found, top_level=True)
+    end = _records(memoryview(data)[len(MAGIC) :], found, top_level=True)
     found.unreadable_bytes = len(data) - len(MAGIC) - end
     return found
 
@@ -130,10 +130,14 @@ def write_salvage(found: Salvage, out: Path) -> None:
             for old, c in found.channels.items()
         }
         for attachment in found.attachments:
-            writer.add_attachment(attachment.create_time, attachment.log_time, attachment.name, attachment.media_type, attachment.data)
+            writer.add_attachment(
+                attachment.create_time, attachment.log_time, attachment.name, attachment.media_type, attachment.data
+            )
         for metadata in found.metadata:
             writer.add_metadata(metadata.name, metadata.metadata)
         for message in sorted(found.messages, key=lambda m: m.log_time):
             if message.channel_id in channel_ids:
-                writer.add_message(channel_ids[message.channel_id], message.log_time, message.data, message.publish_time, message.sequence)
+                writer.add_message(
+                    channel_ids[message.channel_id], message.log_time, message.data, message.publish_time, message.sequence
+                )
         writer.finish()

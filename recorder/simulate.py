@@ -40,6 +40,7 @@ class Imperfections:
     reorder: float = field(default=0.002, metadata={"help": "probability a frame is delayed behind later ones"})
     duplicate: float = field(default=0.002, metadata={"help": "probability a frame is sent twice"})
 
+
 CLEAN = Imperfections(**{f.name: 0 for f in fields(Imperfections)})
 
 
@@ -111,8 +112,15 @@ class Scheduled:
     frame: bytes
 
 
-def schedule(robot: Robot, truth: Truth, imperfections: Imperfections, rates: dict[Kind, float], seed: int,
-             epoch_ns: int, key: bytes | None = None) -> list[Scheduled]:
+def schedule(
+    robot: Robot,
+    truth: Truth,
+    imperfections: Imperfections,
+    rates: dict[Kind, float],
+    seed: int,
+    epoch_ns: int,
+    key: bytes | None = None,
+) -> list[Scheduled]:
     """Every frame each source sends, in send order, with its imperfections applied; with a
     shared `key`, authenticated frames."""
     rng = np.random.default_rng(seed)
@@ -143,8 +151,9 @@ def schedule(robot: Robot, truth: Truth, imperfections: Imperfections, rates: di
 def _readings(robot, calibration, source, pose, config, imperfections, rng) -> list[tuple]:
     n = len(pose)
     if source.kind is Kind.TRACKER:
-        noise = np.column_stack([rng.normal(0, imperfections.tracker_noise_m, (n, 2)),
-                                 rng.normal(0, imperfections.tracker_noise_rad, n)])
+        noise = np.column_stack(
+            [rng.normal(0, imperfections.tracker_noise_m, (n, 2)), rng.normal(0, imperfections.tracker_noise_rad, n)]
+        )
         return [tuple(map(float, row)) for row in pose + noise]
     if source.kind is Kind.INCLINOMETER:
         angle = config[:, 4 + source.index]
@@ -173,7 +182,7 @@ def send(frames: list[Scheduled], address: tuple[str, int], transport: str, spee
     how many were sent."""
     if transport == "udp":
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        emit = lambda data: sock.sendto(data, address)  # noqa: E731
+        emit = lambda data: sock.sendto(data, address)
     else:
         sock = socket.create_connection(address, timeout=10)
         emit = sock.sendall

@@ -148,7 +148,7 @@ def decode(data: bytes, key: bytes | None = None) -> Frame | Rejection:
         return Rejection(Reason.MISSING_MAC, "frame without a MAC; this recorder requires authenticated frames")
     if key is None and version == AUTHENTICATED:
         return Rejection(Reason.UNEXPECTED_MAC, "authenticated frame, but this recorder has no key to check it")
-    if key is not None and not hmac.compare_digest(data[end + CRC.size:], mac(key, data[:end + CRC.size])):
+    if key is not None and not hmac.compare_digest(data[end + CRC.size :], mac(key, data[: end + CRC.size])):
         return Rejection(Reason.BAD_MAC, "MAC mismatch (wrong key or forged frame)")
     source = SOURCES.get(source_id)
     if source is None:
@@ -179,8 +179,9 @@ class StreamDecoder:
             if start < 0:
                 keep = 1 if self.buffer.endswith(MAGIC[:1]) else 0
                 if len(self.buffer) > keep:
-                    out.append((bytes(self.buffer[: len(self.buffer) - keep]),
-                                Rejection(Reason.BAD_MAGIC, "bytes between frames")))
+                    out.append(
+                        (bytes(self.buffer[: len(self.buffer) - keep]), Rejection(Reason.BAD_MAGIC, "bytes between frames"))
+                    )
                     del self.buffer[: len(self.buffer) - keep]
                 return out
             if start:

@@ -30,17 +30,39 @@ from replay.view import open_viewer, write_recording
 
 console = Console(stderr=True)
 
-model_option = click.option("--model", "model", default="champion", show_default=True,
-                            help="Model version, unique prefix or alias in the registry.")
-registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
-                               default=models_dir, show_default="$CABLESQUAD_HOME/models", help="Model registry folder.")
-store_option = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=datasets_dir,
-                            show_default="$CABLESQUAD_HOME/datasets", help="Dataset store folder.")
-robot_option = click.option("--robot", "robot_path", type=ConfigFile("robot"), default="paper-table3", show_default=True,
-                            help="Robot config (the log's and the model's; a file or a packaged name).")
-tolerance_option = click.option("--residual-tol-mm", default=1.0, show_default=True,
-                                help="RMS cable-length residual (mm) below which a refined pose is trusted; "
-                                     "at least the encoders' noise.")
+model_option = click.option(
+    "--model", "model", default="champion", show_default=True, help="Model version, unique prefix or alias in the registry."
+)
+registry_option = click.option(
+    "--registry",
+    "registry_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=models_dir,
+    show_default="$CABLESQUAD_HOME/models",
+    help="Model registry folder.",
+)
+store_option = click.option(
+    "--store",
+    "store_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=datasets_dir,
+    show_default="$CABLESQUAD_HOME/datasets",
+    help="Dataset store folder.",
+)
+robot_option = click.option(
+    "--robot",
+    "robot_path",
+    type=ConfigFile("robot"),
+    default="paper-table3",
+    show_default=True,
+    help="Robot config (the log's and the model's; a file or a packaged name).",
+)
+tolerance_option = click.option(
+    "--residual-tol-mm",
+    default=1.0,
+    show_default=True,
+    help="RMS cable-length residual (mm) below which a refined pose is trusted; at least the encoders' noise.",
+)
 
 
 def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm: float) -> CascadeEstimator:
@@ -56,10 +78,18 @@ def main() -> None:
 @main.command()
 @click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @model_option
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              help="Output folder [$CABLESQUAD_HOME/replays/<log name>].")
-@click.option("--warm-start/--no-warm-start", default=True, show_default=True,
-              help="Start each solve from the previous pose (the network's guess when that fails).")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Output folder [$CABLESQUAD_HOME/replays/<log name>].",
+)
+@click.option(
+    "--warm-start/--no-warm-start",
+    default=True,
+    show_default=True,
+    help="Start each solve from the previous pose (the network's guess when that fails).",
+)
 @click.option("--baseline", is_flag=True, help="Also run the random-start Newton-Raphson baseline.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest encoder gap (s) interpolated across.")
 @click.option("--spawn", is_flag=True, help="Open the Rerun viewer on the recording.")
@@ -80,16 +110,24 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residu
     report = summary(result) | {"log": str(log), "model": estimator.network.version}
     out_dir = out_dir or replays_dir() / log.stem
     with console.status("writing outputs"):
-        paths = _write_outputs(out_dir, lambda folder: {
-            "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
-            "estimates": write_mcap(folder / "estimates.mcap", result, replayed.streams.robot_yaml,
-                                    {"log": str(log), "model": estimator.network.version}),
-            "samples": write_parquet(folder / "samples.parquet", result),
-            "figure": error_figure(folder / "errors.png", result),
-            "summary": write_summary(folder / "summary.json", report | {"warnings": replayed.warnings}),
-        })
-    _print_summary(report, f"{log.name}: model {estimator.network.version}, {len(result):,} samples in "
-                           f"{time.perf_counter() - started:.1f} s")
+        paths = _write_outputs(
+            out_dir,
+            lambda folder: {
+                "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
+                "estimates": write_mcap(
+                    folder / "estimates.mcap",
+                    result,
+                    replayed.streams.robot_yaml,
+                    {"log": str(log), "model": estimator.network.version},
+                ),
+                "samples": write_parquet(folder / "samples.parquet", result),
+                "figure": error_figure(folder / "errors.png", result),
+                "summary": write_summary(folder / "summary.json", report | {"warnings": replayed.warnings}),
+            },
+        )
+    _print_summary(
+        report, f"{log.name}: model {estimator.network.version}, {len(result):,} samples in {time.perf_counter() - started:.1f} s"
+    )
     for label, path in paths.items():
         console.print(f"{label:>10}: {path}")
     console.print(f"open the recording with: rerun {paths['recording']}")
@@ -126,8 +164,14 @@ def evaluate(model, data, split, store_dir, as_json, residual_tol_mm, robot_path
 @model_option
 @click.option("--dataset", help="Dataset id whose validation split is the second test set [none].")
 @store_option
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=lambda: replays_dir() / "paper",
-              show_default="$CABLESQUAD_HOME/replays/paper", help="Output folder for the report and figures.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=lambda: replays_dir() / "paper",
+    show_default="$CABLESQUAD_HOME/replays/paper",
+    help="Output folder for the report and figures.",
+)
 @click.option("--seed", default=0, show_default=True, help="Seed of the random starts of the baseline.")
 @robot_option
 @registry_option
@@ -167,8 +211,9 @@ def _view(recording: Path, spawn: bool, serve: bool) -> None:
 
 
 def _print_summary(report: dict, title: str) -> None:
-    table = Table("estimator", "converged", *(f"{a} mean +- std ({UNITS[a]})" for a in AXES), *(f"{a} max" for a in AXES),
-                  title=title)
+    table = Table(
+        "estimator", "converged", *(f"{a} mean +- std ({UNITS[a]})" for a in AXES), *(f"{a} max" for a in AXES), title=title
+    )
     rows = [("network", report.get("network"), None), ("cascade", report.get("cascade"), report["cascade_convergence"])]
     if "baseline" in report:
         rows.append(("random-start NR", report["baseline"], report["baseline_convergence"]))
@@ -177,14 +222,22 @@ def _print_summary(report: dict, title: str) -> None:
         if errors is None:
             table.add_row(name, converged, *["-"] * 6)
             continue
-        table.add_row(name, converged, *(f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" for a in AXES),
-                      *(f"{errors[a]['error_max']:.3g}" for a in AXES))
+        table.add_row(
+            name,
+            converged,
+            *(f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" for a in AXES),
+            *(f"{errors[a]['error_max']:.3g}" for a in AXES),
+        )
     out = Console()
     if report["has_reference"]:
         out.print(table)
     else:
-        out.print(f"[bold]{title}[/bold]\nno reference pose in this log: estimates, residuals and verdicts only; "
-                  f"cascade converged on {report['cascade_convergence']:.2%}")
+        out.print(
+            f"[bold]{title}[/bold]\nno reference pose in this log: estimates, residuals and verdicts only; "
+            f"cascade converged on {report['cascade_convergence']:.2%}"
+        )
     latency = report["latency_us"]
-    out.print(f"cascade solve time per sample: p50 {latency['p50']:.0f} us, p99 {latency['p99']:.0f} us; "
-              f"verdicts: {', '.join(f'{k} {v}' for k, v in report['verdicts'].items() if v)}")
+    out.print(
+        f"cascade solve time per sample: p50 {latency['p50']:.0f} us, p99 {latency['p99']:.0f} us; "
+        f"verdicts: {', '.join(f'{k} {v}' for k, v in report['verdicts'].items() if v)}"
+    )

@@ -44,8 +44,7 @@ def _error_histograms(fig: Figure, result: ReplayResult) -> None:
         bins = _bins(np.concatenate(list(values.values())))
         for name, v in values.items():
             stats = f"{np.mean(v):.3g} ± {np.std(v):.3g}" if len(v) else "no samples"
-            ax.hist(v, bins=bins, histtype="step", linewidth=1.5, color=COLOURS[name],
-                    label=f"{name}: {stats} (n={len(v)})")
+            ax.hist(v, bins=bins, histtype="step", linewidth=1.5, color=COLOURS[name], label=f"{name}: {stats} (n={len(v)})")
         ax.set_xlabel(f"{axis} error ({UNITS[axis]})")
         ax.set_ylabel("samples")
         ax.legend(fontsize="small")

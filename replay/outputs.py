@@ -22,12 +22,19 @@ def summary(result: ReplayResult) -> dict:
     """Convergence, verdict counts, latency, and with a reference the per-axis errors of the
     network alone and of the cascade (over the samples it converged on)."""
     converged = result.verdict == Verdict.CONVERGED
-    out: dict = {"name": result.name, "samples": len(result), "has_reference": result.reference is not None,
-                 "cascade_convergence": float(converged.mean()) if len(result) else 0.0,
-                 "verdicts": {v.name.lower(): int(np.sum(result.verdict == v)) for v in Verdict},
-                 "warm_starts": int(np.sum(result.start == 1)),
-                 "latency_us": {"p50": _percentile(result.solve_seconds, 50), "p99": _percentile(result.solve_seconds, 99),
-                                "max": _percentile(result.solve_seconds, 100)}}
+    out: dict = {
+        "name": result.name,
+        "samples": len(result),
+        "has_reference": result.reference is not None,
+        "cascade_convergence": float(converged.mean()) if len(result) else 0.0,
+        "verdicts": {v.name.lower(): int(np.sum(result.verdict == v)) for v in Verdict},
+        "warm_starts": int(np.sum(result.start == 1)),
+        "latency_us": {
+            "p50": _percentile(result.solve_seconds, 50),
+            "p99": _percentile(result.solve_seconds, 99),
+            "max": _percentile(result.solve_seconds, 100),
+        },
+    }
     if result.reference is not None:
         truth = np.all(np.isfinite(result.reference), axis=1)
         usable = truth & np.all(np.isfinite(result.network), axis=1)
@@ -56,14 +63,17 @@ def write_parquet(path: Path, result: ReplayResult) -> Path:
     solve time, start used, and reference and baseline where present."""
     columns: dict[str, np.ndarray] = {"time_ns": result.time_ns}
     columns |= {name: result.q[:, k] for k, name in enumerate(INPUTS)}
-    estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference,
-                 "baseline": result.baseline}
+    estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference, "baseline": result.baseline}
     for label, poses in estimates.items():
         if poses is not None:
             columns |= {f"{label}_{axis}": poses[:, k] for k, axis in enumerate(AXES)}
-    columns |= {"verdict": np.array([Verdict(v).name.lower() for v in result.verdict], dtype=object),
-                "residual_m": result.residual, "iterations": result.iterations,
-                "solve_us": result.solve_seconds * 1e6, "start": np.where(result.start == 1, "warm", "network").astype(object)}
+    columns |= {
+        "verdict": np.array([Verdict(v).name.lower() for v in result.verdict], dtype=object),
+        "residual_m": result.residual,
+        "iterations": result.iterations,
+        "solve_us": result.solve_seconds * 1e6,
+        "start": np.where(result.start == 1, "warm", "network").astype(object),
+    }
     pq.write_table(pa.table(columns), path, compression="zstd")
     return path
 

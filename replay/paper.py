@@ -39,15 +39,20 @@ def compare(estimator: CascadeEstimator, samples: Arrays, seed: int) -> dict:
     truth = samples.poses
     cascade = estimator.estimate(samples.q)
     baseline = estimator.robot.forward_random_start(samples.q[:, :4], samples.q[:, 4:], seed=seed)
-    methods = {"random-start NR": (baseline.poses, baseline.verdict == Verdict.CONVERGED),
-               "network alone": (cascade.guesses, np.ones(len(truth), bool)),
-               "cascade": (cascade.poses, cascade.verdict == Verdict.CONVERGED)}
+    methods = {
+        "random-start NR": (baseline.poses, baseline.verdict == Verdict.CONVERGED),
+        "network alone": (cascade.guesses, np.ones(len(truth), bool)),
+        "cascade": (cascade.poses, cascade.verdict == Verdict.CONVERGED),
+    }
     rows = {}
     for name, (poses, converged) in methods.items():
         right = converged & np.all(np.abs(poses - truth) <= RIGHT_ROOT_M, axis=1)
-        rows[name] = {"samples": len(truth), "converged": int(converged.sum()),
-                      "right_root": None if name == "network alone" else int(right.sum()),
-                      "axes": axis_errors(poses[converged], truth[converged]) if converged.any() else None}
+        rows[name] = {
+            "samples": len(truth),
+            "converged": int(converged.sum()),
+            "right_root": None if name == "network alone" else int(right.sum()),
+            "axes": axis_errors(poses[converged], truth[converged]) if converged.any() else None,
+        }
     return {"methods": rows, "cascade_result": cascade}
 
 
@@ -60,10 +65,23 @@ def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arra
     results = {name: compare(estimator, samples, seed) for name, samples in sets.items()}
     traj = results["published trajectory (50 points)"]["cascade_result"]
     n = len(trajectory.q)
-    replay = ReplayResult("paper-trajectory", np.arange(n) * 1_000_000_000, trajectory.q, traj.guesses, traj.poses,
-                          traj.verdict, traj.residual, traj.iterations, traj.seconds, np.zeros(n, int), trajectory.poses)
-    paths = {"figure": error_figure(folder / "errors.png", replay),
-             "trajectory": _trajectory_figure(folder / "trajectory.png", replay)}
+    replay = ReplayResult(
+        "paper-trajectory",
+        np.arange(n) * 1_000_000_000,
+        trajectory.q,
+        traj.guesses,
+        traj.poses,
+        traj.verdict,
+        traj.residual,
+        traj.iterations,
+        traj.seconds,
+        np.zeros(n, int),
+        trajectory.poses,
+    )
+    paths = {
+        "figure": error_figure(folder / "errors.png", replay),
+        "trajectory": _trajectory_figure(folder / "trajectory.png", replay),
+    }
     tables = {name: r["methods"] for name, r in results.items()}
     record = {"model": estimator.network.version, "seed": seed, "results": tables}
     (folder / "results.json").write_text(json.dumps(record, indent=2, sort_keys=True))
@@ -72,26 +90,43 @@ def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arra
 
 
 def _report(estimator: CascadeEstimator, tables: dict[str, dict]) -> str:
-    lines = ["# The published experiment, reproduced", "",
-             f"Model `{estimator.network.version}` (trained on dataset `{estimator.network.card['dataset']['id'][:16]}`), robot "
-             f"`{estimator.robot.config.name}`. Noise-free lengths from exact inverse kinematics; a converged pose counts as "
-             f"the right root when it is within {RIGHT_ROOT_M:g} m (and rad) of the truth. Errors are prediction - truth, "
-             "mean +- std, over the samples each method converged on.", ""]
+    lines = [
+        "# The published experiment, reproduced",
+        "",
+        f"Model `{estimator.network.version}` (trained on dataset `{estimator.network.card['dataset']['id'][:16]}`), robot "
+        f"`{estimator.robot.config.name}`. Noise-free lengths from exact inverse kinematics; a converged pose counts as "
+        f"the right root when it is within {RIGHT_ROOT_M:g} m (and rad) of the truth. Errors are prediction - truth, "
+        "mean +- std, over the samples each method converged on.",
+        "",
+    ]
     for name, rows in tables.items():
-        lines += [f"## {name}", "", "| method | converged | right root | " + " | ".join(f"{a} ({UNITS[a]})" for a in AXES) +
-                  " | published converged | published " + " / ".join(AXES) + " |",
-                  "| --- | --- | --- | " + " | ".join("---" for _ in AXES) + " | --- | --- |"]
+        lines += [
+            f"## {name}",
+            "",
+            "| method | converged | right root | "
+            + " | ".join(f"{a} ({UNITS[a]})" for a in AXES)
+            + " | published converged | published "
+            + " / ".join(AXES)
+            + " |",
+            "| --- | --- | --- | " + " | ".join("---" for _ in AXES) + " | --- | --- |",
+        ]
         for method, row in rows.items():
             errors = row["axes"]
             cells = [f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" if errors else "-" for a in AXES]
             published = PUBLISHED[method]
             pub_axes = " / ".join(f"{m:+g} +- {s:g}" for m, s in published["axes"].values()) if published["axes"] else "-"
             right = "-" if row["right_root"] is None else f"{row['right_root']} / {row['samples']}"
-            lines.append(f"| {method} | {row['converged']} / {row['samples']} | {right} | " + " | ".join(cells) +
-                         f" | {published['converged']} | {pub_axes} |")
+            lines.append(
+                f"| {method} | {row['converged']} / {row['samples']} | {right} | "
+                + " | ".join(cells)
+                + f" | {published['converged']} | {pub_axes} |"
+            )
         lines.append("")
-    lines += ["Figures: `errors.png` (error distributions on the trajectory, as the paper's figure 9), "
-              "`trajectory.png` (reference blue, network black, cascade red).", ""]
+    lines += [
+        "Figures: `errors.png` (error distributions on the trajectory, as the paper's figure 9), "
+        "`trajectory.png` (reference blue, network black, cascade red).",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -102,8 +137,11 @@ def _trajectory_figure(path: Path, result: ReplayResult) -> Path:
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(6, 6))
-    for poses, colour, label in ((result.reference, "tab:blue", "reference"), (result.network, "black", "network"),
-                                 (result.cascade, "tab:red", "cascade")):
+    for poses, colour, label in (
+        (result.reference, "tab:blue", "reference"),
+        (result.network, "black", "network"),
+        (result.cascade, "tab:red", "cascade"),
+    ):
         axis.plot(poses[:, 0] * 100, poses[:, 1] * 100, ".-" if label != "cascade" else "x", color=colour, label=label)
     axis.set(xlabel="x (cm)", ylabel="y (cm)", title="published trajectory", aspect="equal")
     axis.legend()

@@ -36,8 +36,10 @@ def open_log(path: Path, robot: Robot) -> tuple[LogStreams, list[str]]:
         raise ReplayError(f"{path}: cannot read the log ({exc})") from None
     logged = streams.run.get("robot_config_hash")
     if logged != robot.content_hash:
-        raise ReplayError(f"{path}: recorded with robot config {str(logged)[:12]}, but the robot given is "
-                          f"{robot.config.name!r} ({robot.content_hash[:12]})")
+        raise ReplayError(
+            f"{path}: recorded with robot config {str(logged)[:12]}, but the robot given is "
+            f"{robot.config.name!r} ({robot.content_hash[:12]})"
+        )
     return streams, notes
 
 
@@ -55,23 +57,34 @@ def stream_faults(streams: LogStreams) -> list[str]:
     notes = []
     missing = [name for name, (t, _) in streams.joints.items() if len(t) < 2]
     if missing:
-        notes.append(f"no measurements of {', '.join(missing)} in the log: every sample lacks them and is reported as "
-                     "invalid input")
+        notes.append(
+            f"no measurements of {', '.join(missing)} in the log: every sample lacks them and is reported as invalid input"
+        )
     for name, (_, values) in streams.joints.items():
         bad = int(np.sum(~np.isfinite(values)))
         if bad:
             notes.append(f"{bad} non-finite values of {name}: the samples that use them are reported as invalid input")
     for name, (count, step) in streams.backwards.items():
-        notes.append(f"time goes backwards in {name}: {count} samples stamped up to {step:.3f} s before ones already "
-                     "logged are left out (a source clock set back); the rest is replayed in time order")
+        notes.append(
+            f"time goes backwards in {name}: {count} samples stamped up to {step:.3f} s before ones already "
+            "logged are left out (a source clock set back); the rest is replayed in time order"
+        )
     bad_reference = int(np.sum(~np.all(np.isfinite(streams.reference_poses), axis=1)))
     if bad_reference:
         notes.append(f"{bad_reference} non-finite reference poses: those samples are left out of the error statistics")
     return notes
 
 
-def replay_log(path: Path, robot: Robot, estimator: CascadeEstimator, *, warm_start: bool = True,
-               baseline: bool = False, max_gap_s: float = 0.25, seed: int = 0) -> LogReplay:
+def replay_log(
+    path: Path,
+    robot: Robot,
+    estimator: CascadeEstimator,
+    *,
+    warm_start: bool = True,
+    baseline: bool = False,
+    max_gap_s: float = 0.25,
+    seed: int = 0,
+) -> LogReplay:
     """Every sample of the log through the estimator, one at a time."""
     streams, notes = open_log(path, robot)
     notes += stream_faults(streams)
@@ -80,18 +93,30 @@ def replay_log(path: Path, robot: Robot, estimator: CascadeEstimator, *, warm_st
         raise ReplayError(f"{path}: no encoder samples to replay")
     q, valid = synchronise(streams, times, max_gap_s)
     if not valid.all():
-        notes.append(f"{int((~valid).sum())} of {len(times)} samples lack encoder readings on both sides (before the first, "
-                     f"after the last, or in a gap > {max_gap_s} s) and are reported as invalid input")
+        notes.append(
+            f"{int((~valid).sum())} of {len(times)} samples lack encoder readings on both sides (before the first, "
+            f"after the last, or in a gap > {max_gap_s} s) and are reported as invalid input"
+        )
     reference = None
     if streams.has_reference:
         _, first = np.unique(streams.reference_times, return_index=True)
         reference = streams.reference_poses[first]
-    return LogReplay(estimate(path.stem, times, q, estimator, reference, warm_start=warm_start, baseline=baseline,
-                              seed=seed), streams, notes)
+    return LogReplay(
+        estimate(path.stem, times, q, estimator, reference, warm_start=warm_start, baseline=baseline, seed=seed), streams, notes
+    )
 
 
-def estimate(name: str, times: np.ndarray, q: np.ndarray, estimator: CascadeEstimator, reference: np.ndarray | None, *,
-             warm_start: bool, baseline: bool, seed: int = 0) -> ReplayResult:
+def estimate(
+    name: str,
+    times: np.ndarray,
+    q: np.ndarray,
+    estimator: CascadeEstimator,
+    reference: np.ndarray | None,
+    *,
+    warm_start: bool,
+    baseline: bool,
+    seed: int = 0,
+) -> ReplayResult:
     """Network alone (every sample, even where the cascade warm-started), streaming cascade and
     optionally the baseline, judged at the estimator's residual tolerance, on samples q (N, 10)."""
     cascade = estimator.stream(q, warm_start=warm_start)
@@ -99,6 +124,18 @@ def estimate(name: str, times: np.ndarray, q: np.ndarray, estimator: CascadeEsti
     base = None
     if baseline:
         base = estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=estimator.residual_tol)
-    return ReplayResult(name, np.asarray(times, dtype=np.int64), q, network, cascade.poses, cascade.verdict,
-                        cascade.residual, cascade.iterations, cascade.seconds, cascade.start, reference,
-                        None if base is None else base.poses, None if base is None else base.verdict)
+    return ReplayResult(
+        name,
+        np.asarray(times, dtype=np.int64),
+        q,
+        network,
+        cascade.poses,
+        cascade.verdict,
+        cascade.residual,
+        cascade.iterations,
+        cascade.seconds,
+        cascade.start,
+        reference,
+        None if base is None else base.poses,
+        None if base is None else base.verdict,
+    )

@@ -48,9 +48,7 @@ SERVE_TIMEOUT_S = 30.0
 _served: list[subprocess.Popen] = []
 
 
-def write_recording(
-    path: Path, robot: Robot, result: ReplayResult, *, application_id: str = "cablesquad-replay"
-) -> Path:
+def write_recording(path: Path, robot: Robot, result: ReplayResult, *, application_id: str = "cablesquad-replay") -> Path:
     """Write `result` as an `.rrd` recording with its blueprint; returns `path`."""
     path = Path(path)
     rec = rr.RecordingStream(application_id)
@@ -82,8 +80,9 @@ def blueprint(has_reference: bool) -> rrb.Blueprint:
     )
     series: list[rrb.View] = []
     if has_reference:
-        series += [rrb.TimeSeriesView(origin=f"series/error/{axis}_{UNITS[axis]}", name=f"{axis} error ({UNITS[axis]})")
-                   for axis in AXES]
+        series += [
+            rrb.TimeSeriesView(origin=f"series/error/{axis}_{UNITS[axis]}", name=f"{axis} error ({UNITS[axis]})") for axis in AXES
+        ]
     else:
         series.append(rrb.TextDocumentView(origin="note", name="note"))
     series += [
@@ -114,8 +113,11 @@ def _log_scene(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, inde
     anchors = robot.anchors(configs)
     _send_stay_cables(rec, robot, configs, indexes)
     _send_batches(rec, "scene/anchors", indexes, rr.Points2D, "positions", anchors, _finite_rows(anchors))
-    _log_static(rec, "scene/anchors", rr.Points2D.from_fields(
-        colors=ANCHOR_COLOUR, radii=POINT_RADIUS_M, labels=[f"A{i + 1}" for i in range(4)]))
+    _log_static(
+        rec,
+        "scene/anchors",
+        rr.Points2D.from_fields(colors=ANCHOR_COLOUR, radii=POINT_RADIUS_M, labels=[f"A{i + 1}" for i in range(4)]),
+    )
 
     driven = result.reference if result.reference is not None else result.cascade
     attachments = _attachment_points(robot, driven)
@@ -140,12 +142,16 @@ def _send_stay_cables(rec: rr.RecordingStream, robot: Robot, configs: np.ndarray
         strips.append(np.stack([np.broadcast_to(base, tip.shape), tip], axis=1))
     strips = np.stack(strips, axis=1)
     _send_batches(rec, "scene/stay_cables", indexes, rr.LineStrips2D, "strips", strips, _finite_rows(strips))
-    _log_static(rec, "scene/stay_cables", rr.LineStrips2D.from_fields(
-        colors=STAY_COLOUR, radii=LINE_RADIUS_M, labels=["stay cable alpha", "stay cable beta"]))
+    _log_static(
+        rec,
+        "scene/stay_cables",
+        rr.LineStrips2D.from_fields(colors=STAY_COLOUR, radii=LINE_RADIUS_M, labels=["stay cable alpha", "stay cable beta"]),
+    )
 
 
-def _send_estimate(rec: rr.RecordingStream, robot: Robot, name: str, poses: np.ndarray, indexes: _Indexes,
-                   result: ReplayResult) -> None:
+def _send_estimate(
+    rec: rr.RecordingStream, robot: Robot, name: str, poses: np.ndarray, indexes: _Indexes, result: ReplayResult
+) -> None:
     """Platform outline and current position per sample, and the trajectory segment by segment."""
     known = np.all(np.isfinite(poses), axis=1)
     colour = ESTIMATE_COLOURS[name]
@@ -159,8 +165,9 @@ def _send_estimate(rec: rr.RecordingStream, robot: Robot, name: str, poses: np.n
     ends = np.flatnonzero(known[1:] & known[:-1]) + 1
     if len(ends):
         segments = np.stack([poses[ends - 1, :2], poses[ends, :2]], axis=1)
-        rec.send_columns(f"scene/{name}/trajectory", indexes=indexes.at(ends),
-                         columns=rr.LineStrips2D.columns(strips=segments), strict=True)
+        rec.send_columns(
+            f"scene/{name}/trajectory", indexes=indexes.at(ends), columns=rr.LineStrips2D.columns(strips=segments), strict=True
+        )
     _log_static(rec, f"scene/{name}/trajectory", rr.LineStrips2D.from_fields(colors=colour, radii=LINE_RADIUS_M / 2))
 
 
@@ -169,14 +176,24 @@ def _platform_labels(name: str, result: ReplayResult) -> np.ndarray | None:
     if name != "network":
         return None
     names = {v.value: v.name for v in Verdict}
-    return np.array([
-        "network" if v == Verdict.CONVERGED else f"network (cascade {names.get(int(v), int(v))})"
-        for v in np.asarray(result.verdict)
-    ])
+    return np.array(
+        [
+            "network" if v == Verdict.CONVERGED else f"network (cascade {names.get(int(v), int(v))})"
+            for v in np.asarray(result.verdict)
+        ]
+    )
 
 
-def _send_batches(rec: rr.RecordingStream, entity: str, indexes: _Indexes, archetype: type, field: str,
-                  values: np.ndarray, shown: np.ndarray, labels: np.ndarray | None = None) -> None:
+def _send_batches(
+    rec: rr.RecordingStream,
+    entity: str,
+    indexes: _Indexes,
+    archetype: type,
+    field: str,
+    values: np.ndarray,
+    shown: np.ndarray,
+    labels: np.ndarray | None = None,
+) -> None:
     """One row per sample of `values` (N, k, ...): all k instances where `shown`, an empty batch elsewhere."""
     n, k = values.shape[:2]
     if n == 0:
@@ -198,27 +215,53 @@ def _log_series(rec: rr.RecordingStream, result: ReplayResult, indexes: _Indexes
             error = np.asarray(poses, dtype=float) - reference
             for column, axis in enumerate(AXES):
                 unit = UNITS[axis]
-                _send_series(rec, f"series/error/{axis}_{unit}/{name}", indexes, error[:, column] * PER_SI_UNIT[unit],
-                             ESTIMATE_COLOURS[name], name)
-    _send_series(rec, "series/residual_m", indexes, np.asarray(result.residual, dtype=float),
-                 ESTIMATE_COLOURS["cascade"], "residual (m)")
-    _send_series(rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float),
-                 ESTIMATE_COLOURS["cascade"], "iterations")
-    _send_series(rec, "series/solve_time_us", indexes, np.asarray(result.solve_seconds, dtype=float) * 1e6,
-                 ESTIMATE_COLOURS["cascade"], "solve time (µs)")
-    _send_series(rec, "series/verdict", indexes, np.asarray(result.verdict, dtype=float),
-                 ESTIMATE_COLOURS["cascade"], VERDICT_LEGEND, rr.components.InterpolationMode.StepAfter)
+                _send_series(
+                    rec,
+                    f"series/error/{axis}_{unit}/{name}",
+                    indexes,
+                    error[:, column] * PER_SI_UNIT[unit],
+                    ESTIMATE_COLOURS[name],
+                    name,
+                )
+    _send_series(
+        rec, "series/residual_m", indexes, np.asarray(result.residual, dtype=float), ESTIMATE_COLOURS["cascade"], "residual (m)"
+    )
+    _send_series(
+        rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float), ESTIMATE_COLOURS["cascade"], "iterations"
+    )
+    _send_series(
+        rec,
+        "series/solve_time_us",
+        indexes,
+        np.asarray(result.solve_seconds, dtype=float) * 1e6,
+        ESTIMATE_COLOURS["cascade"],
+        "solve time (µs)",
+    )
+    _send_series(
+        rec,
+        "series/verdict",
+        indexes,
+        np.asarray(result.verdict, dtype=float),
+        ESTIMATE_COLOURS["cascade"],
+        VERDICT_LEGEND,
+        rr.components.InterpolationMode.StepAfter,
+    )
 
 
-def _send_series(rec: rr.RecordingStream, entity: str, indexes: _Indexes, values: np.ndarray,
-                 colour: tuple[int, int, int], name: str,
-                 interpolation: rr.components.InterpolationMode | None = None) -> None:
+def _send_series(
+    rec: rr.RecordingStream,
+    entity: str,
+    indexes: _Indexes,
+    values: np.ndarray,
+    colour: tuple[int, int, int],
+    name: str,
+    interpolation: rr.components.InterpolationMode | None = None,
+) -> None:
     """A scalar series with a row only where the value is finite (a gap, never a made-up value)."""
     rows = np.flatnonzero(np.isfinite(values))
     _log_static(rec, entity, rr.SeriesLines(colors=colour, names=name, interpolation_mode=interpolation))
     if len(rows):
-        rec.send_columns(entity, indexes=indexes.at(rows), columns=rr.Scalars.columns(scalars=values[rows]),
-                         strict=True)
+        rec.send_columns(entity, indexes=indexes.at(rows), columns=rr.Scalars.columns(scalars=values[rows]), strict=True)
 
 
 def _log_static(rec: rr.RecordingStream, entity: str, archetype: rr.AsComponents) -> None:
@@ -259,8 +302,13 @@ def open_viewer(path: Path, *, spawn: bool, serve: bool) -> str | None:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such recording")
     if spawn:
-        subprocess.Popen([_rerun_binary(), str(path)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL, start_new_session=True)
+        subprocess.Popen(
+            [_rerun_binary(), str(path)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
     return _serve(path) if serve else None
 
 
@@ -269,9 +317,20 @@ def _serve(path: Path) -> str:
     grpc_port, web_port = _free_port(), _free_port()
     output = tempfile.TemporaryFile()
     process = subprocess.Popen(
-        [_rerun_binary(), str(path), "--serve-web", "--bind", "127.0.0.1",
-         "--port", str(grpc_port), "--web-viewer-port", str(web_port)],
-        stdin=subprocess.DEVNULL, stdout=output, stderr=subprocess.STDOUT,
+        [
+            _rerun_binary(),
+            str(path),
+            "--serve-web",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=output,
+        stderr=subprocess.STDOUT,
     )
     _served.append(process)
     deadline = time.monotonic() + SERVE_TIMEOUT_S

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import itertools
 import json
 from pathlib import Path
 
@@ -33,12 +34,16 @@ def initial_state(hidden: tuple[int, ...], seed: int = 0) -> dict[str, torch.Ten
     generator = torch.Generator().manual_seed(seed)
     widths = [len(INPUTS), *hidden, len(OUTPUTS)]
     state = {}
-    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(widths)):
         bound = (6.0 / (a + b)) ** 0.5
         state[f"layers.{i}.weight"] = (torch.rand(b, a, generator=generator) * 2 - 1) * bound
         state[f"layers.{i}.bias"] = torch.full((b,), 0.1)
-    return state | {"input_mean": torch.zeros(len(INPUTS)), "input_std": torch.ones(len(INPUTS)),
-                    "output_mean": torch.zeros(len(OUTPUTS)), "output_std": torch.ones(len(OUTPUTS))}
+    return state | {
+        "input_mean": torch.zeros(len(INPUTS)),
+        "input_std": torch.ones(len(INPUTS)),
+        "output_mean": torch.zeros(len(OUTPUTS)),
+        "output_std": torch.ones(len(OUTPUTS)),
+    }
 
 
 def forward(state: dict[str, torch.Tensor], activation: str, q: torch.Tensor) -> torch.Tensor:
@@ -57,8 +62,16 @@ def forward(state: dict[str, torch.Tensor], activation: str, q: torch.Tensor) ->
 _TRAINED: dict[tuple, dict[str, torch.Tensor]] = {}
 
 
-def train(robot: Robot, hidden: tuple[int, ...] = (64, 64), activation: str = "tanh", samples: int = 40_000,
-          steps: int = 3000, batch: int = 2048, lr: float = 3e-3, seed: int = 0) -> dict[str, torch.Tensor]:
+def train(
+    robot: Robot,
+    hidden: tuple[int, ...] = (64, 64),
+    activation: str = "tanh",
+    samples: int = 40_000,
+    steps: int = 3000,
+    batch: int = 2048,
+    lr: float = 3e-3,
+    seed: int = 0,
+) -> dict[str, torch.Tensor]:
     """Adam with a one-cycle schedule on standardised inputs and targets; returns the artifact's
     tensors (not to be modified: a process trains each setting once, so fixtures share it)."""
     key = (robot.content_hash, tuple(hidden), activation, samples, steps, batch, lr, seed)
@@ -71,8 +84,12 @@ def _train(robot, hidden, activation, samples, steps, batch, lr, seed) -> dict[s
     torch.manual_seed(seed)
     q, poses = nominal_samples(robot, samples, seed)
     std = q.std(axis=0)
-    stats = {"input_mean": q.mean(axis=0), "input_std": np.where(std > 1e-12, std, 1.0),
-             "output_mean": poses.mean(axis=0), "output_std": poses.std(axis=0)}
+    stats = {
+        "input_mean": q.mean(axis=0),
+        "input_std": np.where(std > 1e-12, std, 1.0),
+        "output_mean": poses.mean(axis=0),
+        "output_std": poses.std(axis=0),
+    }
     z = torch.tensor((q - stats["input_mean"]) / stats["input_std"], dtype=torch.float32)
     target = torch.tensor((poses - stats["output_mean"]) / stats["output_std"], dtype=torch.float32)
     params = {k: v.clone().requires_grad_(k.startswith("layers.")) for k, v in initial_state(hidden, seed).items()}
@@ -102,11 +119,15 @@ def write_artifact(folder: Path, state: dict[str, torch.Tensor], activation: str
     card = {
         "format": "cablesquad-model/1",
         "version": hashes["model.safetensors"][:12],
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "code_version": "tests",
-        "architecture": {"inputs": list(INPUTS), "outputs": list(OUTPUTS),
-                         "hidden": [state[f"layers.{i}.bias"].numel() for i in range(n - 1)],
-                         "activation": activation, "normalisation": "standardise"},
+        "architecture": {
+            "inputs": list(INPUTS),
+            "outputs": list(OUTPUTS),
+            "hidden": [state[f"layers.{i}.bias"].numel() for i in range(n - 1)],
+            "activation": activation,
+            "normalisation": "standardise",
+        },
         "normalisation": {k: state[k].tolist() for k in ("input_mean", "input_std", "output_mean", "output_std")},
         "robot": {"name": robot.config.name, "content_hash": robot.content_hash},
         "dataset": {"id": "quick-nominal", "recipe": "tests"},

@@ -129,26 +129,42 @@ def record(folder: Path, minutes: float, report: SoakReport, robot: Robot) -> li
 def replay_each(paths: list[Path], registry: Path, model: str, out: Path, report: SoakReport) -> None:
     for path in paths:
         target = out / path.stem
-        done, peak_mb, seconds = run_measured([str(BIN / "replay"), "run", str(path), "--registry", str(registry),
-                                               "--model", model, "--out", str(target)])
+        done, peak_mb, seconds = run_measured(
+            [str(BIN / "replay"), "run", str(path), "--registry", str(registry), "--model", model, "--out", str(target)]
+        )
         if done.returncode != 0:
             raise RuntimeError(f"replay of {path} failed: {done.stderr}")
         summary = json.loads((target / "summary.json").read_text())
-        report.replays.append({"file": path.name, "samples": summary["samples"], "converged": summary["verdicts"]["converged"],
-                               "peak_rss_mb": round(peak_mb, 1), "seconds": round(seconds, 1)})
+        report.replays.append(
+            {
+                "file": path.name,
+                "samples": summary["samples"],
+                "converged": summary["verdicts"]["converged"],
+                "peak_rss_mb": round(peak_mb, 1),
+                "seconds": round(seconds, 1),
+            }
+        )
 
 
 def build(paths: list[Path], store: Path, report: SoakReport) -> None:
     logs = [arg for p in paths for arg in ("--log", str(p))]
-    done, peak_mb, seconds = run_measured([str(BIN / "pipeline"), "build-dataset", str(ROOT / "configs/dataset/demo.yaml"),
-                                           "--no-synthetic", *logs, "--store", str(store)])
+    done, peak_mb, seconds = run_measured(
+        [
+            str(BIN / "pipeline"),
+            "build-dataset",
+            str(ROOT / "configs/dataset/demo.yaml"),
+            "--no-synthetic",
+            *logs,
+            "--store",
+            str(store),
+        ]
+    )
     if done.returncode != 0:
         raise RuntimeError(f"dataset build failed: {done.stderr}")
     dataset = done.stdout.split()[-1]
     manifest = json.loads((store / dataset / "manifest.json").read_text())
     samples = sum(entry.get("samples", 0) for entry in manifest["inputs"])
-    report.build = {"id": dataset, "samples": samples, "peak_rss_mb": round(peak_mb, 1),
-                    "seconds": round(seconds, 1)}
+    report.build = {"id": dataset, "samples": samples, "peak_rss_mb": round(peak_mb, 1), "seconds": round(seconds, 1)}
 
 
 def soak(minutes: float, folder: Path, registry: Path, model: str = "champion") -> SoakReport:

@@ -61,9 +61,7 @@ def random_samples(robot: Robot, n: int, seed: int) -> tuple[np.ndarray, np.ndar
 def perturb(poses: np.ndarray, rng: np.random.Generator, metres: float = 0.02, degrees: float = 5.0) -> np.ndarray:
     """Initial guesses within `metres` and `degrees` of each pose."""
     n = len(poses)
-    return poses + np.column_stack(
-        [rng.uniform(-metres, metres, (n, 2)), np.radians(rng.uniform(-degrees, degrees, n))]
-    )
+    return poses + np.column_stack([rng.uniform(-metres, metres, (n, 2)), np.radians(rng.uniform(-degrees, degrees, n))])
 
 
 @pytest.fixture(scope="session")
@@ -87,8 +85,29 @@ def trained(small_store, tmp_path_factory) -> dict:
     store, dataset = small_store
     folder = tmp_path_factory.mktemp("trained")
     config = write_train_config(folder)
-    done = training("fit", "--dataset", dataset[:10], "--config", config, "--store", store, "--registry", folder / "models",
-                    "--logs", folder / "logs", "--no-progress", "--robot", PAPER_YAML)
+    done = training(
+        "fit",
+        "--dataset",
+        dataset[:10],
+        "--config",
+        config,
+        "--store",
+        store,
+        "--registry",
+        folder / "models",
+        "--logs",
+        folder / "logs",
+        "--no-progress",
+        "--robot",
+        PAPER_YAML,
+    )
     assert done.returncode == 0, done.stderr
-    return {"registry": folder / "models", "version": done.stdout.split()[-1], "config": config, "stderr": done.stderr,
-            "logs": folder / "logs", "store": store, "dataset": dataset}
+    return {
+        "registry": folder / "models",
+        "version": done.stdout.split()[-1],
+        "config": config,
+        "stderr": done.stderr,
+        "logs": folder / "logs",
+        "store": store,
+        "dataset": dataset,
+    }

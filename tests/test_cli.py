@@ -69,7 +69,8 @@ def test_a_packaged_config_is_named_and_an_unknown_name_lists_the_packaged_ones(
     unknown = run("kinematics", "check", "paper-table4", cwd=tmp_path)
     assert unknown.returncode == 1 and "Traceback" not in unknown.stderr
     assert unknown.stderr.strip().splitlines() == [
-        "Error: paper-table4: no such file, nor a packaged robot config (packaged: paper-table3)"]
+        "Error: paper-table4: no such file, nor a packaged robot config (packaged: paper-table3)"
+    ]
     recipe = run("pipeline", "build-dataset", "nightly", cwd=tmp_path)
     assert recipe.returncode == 1 and "nor a packaged dataset config (packaged: demo, envelope, paper)" in recipe.stderr
 

@@ -9,8 +9,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = [(path.name, block) for path in sorted((ROOT / "docs").glob("*.md"))
-            for block in re.findall(r"```python\n(.*?)```", path.read_text(), re.S)]
+EXAMPLES = [
+    (path.name, block)
+    for path in sorted((ROOT / "docs").glob("*.md"))
+    for block in re.findall(r"```python\n(.*?)```", path.read_text(), re.S)
+]
 
 
 @pytest.fixture(scope="module")

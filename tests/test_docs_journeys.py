@@ -74,9 +74,16 @@ class Sandbox:
     def argv(self, line: str) -> list[str]:
         """The documented line made runnable here (see the module docstring)."""
         log = next(iter(sorted((self.root / "logs").glob("run_*_0.mcap"))), None)
-        for placeholder, value in (("<id-a>", self.ids[:1]), ("<id-b>", self.ids[-1:]), ("<dataset id>", self.ids[-1:]),
-                                   ("<id of the paper recipe>", self.ids[-1:]), ("<id>", self.ids[-1:]),
-                                   ("<version>", [self.version]), ("3f2a9c", [self.version]), ("samples.txt", ["envelope.txt"])):
+        for placeholder, value in (
+            ("<id-a>", self.ids[:1]),
+            ("<id-b>", self.ids[-1:]),
+            ("<dataset id>", self.ids[-1:]),
+            ("<id of the paper recipe>", self.ids[-1:]),
+            ("<id>", self.ids[-1:]),
+            ("<version>", [self.version]),
+            ("3f2a9c", [self.version]),
+            ("samples.txt", ["envelope.txt"]),
+        ):
             line = line.replace(placeholder, value[0] if value else placeholder)
         words = shlex.split(line)
         words = [str(log) if log and (w == "LOG" or re.fullmatch(r"logs/run_[\d*_]+\.mcap", w)) else w for w in words]

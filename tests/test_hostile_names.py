@@ -21,8 +21,13 @@ BIN = Path(sys.executable).parent
 
 def cli(*args) -> subprocess.CompletedProcess:
     """A console command; tables as wide as they need (rich wraps at 80 columns off a terminal)."""
-    return subprocess.run([str(BIN / args[0]), *map(str, args[1:])], capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "COLUMNS": "300"})
+    return subprocess.run(
+        [str(BIN / args[0]), *map(str, args[1:])],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "300"},
+    )
 
 
 def refused(done: subprocess.CompletedProcess, words: str) -> None:
@@ -45,8 +50,14 @@ def copies(small_store, trained, tmp_path) -> dict:
     shard = json.loads((version_folder / "manifest.json").read_text())["shards"][0]
     shutil.copy(version_folder / shard["file"], tmp_path / "outside.parquet")
     shutil.copytree(inside / "models" / trained["version"], tmp_path / "outside-model")
-    return {"store": inside / "store", "registry": inside / "models", "dataset": dataset, "version": trained["version"],
-            "folder": version_folder, "outside": tmp_path}
+    return {
+        "store": inside / "store",
+        "registry": inside / "models",
+        "dataset": dataset,
+        "version": trained["version"],
+        "folder": version_folder,
+        "outside": tmp_path,
+    }
 
 
 NAMES = ["../store", "../../etc/passwd", "/etc/passwd", "..", "abc/../def"]
@@ -56,13 +67,27 @@ def test_ids_with_paths_in_them_are_refused(copies, tmp_path):
     before = tree(tmp_path)
     for name in NAMES:
         refused(cli("pipeline", "show", name, "--store", copies["store"]), "is not a dataset id")
-        refused(cli("pipeline", "export", name, "--format", "csv", "--out", tmp_path / "x.csv", "--store", copies["store"]),
-                "is not a dataset id")
+        refused(
+            cli("pipeline", "export", name, "--format", "csv", "--out", tmp_path / "x.csv", "--store", copies["store"]),
+            "is not a dataset id",
+        )
     # The training CLI starts slowly (torch): one hostile name per command.
     refused(cli("training", "show", "../outside-model", "--registry", copies["registry"]), "no version or alias")
     refused(cli("training", "promote", "/etc/passwd", "--registry", copies["registry"]), "no version or alias")
-    refused(cli("training", "evaluate", "..", "--dataset", copies["dataset"], "--store", copies["store"],
-                "--registry", copies["registry"]), "no version or alias")
+    refused(
+        cli(
+            "training",
+            "evaluate",
+            "..",
+            "--dataset",
+            copies["dataset"],
+            "--store",
+            copies["store"],
+            "--registry",
+            copies["registry"],
+        ),
+        "no version or alias",
+    )
     assert tree(tmp_path) == before
 
 
@@ -76,8 +101,10 @@ def test_a_manifest_pointing_outside_its_folder_is_refused(copies, shard, tmp_pa
     manifest["shards"][0]["file"] = shard.format(outside=copies["outside"]) if isinstance(shard, str) else shard
     manifest_path.write_text(json.dumps(manifest))
     out = tmp_path / "export.csv"
-    refused(cli("pipeline", "export", copies["dataset"], "--format", "csv", "--out", out, "--store", copies["store"]),
-            "is not a Parquet file name in the version folder")
+    refused(
+        cli("pipeline", "export", copies["dataset"], "--format", "csv", "--out", out, "--store", copies["store"]),
+        "is not a Parquet file name in the version folder",
+    )
     assert not out.exists()
 
 
@@ -95,18 +122,30 @@ def test_aliases_and_cards_naming_paths_are_not_followed(copies):
     refused(cli("training", "show", "champion", "--registry", copies["registry"]), "not in the registry")
     card = copies["registry"] / "impostor" / "card.json"
     card.parent.mkdir()
-    card.write_text(json.dumps({**json.loads((copies["registry"] / copies["version"] / "card.json").read_text()),
-                                "version": "../outside-model"}))
+    card.write_text(
+        json.dumps(
+            {**json.loads((copies["registry"] / copies["version"] / "card.json").read_text()), "version": "../outside-model"}
+        )
+    )
     listed = cli("training", "list", "--registry", copies["registry"])
     assert listed.returncode == 0 and "outside-model" not in listed.stdout and "impostor" not in listed.stdout
 
 
 def test_a_recipe_named_like_a_path_builds_inside_the_store_only(tmp_path):
-    recipe = {"name": "../../escaped", "robot": str(PAPER_YAML), "seed": 0,
-              "configurations": {"kind": "random", "count": 4, "u_offset_m": [-0.25, 0.25], "alpha_deg": [28.0, 38.0],
-                                 "beta_deg": [40.0, 50.0]},
-              "poses": {"kind": "random", "per_configuration": 10, "min_tension_factor": 0.05, "min_cable_m": 0.05},
-              "split": {"fractions": [0.8, 0.1, 0.1], "group": "configuration"}}
+    recipe = {
+        "name": "../../escaped",
+        "robot": str(PAPER_YAML),
+        "seed": 0,
+        "configurations": {
+            "kind": "random",
+            "count": 4,
+            "u_offset_m": [-0.25, 0.25],
+            "alpha_deg": [28.0, 38.0],
+            "beta_deg": [40.0, 50.0],
+        },
+        "poses": {"kind": "random", "per_configuration": 10, "min_tension_factor": 0.05, "min_cable_m": 0.05},
+        "split": {"fractions": [0.8, 0.1, 0.1], "group": "configuration"},
+    }
     (tmp_path / "recipes").mkdir()
     path = tmp_path / "recipes" / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
@@ -129,8 +168,10 @@ def test_a_malformed_card_is_listed_as_such_and_the_others_still_are(copies):
     refused(cli("training", "show", "badcafe", "--registry", copies["registry"]), "format None is not")
 
 
-@pytest.mark.parametrize("change", [{"id": 5}, {"recipe": 3}, {"rows": "many"}, {"inputs": [{"kind": "log"}]},
-                                    {"statistics": {"x": "high"}}, {"id": "0" * 64}])
+@pytest.mark.parametrize(
+    "change",
+    [{"id": 5}, {"recipe": 3}, {"rows": "many"}, {"inputs": [{"kind": "log"}]}, {"statistics": {"x": "high"}}, {"id": "0" * 64}],
+)
 def test_a_malformed_manifest_is_refused_by_field_and_left_out_of_the_listing(copies, change):
     manifest_path = copies["folder"] / "manifest.json"
     manifest_path.write_text(json.dumps({**json.loads(manifest_path.read_text()), **change}))

@@ -16,8 +16,9 @@ LEAK_BOUND_MB = 20.0  # 40 bytes kept per frame would show as 21 MB in this minu
 def test_a_minute_at_twenty_times_the_field_rate(trained, tmp_path):
     report = soak(1.0, tmp_path, trained["registry"], trained["version"])
 
-    field_rate = sum(rate * (4 if kind is Kind.ANCHOR else 2 if kind is Kind.INCLINOMETER else 1)
-                     for kind, rate in DEFAULT_RATES.items())
+    field_rate = sum(
+        rate * (4 if kind is Kind.ANCHOR else 2 if kind is Kind.INCLINOMETER else 1) for kind, rate in DEFAULT_RATES.items()
+    )
     assert report.frames_per_s == FIELD_SCALE * field_rate
     assert report.sent == int(MINUTE_S * report.frames_per_s)
     assert (report.recorded, report.lost, report.rejected) == (report.sent, 0, 0)

@@ -22,8 +22,13 @@ ROOT = Path(__file__).resolve().parent.parent
 def _source_copy(target: Path) -> Path:
     """The checkout's files as git sees them (tracked and new, not ignored), so the build leaves
     nothing in the working tree."""
-    listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                            capture_output=True, check=True).stdout.decode().split("\0")
+    listed = (
+        subprocess.run(
+            ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT, capture_output=True, check=True
+        )
+        .stdout.decode()
+        .split("\0")
+    )
     for name in filter(None, listed):
         source = ROOT / name
         if source.is_file():
@@ -39,48 +44,96 @@ def installed(tmp_path_factory) -> Path:
     there, such as the editable install's, is not run, so the wheel's own code is what imports)."""
     work = tmp_path_factory.mktemp("wheel")
     source = _source_copy(work / "source")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", "-w",
-                    str(work / "dist"), str(source)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(work / "dist"),
+            str(source),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     wheel = next((work / "dist").glob("cablesquad-*.whl"))
     venv = work / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
-    purelib = Path(subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
-                                  capture_output=True, text=True, check=True).stdout.strip())
+    purelib = Path(
+        subprocess.run(
+            [str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    )
     (purelib / "dependencies.pth").write_text(sysconfig.get_path("purelib") + "\n")
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--quiet",
-                    "--no-deps", str(wheel)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--quiet", "--no-deps", str(wheel)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     return venv / "bin"
 
 
 def _run(bin_dir: Path, cwd: Path, home: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")} | {"CABLESQUAD_HOME": str(home)}
-    done = subprocess.run([str(bin_dir / args[0]), *args[1:]], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    done = subprocess.run([str(bin_dir / args[0]), *args[1:]], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert done.returncode == 0, f"{' '.join(args)}\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
     return done
 
 
 def test_the_installed_code_is_the_wheel(installed, tmp_path):
-    probe = subprocess.run([str(installed / "python"), "-c", "import kinematics, cablesquad.paths as p; "
-                            "print(kinematics.__file__); print(p.packaged_config('robot', 'paper-table3'))"],
-                           cwd=tmp_path, capture_output=True, text=True, check=True).stdout.split()
+    probe = subprocess.run(
+        [
+            str(installed / "python"),
+            "-c",
+            "import kinematics, cablesquad.paths as p; "
+            "print(kinematics.__file__); print(p.packaged_config('robot', 'paper-table3'))",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     assert all(str(ROOT) not in line and "site-packages" in line for line in probe), probe
     assert Path(probe[1]).is_file()
 
 
 SMALL_RECIPE = {
-    "name": "wheel", "robot": "paper-table3", "seed": 0,
-    "configurations": {"kind": "random", "count": 20, "u_offset_m": [-0.25, 0.25], "alpha_deg": [28.0, 38.0],
-                       "beta_deg": [40.0, 50.0]},
+    "name": "wheel",
+    "robot": "paper-table3",
+    "seed": 0,
+    "configurations": {
+        "kind": "random",
+        "count": 20,
+        "u_offset_m": [-0.25, 0.25],
+        "alpha_deg": [28.0, 38.0],
+        "beta_deg": [40.0, 50.0],
+    },
     "poses": {"kind": "random", "per_configuration": 25, "min_tension_factor": 0.05, "min_cable_m": 0.05},
     "split": {"fractions": [0.8, 0.1, 0.1], "group": "configuration"},
 }
 SMALL_TRAIN = {
-    "name": "wheel", "seed": 0,
+    "name": "wheel",
+    "seed": 0,
     "model": {"hidden": [32, 32], "activation": "silu", "normalisation": "standard", "bias_init": 0.1},
     "optim": {"lr": 5e-3, "weight_decay": 0.0, "batch_size": 256, "loss": "mse", "schedule": "onecycle"},
-    "trainer": {"max_epochs": 3, "max_minutes": 0, "accelerator": "cpu", "devices": 1, "num_nodes": 1,
-                "strategy": "auto", "logger": "csv"},
+    "trainer": {
+        "max_epochs": 3,
+        "max_minutes": 0,
+        "accelerator": "cpu",
+        "devices": 1,
+        "num_nodes": 1,
+        "strategy": "auto",
+        "logger": "csv",
+    },
 }
 
 
@@ -101,12 +154,28 @@ def test_a_journey_from_another_folder_keeps_everything_in_the_data_home(install
     assert "converged" in _run(installed, field, home, "kinematics", "demo", "--points", "5").stdout
 
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"CABLESQUAD_HOME": str(home)}
-    recorder = subprocess.Popen([str(installed / "recorder"), "record", "--udp-port", "0", "--ready-file", "ready.json",
-                                 "--duration", "8", "--no-status", "--bridge", "B7"], cwd=field, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    recorder = subprocess.Popen(
+        [
+            str(installed / "recorder"),
+            "record",
+            "--udp-port",
+            "0",
+            "--ready-file",
+            "ready.json",
+            "--duration",
+            "8",
+            "--no-status",
+            "--bridge",
+            "B7",
+        ],
+        cwd=field,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     port = _wait_ready(field / "ready.json", recorder)
-    _run(installed, field, home, "recorder", "simulate", "--to", f"127.0.0.1:{port}", "--trajectory", "walk",
-         "--duration", "3")
+    _run(installed, field, home, "recorder", "simulate", "--to", f"127.0.0.1:{port}", "--trajectory", "walk", "--duration", "3")
     out, err = recorder.communicate(timeout=60)
     assert recorder.returncode == 0, err
     logs = sorted((home / "logs").glob("*.mcap"))
@@ -117,14 +186,14 @@ def test_a_journey_from_another_folder_keeps_everything_in_the_data_home(install
     (field / "train.yaml").write_text(yaml.safe_dump(SMALL_TRAIN))
     dataset = _run(installed, field, home, "pipeline", "build-dataset", "recipe.yaml", "--log", str(logs[0])).stdout.split()[-1]
     assert (home / "datasets" / dataset / "manifest.json").is_file()
-    _run(installed, field, home, "training", "fit", "--dataset", dataset, "--config", "train.yaml", "--promote",
-         "--no-progress")
+    _run(installed, field, home, "training", "fit", "--dataset", dataset, "--config", "train.yaml", "--promote", "--no-progress")
     assert "champion" in (home / "models" / "aliases.json").read_text()
     _run(installed, field, home, "replay", "run", str(logs[0]), "--model", "champion")
     replay = home / "replays" / logs[0].stem
     for name in ("replay.rrd", "estimates.mcap", "samples.parquet", "summary.json", "errors.png"):
         assert (replay / name).is_file(), name
-    evaluated = _run(installed, field, home, "replay", "evaluate", "--model", "champion", "--data", dataset, "--split", "test",
-                     "--json")
+    evaluated = _run(
+        installed, field, home, "replay", "evaluate", "--model", "champion", "--data", dataset, "--split", "test", "--json"
+    )
     assert json.loads(evaluated.stdout)["samples"] > 0
     assert sorted(p.name for p in field.iterdir()) == ["ready.json", "recipe.yaml", "train.yaml"]

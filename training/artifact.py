@@ -28,13 +28,23 @@ def write_artifact(folder: Path, net: PoseNet, card: dict) -> dict:
     torch.save(state, folder / STATE_DICT)
     hashes = {name: file_sha256(folder / name) for name in (WEIGHTS, STATE_DICT)}
     version = hashes[WEIGHTS][:12]
-    architecture = {"inputs": list(INPUTS), "outputs": list(POSE), "hidden": [layer.out_features for layer in net.layers[:-1]],
-                    "activation": type(net.activation).__name__.lower(),
-                    "normalisation": "batchnorm" if net.input_norm is not None else "standard"}
-    full = {"format": FORMAT, "version": version, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "code_version": software_version(), "architecture": architecture,
-            "normalisation": {k: state[k].double().tolist() for k in ("input_mean", "input_std", "output_mean", "output_std")},
-            **card, "files": hashes}
+    architecture = {
+        "inputs": list(INPUTS),
+        "outputs": list(POSE),
+        "hidden": [layer.out_features for layer in net.layers[:-1]],
+        "activation": type(net.activation).__name__.lower(),
+        "normalisation": "batchnorm" if net.input_norm is not None else "standard",
+    }
+    full = {
+        "format": FORMAT,
+        "version": version,
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "code_version": software_version(),
+        "architecture": architecture,
+        "normalisation": {k: state[k].double().tolist() for k in ("input_mean", "input_std", "output_mean", "output_std")},
+        **card,
+        "files": hashes,
+    }
     write_card(folder, full)
     return full
 

@@ -24,14 +24,38 @@ from training.registry import WritableRegistry
 
 console = Console(stderr=True)
 
-registry_option = click.option("--registry", "registry_dir", type=click.Path(file_okay=False, path_type=Path),
-                               default=paths.models_dir, show_default="$CABLESQUAD_HOME/models", help="Model registry folder.")
-store_option = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=paths.datasets_dir,
-                            show_default="$CABLESQUAD_HOME/datasets", help="Dataset store folder.")
-robot_option = click.option("--robot", "robot_path", type=ConfigFile("robot"), default="paper-table3", show_default=True,
-                            help="Robot config the model serves (must be the dataset's; a file or a packaged name).")
-logs_option = click.option("--logs", "log_dir", type=click.Path(file_okay=False, path_type=Path), default=paths.training_logs_dir,
-                           show_default="$CABLESQUAD_HOME/training-logs", help="Where the training logger writes.")
+registry_option = click.option(
+    "--registry",
+    "registry_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=paths.models_dir,
+    show_default="$CABLESQUAD_HOME/models",
+    help="Model registry folder.",
+)
+store_option = click.option(
+    "--store",
+    "store_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=paths.datasets_dir,
+    show_default="$CABLESQUAD_HOME/datasets",
+    help="Dataset store folder.",
+)
+robot_option = click.option(
+    "--robot",
+    "robot_path",
+    type=ConfigFile("robot"),
+    default="paper-table3",
+    show_default=True,
+    help="Robot config the model serves (must be the dataset's; a file or a packaged name).",
+)
+logs_option = click.option(
+    "--logs",
+    "log_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=paths.training_logs_dir,
+    show_default="$CABLESQUAD_HOME/training-logs",
+    help="Where the training logger writes.",
+)
 
 
 @click.group(context_settings=CONTEXT_SETTINGS)
@@ -41,8 +65,14 @@ def main() -> None:
 
 @main.command()
 @click.option("--dataset", required=True, help="Dataset version id (or unique prefix) from `pipeline list`.")
-@click.option("--config", "config_path", type=ConfigFile("train"), default="default", show_default=True,
-              help="Training config: a file or a packaged name (configs/train/*.yaml).")
+@click.option(
+    "--config",
+    "config_path",
+    type=ConfigFile("train"),
+    default="default",
+    show_default=True,
+    help="Training config: a file or a packaged name (configs/train/*.yaml).",
+)
 @click.option("--max-epochs", type=int, help="Override the config's epoch count.")
 @click.option("--max-minutes", type=float, help="Override the config's wall-clock cap (0: none).")
 @click.option("--devices", type=int, help="Override the number of devices (processes on CPU).")
@@ -57,17 +87,41 @@ def main() -> None:
 @store_option
 @registry_option
 @reported
-def fit(dataset, config_path, max_epochs, max_minutes, devices, num_nodes, strategy, logger, log_dir, fine_tune, promote,
-        no_progress, robot_path, store_dir, registry_dir) -> None:
+def fit(
+    dataset,
+    config_path,
+    max_epochs,
+    max_minutes,
+    devices,
+    num_nodes,
+    strategy,
+    logger,
+    log_dir,
+    fine_tune,
+    promote,
+    no_progress,
+    robot_path,
+    store_dir,
+    registry_dir,
+) -> None:
     """Train the pose network on DATASET, export the artifact, register it and print its version."""
     from training.fit import fit as run_fit  # torch and Lightning load for the commands that train only
 
-    config = load_train_config(config_path).with_trainer(max_epochs=max_epochs, max_minutes=max_minutes, devices=devices,
-                                                         num_nodes=num_nodes, strategy=strategy, logger=logger)
+    config = load_train_config(config_path).with_trainer(
+        max_epochs=max_epochs, max_minutes=max_minutes, devices=devices, num_nodes=num_nodes, strategy=strategy, logger=logger
+    )
     registry = WritableRegistry(registry_dir)
     start = registry.resolve(fine_tune) if fine_tune else None
-    result = run_fit(config, Robot.from_yaml(robot_path), store_dir, dataset, registry, log_dir=log_dir,
-                     progress=not no_progress, init_from=start)
+    result = run_fit(
+        config,
+        Robot.from_yaml(robot_path),
+        store_dir,
+        dataset,
+        registry,
+        log_dir=log_dir,
+        progress=not no_progress,
+        init_from=start,
+    )
     if result is None:
         return
     if promote:
@@ -121,10 +175,12 @@ def show(version, as_json, registry_dir) -> None:
         click.echo(json.dumps(card, indent=2, sort_keys=True))
         return
     arch = card["architecture"]
-    Console().print(f"[bold]{card['version']}[/bold]  created {card['created']}, code {card['code_version']}\n"
-                    f"network 10-{'-'.join(map(str, arch['hidden']))}-3, {arch['activation']}, {arch['normalisation']}; "
-                    f"robot {card['robot']['name']} ({card['robot']['content_hash'][:12]}); dataset {card['dataset']['id'][:16]} "
-                    f"({card['dataset']['recipe']}); config {card['config']['name']}")
+    Console().print(
+        f"[bold]{card['version']}[/bold]  created {card['created']}, code {card['code_version']}\n"
+        f"network 10-{'-'.join(map(str, arch['hidden']))}-3, {arch['activation']}, {arch['normalisation']}; "
+        f"robot {card['robot']['name']} ({card['robot']['content_hash'][:12]}); dataset {card['dataset']['id'][:16]} "
+        f"({card['dataset']['recipe']}); config {card['config']['name']}"
+    )
     _print_metrics(card["metrics"], "metrics", Console())
 
 
@@ -145,8 +201,12 @@ def promote(version, registry_dir) -> None:
 @click.argument("version")
 @click.option("--dataset", help="Dataset version id to evaluate on.")
 @click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True)
-@click.option("--paper-txt", "paper_txt", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="A 13-column paper text file to evaluate on instead.")
+@click.option(
+    "--paper-txt",
+    "paper_txt",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="A 13-column paper text file to evaluate on instead.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
 @robot_option
 @store_option
@@ -168,8 +228,14 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
 
 
 @main.command()
-@click.option("--config", "config_path", type=ConfigFile("retrain"), default="nightly", show_default=True,
-              help="Retraining config: a file or a packaged name (configs/retrain/*.yaml).")
+@click.option(
+    "--config",
+    "config_path",
+    type=ConfigFile("retrain"),
+    default="nightly",
+    show_default=True,
+    help="Retraining config: a file or a packaged name (configs/retrain/*.yaml).",
+)
 @logs_option
 @click.option("--progress/--no-progress", default=False, show_default=True, help="Progress bar (off for schedulers).")
 @store_option
@@ -194,12 +260,14 @@ def _number(value: float | None, spec: str) -> str:
 
 
 def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
-    table = Table("split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade",
-                  title=title)
+    table = Table(
+        "split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade", title=title
+    )
     order = {name: k for k, name in enumerate(SPLITS)}
     for split, m in sorted(metrics.items(), key=lambda item: order.get(item[0], 3)):
-        axes = [f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}"
-                for a in AXES]
+        axes = [
+            f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}" for a in AXES
+        ]
         cascade = "-" if m.get("cascade_convergence") is None else f"{m['cascade_convergence']:.2%}"
         scores = (_number(m["smae"], ".4f"), _number(m["smse"], ".5f"), _number(m["r2"], ".6f"))
         table.add_row(split, f"{m['samples']:,}", *scores, *axes, cascade)

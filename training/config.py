@@ -3,6 +3,7 @@ trainer, read through the project's strict YAML loader so a typo is refused, not
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def _small_enough(hidden: tuple[int, ...]) -> str | None:
     if not hidden or min(hidden) < 1 or max(hidden) > MAX_WIDTH:
         return f"expected a non-empty list of widths in 1..{MAX_WIDTH}, got {list(hidden)}"
     widths = [10, *hidden, 3]
-    parameters = sum((a + 1) * b for a, b in zip(widths, widths[1:]))
+    parameters = sum((a + 1) * b for a, b in itertools.pairwise(widths))
     if parameters > MAX_PARAMETERS:
         return f"{list(hidden)} makes {parameters:,} parameters, at most {MAX_PARAMETERS:,}"
     return None
@@ -78,7 +79,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def with_trainer(self, **changes) -> "TrainConfig":
+    def with_trainer(self, **changes) -> TrainConfig:
         """A copy with trainer fields replaced (command-line overrides)."""
         trainer = asdict(self.trainer) | {k: v for k, v in changes.items() if v is not None}
         return TrainConfig(self.name, self.seed, self.model, self.optim, TrainerConfig(**trainer))

@@ -18,8 +18,9 @@ from pipeline.store import Store
 class ShuffledBatches:
     """Batches of in-memory tensors in a fresh seeded order each epoch, one share per rank."""
 
-    def __init__(self, q: torch.Tensor, poses: torch.Tensor, batch_size: int, seed: int | None,
-                 rank: int = 0, world_size: int = 1) -> None:
+    def __init__(
+        self, q: torch.Tensor, poses: torch.Tensor, batch_size: int, seed: int | None, rank: int = 0, world_size: int = 1
+    ) -> None:
         self.q, self.poses, self.batch_size, self.seed = q, poses, batch_size, seed
         self.rank, self.world_size = rank, world_size
         self.epoch = 0
@@ -31,7 +32,7 @@ class ShuffledBatches:
         else:
             order = torch.randperm(n, generator=torch.Generator().manual_seed(self.seed * 100003 + self.epoch))
         share = n // self.world_size
-        return order[self.rank * share:(self.rank + 1) * share]
+        return order[self.rank * share : (self.rank + 1) * share]
 
     def __len__(self) -> int:
         return -(-(len(self.q) // self.world_size) // self.batch_size)
@@ -40,7 +41,7 @@ class ShuffledBatches:
         order = self._order()
         self.epoch += 1
         for start in range(0, len(order), self.batch_size):
-            rows = order[start:start + self.batch_size]
+            rows = order[start : start + self.batch_size]
             yield self.q[rows], self.poses[rows]
 
 
@@ -67,4 +68,3 @@ class DatasetModule(L.LightningDataModule):
 
     def val_dataloader(self) -> ShuffledBatches:
         return ShuffledBatches(*self._tensors(self.validation), 8192, None, *self._rank())
-

@@ -52,8 +52,16 @@ class FitResult:
     seconds: float
 
 
-def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, log_dir: Path, progress: bool = True,
-          init_from: Path | None = None) -> Trained | None:
+def train(
+    config: TrainConfig,
+    robot: Robot,
+    store_dir: Path,
+    dataset: str,
+    *,
+    log_dir: Path,
+    progress: bool = True,
+    init_from: Path | None = None,
+) -> Trained | None:
     """Seeded Lightning fit on the dataset's train split; None on the non-zero ranks of DDP."""
     started = time.perf_counter()
     _quiet_lightning()
@@ -69,11 +77,17 @@ def train(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, *, l
     if not trainer.is_global_zero:
         return None
     module.net.eval()
-    card = {"robot": {"name": robot.config.name, "content_hash": robot.content_hash},
-            "dataset": {"id": data.dataset, "recipe": data.store.manifest(data.dataset)["recipe"]["name"]},
-            "config": config.to_dict(), "metrics": {},
-            "training": {"epochs": trainer.current_epoch, "seconds": round(time.perf_counter() - started, 1),
-                         "fine_tuned_from": init_from.name if init_from else None}}
+    card = {
+        "robot": {"name": robot.config.name, "content_hash": robot.content_hash},
+        "dataset": {"id": data.dataset, "recipe": data.store.manifest(data.dataset)["recipe"]["name"]},
+        "config": config.to_dict(),
+        "metrics": {},
+        "training": {
+            "epochs": trainer.current_epoch,
+            "seconds": round(time.perf_counter() - started, 1),
+            "fine_tuned_from": init_from.name if init_from else None,
+        },
+    }
     return Trained(module, data, robot, card, trainer.current_epoch)
 
 
@@ -82,15 +96,25 @@ def export(trained: Trained, folder: Path) -> tuple[str, dict]:
     with the metrics (the runtime loads an artifact from its folder, card included); returns the version and the metrics."""
     card = write_artifact(folder, trained.module.net, trained.card)
     estimator = CascadeEstimator(trained.robot, PoseNetwork(folder))
-    metrics = {name: evaluate_estimator(estimator, s.q, s.poses, cascade=name != "train")
-               for name, s in trained.data.splits.items()}
+    metrics = {
+        name: evaluate_estimator(estimator, s.q, s.poses, cascade=name != "train") for name, s in trained.data.splits.items()
+    }
     _check_finite(metrics)
     write_card(folder, card | {"metrics": metrics})
     return card["version"], metrics
 
 
-def fit(config: TrainConfig, robot: Robot, store_dir: Path, dataset: str, registry: WritableRegistry, *,
-        log_dir: Path, progress: bool = True, init_from: Path | None = None) -> FitResult | None:
+def fit(
+    config: TrainConfig,
+    robot: Robot,
+    store_dir: Path,
+    dataset: str,
+    registry: WritableRegistry,
+    *,
+    log_dir: Path,
+    progress: bool = True,
+    init_from: Path | None = None,
+) -> FitResult | None:
     """Train, export, measure and register; None on the non-zero ranks of a DDP run."""
     started = time.perf_counter()
     trained = train(config, robot, store_dir, dataset, log_dir=log_dir, progress=progress, init_from=init_from)
@@ -122,10 +146,21 @@ def _quiet_lightning() -> None:
 
 def _trainer_options(config: TrainConfig, log_dir: Path, progress: bool) -> dict:
     t = config.trainer
-    options = {"max_epochs": t.max_epochs, "accelerator": t.accelerator, "devices": t.devices, "num_nodes": t.num_nodes,
-               "strategy": t.strategy, "logger": _logger(t.logger, log_dir, config.name), "enable_progress_bar": progress,
-               "enable_model_summary": progress, "enable_checkpointing": False, "deterministic": True,
-               "use_distributed_sampler": False, "num_sanity_val_steps": 0, "log_every_n_steps": 50}
+    options = {
+        "max_epochs": t.max_epochs,
+        "accelerator": t.accelerator,
+        "devices": t.devices,
+        "num_nodes": t.num_nodes,
+        "strategy": t.strategy,
+        "logger": _logger(t.logger, log_dir, config.name),
+        "enable_progress_bar": progress,
+        "enable_model_summary": progress,
+        "enable_checkpointing": False,
+        "deterministic": True,
+        "use_distributed_sampler": False,
+        "num_sanity_val_steps": 0,
+        "log_every_n_steps": 50,
+    }
     if t.max_minutes:
         options["max_time"] = datetime.timedelta(minutes=t.max_minutes)
     return options
@@ -150,11 +185,15 @@ def _fine_tune_start(folder: Path, module: PoseRegressor, robot: Robot) -> dict[
     """The champion's weights and normalisation as the starting point (its statistics are
     kept, so the weights mean what they meant); refused when the architectures or robots differ."""
     if PoseNetwork(folder).robot_hash != robot.content_hash:  # verifies format and hashes before the weights are read
-        raise UserError(f"cannot fine-tune from {folder.name}: it was trained for another robot config than "
-                        f"{robot.config.name!r} ({robot.content_hash[:12]})")
+        raise UserError(
+            f"cannot fine-tune from {folder.name}: it was trained for another robot config than "
+            f"{robot.config.name!r} ({robot.content_hash[:12]})"
+        )
     state = load_file(folder / WEIGHTS)
     own = module.net.export_state()
     if set(state) != set(own) or any(state[k].shape != own[k].shape for k in own) or module.net.input_norm is not None:
-        raise UserError(f"cannot fine-tune from {folder.name}: its architecture differs from the config's "
-                        "(or the config uses batch normalisation, which the artifact has folded away)")
+        raise UserError(
+            f"cannot fine-tune from {folder.name}: its architecture differs from the config's "
+            "(or the config uses batch normalisation, which the artifact has folded away)"
+        )
     return state

@@ -6,6 +6,8 @@ as buffers, so the exported artifact is self-contained (docs/model-artifact.md).
 
 from __future__ import annotations
 
+import itertools
+
 import lightning as L
 import numpy as np
 import torch
@@ -25,7 +27,7 @@ class PoseNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         widths = [N_INPUTS, *config.hidden, N_OUTPUTS]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
         self.activation = ACTIVATION[config.activation]()
         self.input_norm = nn.BatchNorm1d(N_INPUTS) if config.normalisation == "batchnorm" else None
         for side, size in (("input", N_INPUTS), ("output", N_OUTPUTS)):
@@ -68,10 +70,17 @@ class PoseNet(nn.Module):
                 raise ValueError("batch normalisation has a zero gain; the network ignores an input and cannot be exported")
             mean = mean + std * bn.running_mean.double() - bn.bias.detach().double() / gain
             std = 1.0 / gain
-        state = {f"layers.{i}.{p}": getattr(layer, p).detach().float().contiguous()
-                 for i, layer in enumerate(self.layers) for p in ("weight", "bias")}
-        state |= {"input_mean": mean.float(), "input_std": std.float(),
-                  "output_mean": self.output_mean.float().clone(), "output_std": self.output_std.float().clone()}
+        state = {
+            f"layers.{i}.{p}": getattr(layer, p).detach().float().contiguous()
+            for i, layer in enumerate(self.layers)
+            for p in ("weight", "bias")
+        }
+        state |= {
+            "input_mean": mean.float(),
+            "input_std": std.float(),
+            "output_mean": self.output_mean.float().clone(),
+            "output_std": self.output_std.float().clone(),
+        }
         return state
 
 

@@ -13,6 +13,7 @@ import pyarrow.compute as pc
 
 from cablesquad.atomic import write_file
 from cablesquad.errors import UserError
+from cablesquad.paths import logs_dir
 from kinematics import yamlconfig as cfg
 from kinematics.accuracy import evaluate_estimator
 from kinematics.cascade import CascadeEstimator
@@ -37,12 +38,12 @@ class RetrainConfig:
     relative to the file)."""
 
     name: str = cfg.string()
-    logs: Path = cfg.path()
-    recipe: Path = cfg.path()
-    train: Path = cfg.path()
-    robot: Path = cfg.path()
+    logs: Path | None = cfg.path(default=None)  # None: the data home's logs folder, where `recorder record` writes
+    recipe: Path = cfg.config_file("dataset")
+    train: Path = cfg.config_file("train")
+    robot: Path = cfg.config_file("robot")
     start: str = cfg.choice("scratch", "fine-tune")
-    benchmark_recipe: Path = cfg.path(key="benchmark.recipe")
+    benchmark_recipe: Path = cfg.config_file("dataset", key="benchmark.recipe")
     benchmark_split: str = cfg.choice("validation", "test", key="benchmark.split")
     r2_tolerance: float = cfg.number(minimum=0.0, below=1.0, key="gates.r2_tolerance")
     field_residual_tol_mm: float = cfg.number(positive=True)
@@ -62,27 +63,30 @@ class Outcome:
     paths: tuple[Path, ...] = ()
 
 
-def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progress: bool = True,
-            log_dir: Path) -> Outcome:
+def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progress: bool = True, log_dir: Path) -> Outcome:
     """One scheduled run; refuses at once (RegistryBusy) while another run holds the registry."""
     registry, store = WritableRegistry(registry_dir), Store(store_dir)
     with registry.locked(wait=False):
         champion = registry.aliases().get("champion")
         known = _champion_inputs(registry, store, champion)
-        if not config.logs.is_dir():
-            raise UserError(f"log folder {config.logs} does not exist")
-        logs = sorted(config.logs.glob("**/*.mcap"))
+        folder = config.logs or logs_dir()
+        if not folder.is_dir():
+            raise UserError(f"log folder {folder} does not exist")
+        logs = sorted(folder.glob("**/*.mcap"))
         fresh = [p for p in logs if file_sha256(p) not in known]
         if not fresh:
-            return Outcome(f"nothing new: {len(logs)} logs in {config.logs}, all in the champion's dataset")
+            return Outcome(f"nothing new: {len(logs)} logs in {folder}, all in the champion's dataset")
         robot = Robot.from_yaml(config.robot)
         dataset, _ = store.build(load_recipe(config.recipe), BuildOptions(logs=tuple(logs)))
         benchmark, _ = store.build(load_recipe(config.benchmark_recipe), BuildOptions())
         start = registry.resolve(champion) if champion and config.start == "fine-tune" else None
-        trained = train(load_train_config(config.train), robot, store_dir, dataset["id"], log_dir=log_dir,
-                        progress=progress, init_from=start)
-        evaluation = {"benchmark": load_split(store, benchmark["id"], config.benchmark_split),
-                      "new logs": _new_log_samples(store, dataset["id"], fresh)}
+        trained = train(
+            load_train_config(config.train), robot, store_dir, dataset["id"], log_dir=log_dir, progress=progress, init_from=start
+        )
+        evaluation = {
+            "benchmark": load_split(store, benchmark["id"], config.benchmark_split),
+            "new logs": _new_log_samples(store, dataset["id"], fresh),
+        }
         report: dict = {}
 
         def write(folder: Path) -> str:
@@ -92,9 +96,17 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
             return version
 
         registry.add(write)
-        report.update({"run": config.name, "created": _now(), "champion_before": champion, "dataset": dataset["id"],
-                       "benchmark": {"dataset": benchmark["id"], "split": config.benchmark_split},
-                       "new_logs": [str(p) for p in fresh], "start": config.start if start else "scratch"})
+        report.update(
+            {
+                "run": config.name,
+                "created": _now(),
+                "champion_before": champion,
+                "dataset": dataset["id"],
+                "benchmark": {"dataset": benchmark["id"], "split": config.benchmark_split},
+                "new_logs": [str(p) for p in fresh],
+                "start": config.start if start else "scratch",
+            }
+        )
         if report["promoted"]:
             registry.set_alias("champion", report["challenger"])
         paths = _write_report(registry.root / REPORTS, report)
@@ -114,8 +126,9 @@ def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Arrays:
     """Every sample of the new logs in the new dataset (all splits: each log sits in one)."""
     groups = [f"log-{file_sha256(p)[:16]}" for p in fresh]
     table = store.table(dataset)
-    return table_arrays(table.filter(pc.is_in(table.column("group"), value_set=pc.cast(groups, "string"))),
-                         "the samples of the new logs")
+    return table_arrays(
+        table.filter(pc.is_in(table.column("group"), value_set=pc.cast(groups, "string"))), "the samples of the new logs"
+    )
 
 
 def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path | None, evaluation: dict[str, Arrays]) -> dict:
@@ -125,20 +138,28 @@ def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path
     results = {}
     for name, samples in evaluation.items():
         models = {"challenger": challenger, "champion": champion}
-        results[name] = {label: evaluate_estimator(CascadeEstimator(robot, PoseNetwork(folder), residual_tol=tolerance[name]),
-                                                   samples.q, samples.poses) if folder else None
-                         for label, folder in models.items()}
+        results[name] = {
+            label: evaluate_estimator(
+                CascadeEstimator(robot, PoseNetwork(folder), residual_tol=tolerance[name]), samples.q, samples.poses
+            )
+            if folder
+            else None
+            for label, folder in models.items()
+        }
     bench = results["benchmark"]
     nonfinite = sum(r["challenger"]["nonfinite_predictions"] for r in results.values())
-    gates = {"no_nans": {"passed": nonfinite == 0, "value": f"{nonfinite} non-finite predictions"},
-             "cascade_convergence_100": {"passed": bench["challenger"]["cascade_convergence"] == 1.0,
-                                         "value": bench["challenger"]["cascade_convergence"]}}
+    gates = {
+        "no_nans": {"passed": nonfinite == 0, "value": f"{nonfinite} non-finite predictions"},
+        "cascade_convergence_100": {
+            "passed": bench["challenger"]["cascade_convergence"] == 1.0,
+            "value": bench["challenger"]["cascade_convergence"],
+        },
+    }
     if bench["champion"] is not None:
         ours, theirs = bench["challenger"]["r2"], bench["champion"]["r2"]
         floor = None if theirs is None else theirs - config.r2_tolerance
         passed = ours is not None and (floor is None or ours >= floor)
-        gates["r2_not_worse"] = {"passed": passed, "value": ours,
-                                 "threshold": floor, "tolerance": config.r2_tolerance}
+        gates["r2_not_worse"] = {"passed": passed, "value": ours, "threshold": floor, "tolerance": config.r2_tolerance}
     return {"evaluation": results, "gates": gates, "promoted": all(g["passed"] for g in gates.values())}
 
 
@@ -155,15 +176,22 @@ def _write_report(folder: Path, report: dict) -> tuple[Path, Path]:
 
 
 def _markdown(report: dict) -> str:
-    lines = [f"# Retraining run {report['run']}, {report['created']}", "",
-             f"Challenger **{report['challenger']}** ({report['start']}) trained on dataset `{report['dataset'][:16]}`; "
-             f"champion before: {report['champion_before'] or 'none'}. "
-             f"**{'Promoted' if report['promoted'] else 'Not promoted'}.**", "",
-             f"New logs ({len(report['new_logs'])}):", *[f"- `{p}`" for p in report["new_logs"]], "",
-             "Network alone: R^2 and max |error| per axis; cascade: convergence rate. R^2 is undefined where a pose "
-             "axis does not vary (a field run at constant phi); the errors are what count there.", "",
-             "| evaluated on | model | samples | R^2 | max x err (mm) | max y err (mm) | max phi err (deg) | cascade |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"# Retraining run {report['run']}, {report['created']}",
+        "",
+        f"Challenger **{report['challenger']}** ({report['start']}) trained on dataset `{report['dataset'][:16]}`; "
+        f"champion before: {report['champion_before'] or 'none'}. "
+        f"**{'Promoted' if report['promoted'] else 'Not promoted'}.**",
+        "",
+        f"New logs ({len(report['new_logs'])}):",
+        *[f"- `{p}`" for p in report["new_logs"]],
+        "",
+        "Network alone: R^2 and max |error| per axis; cascade: convergence rate. R^2 is undefined where a pose "
+        "axis does not vary (a field run at constant phi); the errors are what count there.",
+        "",
+        "| evaluated on | model | samples | R^2 | max x err (mm) | max y err (mm) | max phi err (deg) | cascade |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for name, models in report["evaluation"].items():
         for model, m in models.items():
             if m is not None:

@@ -1,7 +1,7 @@
 # The nightly retraining job (`training retrain`; deploy/ has the systemd units and a cron line).
-# Paths are relative to this file.
+# Paths are relative to this file; a bare name is a packaged config (`robot: paper-table3`).
 name: nightly
-logs: ../../logs                # where `recorder record --out logs` writes field runs; searched recursively for *.mcap
+# logs: /some/folder            # field runs, searched recursively for *.mcap; default: the data home's logs/, where `recorder record` writes
 recipe: ../dataset/paper.yaml   # synthetic part of every new dataset; all logs of the folder are mixed in
 train: ../train/default.yaml
 robot: ../robot/paper-table3.yaml

@@ -39,8 +39,10 @@ def test_every_validation_pose_is_recovered_exactly(estimator, robot):
     assert np.all(result.start == NETWORK)
     assert np.all(result.seconds == result.seconds[0]) and 0 < result.seconds[0] < 1e-2
     guess_error = np.abs(result.guesses - poses)
-    print(f"network alone: mean |error| {guess_error[:, :2].mean() * 1e3:.2f} mm, {np.degrees(guess_error[:, 2].mean()):.2f} deg;"
-          f" cascade: {result.iterations.mean():.2f} iterations a sample")
+    print(
+        f"network alone: mean |error| {guess_error[:, :2].mean() * 1e3:.2f} mm, {np.degrees(guess_error[:, 2].mean()):.2f} deg;"
+        f" cascade: {result.iterations.mean():.2f} iterations a sample"
+    )
 
 
 def test_a_float32_network_gives_the_same_exact_poses(artifact, estimator, robot):
@@ -90,12 +92,15 @@ def test_noisy_lengths_give_their_exact_least_squares_pose(robot, network):
     low, high = (b[0] for b in robot.pose_bounds(config))
     worst = 0.0
     for pose, measured, found in zip(poses, noisy[:, :4], result.poses):
-        residual = lambda k: robot.inverse(k[None], config)[0] - measured  # noqa: E731
-        jacobian = lambda k: robot.jacobian(k[None], config)[0]  # noqa: E731
+        residual = lambda k: robot.inverse(k[None], config)[0] - measured
+        jacobian = lambda k: robot.jacobian(k[None], config)[0]
         tight = {"jac": jacobian, "xtol": 1e-15, "ftol": 1e-15, "gtol": 1e-15}
         inside = np.all((found > low) & (found < high))
-        fit = least_squares(residual, pose, method="lm", **tight) if inside else \
-            least_squares(residual, np.clip(pose, low, high), bounds=(low, high), method="trf", **tight)
+        fit = (
+            least_squares(residual, pose, method="lm", **tight)
+            if inside
+            else least_squares(residual, np.clip(pose, low, high), bounds=(low, high), method="trf", **tight)
+        )
         worst = max(worst, float(np.max(np.abs(found - fit.x))))
     assert worst < 1e-6
     print(f"noisy lengths: largest difference from scipy's least-squares pose {worst:.1e}")

@@ -70,12 +70,23 @@ def test_noisy_lengths_converge_to_the_least_squares_pose(robot, samples):
     assert result.counts()["converged"] == len(poses)
     lo, hi = robot.pose_bounds(configs)
     for pose, measured, config, found, low, high in zip(poses, noisy, configs, result.poses, lo, hi):
-        residual = lambda k: robot.inverse(k[None], config)[0] - measured  # noqa: E731
-        jacobian = lambda k: robot.jacobian(k[None], config)[0]  # noqa: E731
+        residual = lambda k: robot.inverse(k[None], config)[0] - measured
+        jacobian = lambda k: robot.jacobian(k[None], config)[0]
         inside = np.all((found > low) & (found < high))
-        fit = least_squares(residual, pose, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15) if inside else \
-            least_squares(residual, np.clip(pose, low, high), bounds=(low, high), jac=jacobian, method="trf",
-                          xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        fit = (
+            least_squares(residual, pose, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+            if inside
+            else least_squares(
+                residual,
+                np.clip(pose, low, high),
+                bounds=(low, high),
+                jac=jacobian,
+                method="trf",
+                xtol=1e-15,
+                ftol=1e-15,
+                gtol=1e-15,
+            )
+        )
         # Rounding of the cost (eps times its value) hides steps below sqrt(eps cost / lambda_min),
         # how well the minimiser is defined in floating point at this pose; and stopping at a
         # 1e-12 step under linear convergence (rate up to 0.99) leaves up to 100 times that.
@@ -171,10 +182,16 @@ def test_encoder_noise_just_outside_a_limit_is_accepted(robot):
     from kinematics.robot import INPUT_MARGIN_M
 
     pose = np.array([[0.0, 0.3, np.radians(20.0)]])
-    for u1, verdict in ((-1e-5, Verdict.CONVERGED), (-INPUT_MARGIN_M * 0.99, Verdict.CONVERGED),
-                        (-INPUT_MARGIN_M * 1.01, Verdict.INVALID_INPUT)):
+    for u1, verdict in (
+        (-1e-5, Verdict.CONVERGED),
+        (-INPUT_MARGIN_M * 0.99, Verdict.CONVERGED),
+        (-INPUT_MARGIN_M * 1.01, Verdict.INVALID_INPUT),
+    ):
         noisy = robot.nominal_configuration()
         noisy[0] = u1
         lengths = robot.inverse(pose, noisy)
-        for result in (robot.forward(lengths, noisy, pose), robot.forward(np.repeat(lengths, 2, 0), noisy, np.repeat(pose, 2, 0))):
+        for result in (
+            robot.forward(lengths, noisy, pose),
+            robot.forward(np.repeat(lengths, 2, 0), noisy, np.repeat(pose, 2, 0)),
+        ):
             assert np.all(result.verdict == verdict), (u1, result.verdict)

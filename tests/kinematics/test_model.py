@@ -42,8 +42,12 @@ def test_inverse_of_a_hand_computed_pose(robot):
     config = np.array([0.0, 0.0, 0.0, 0.0, np.radians(30.0), np.radians(45.0)])
     lengths = robot.inverse(np.array([[0.1, 0.2, 0.0]]), config)[0]
     # u = 0 puts every anchor at its stay cable's base point; phi = 0 leaves B_i unrotated.
-    expected = [np.hypot(0.125 - 0.1 + 0.095, -0.2 + 0.095), np.hypot(0.23 - 0.1 - 0.095, -0.2 + 0.095),
-                np.hypot(0.23 - 0.1 - 0.095, -0.2 - 0.095), np.hypot(0.125 - 0.1 + 0.095, -0.2 - 0.095)]
+    expected = [
+        np.hypot(0.125 - 0.1 + 0.095, -0.2 + 0.095),
+        np.hypot(0.23 - 0.1 - 0.095, -0.2 + 0.095),
+        np.hypot(0.23 - 0.1 - 0.095, -0.2 - 0.095),
+        np.hypot(0.125 - 0.1 + 0.095, -0.2 - 0.095),
+    ]
     assert np.allclose(lengths, expected, rtol=1e-15)
 
 

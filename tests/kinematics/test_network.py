@@ -50,8 +50,12 @@ def test_every_activation_matches_torch_on_the_published_architecture(activation
     q, poses = samples
     state = initial_state((64, 128, 256, 512), seed=3)
     std = q.std(axis=0)
-    state |= {"input_mean": torch.tensor(q.mean(axis=0)), "input_std": torch.tensor(np.where(std > 1e-12, std, 1.0)),
-              "output_mean": torch.tensor(poses.mean(axis=0)), "output_std": torch.tensor(poses.std(axis=0))}
+    state |= {
+        "input_mean": torch.tensor(q.mean(axis=0)),
+        "input_std": torch.tensor(np.where(std > 1e-12, std, 1.0)),
+        "output_mean": torch.tensor(poses.mean(axis=0)),
+        "output_std": torch.tensor(poses.std(axis=0)),
+    }
     state = {k: v.float() for k, v in state.items()}
     network = PoseNetwork(write_artifact(tmp_path / activation, state, activation, robot), dtype=np.float64)
     assert network.activation == activation and network.hidden == (64, 128, 256, 512)
@@ -95,15 +99,25 @@ def test_predict_refuses_wrong_shapes(network):
 @pytest.mark.parametrize("name", ["sigmoid", "tanh", "silu", "gelu"])
 def test_each_activation_in_its_folded_form_matches_torch(name):
     p = np.concatenate([np.linspace(-40.0, 40.0, 80_001), [-1e300, 1e300, 0.0]])
-    reference = {"sigmoid": torch.sigmoid, "tanh": torch.tanh, "silu": torch.nn.functional.silu,
-                 "gelu": torch.nn.functional.gelu}[name](torch.tensor(p)).numpy()
+    reference = {
+        "sigmoid": torch.sigmoid,
+        "tanh": torch.tanh,
+        "silu": torch.nn.functional.silu,
+        "gelu": torch.nn.functional.gelu,
+    }[name](torch.tensor(p)).numpy()
     ours = ACTIVATIONS[name](p)
     assert np.max(np.abs(ours - reference) / np.maximum(np.abs(reference), 1.0)) < 1e-14
 
 
 def test_erf_matches_math_erf():
-    x = np.concatenate([np.linspace(-8, 8, 160_001), np.geomspace(1e-300, 8, 2000), -np.geomspace(1e-300, 8, 2000),
-                        [0.0, 30.0, -30.0, 1e300, -1e300, np.inf, -np.inf]])
+    x = np.concatenate(
+        [
+            np.linspace(-8, 8, 160_001),
+            np.geomspace(1e-300, 8, 2000),
+            -np.geomspace(1e-300, 8, 2000),
+            [0.0, 30.0, -30.0, 1e300, -1e300, np.inf, -np.inf],
+        ]
+    )
     assert np.max(np.abs(erf(x) - np.array([math.erf(v) for v in x]))) < 2e-15
     assert np.isnan(erf(np.array([np.nan]))[0])
 
@@ -117,10 +131,12 @@ def test_card_properties(network, robot):
 
 
 def test_loading_and_predicting_import_neither_torch_nor_scipy(artifact):
-    code = ("import sys, numpy as np; from kinematics.cascade import CascadeEstimator; from kinematics.network import "
-            f"PoseNetwork; n = PoseNetwork({str(artifact)!r}); n.predict(np.ones(10)); n.predict(np.ones((3, 10))); "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'scipy', 'safetensors')]; "
-            "assert not bad, bad")
+    code = (
+        "import sys, numpy as np; from kinematics.cascade import CascadeEstimator; from kinematics.network import "
+        f"PoseNetwork; n = PoseNetwork({str(artifact)!r}); n.predict(np.ones(10)); n.predict(np.ones((3, 10))); "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'scipy', 'safetensors')]; "
+        "assert not bad, bad"
+    )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
 
@@ -130,8 +146,13 @@ def test_loading_and_predicting_import_neither_torch_nor_scipy(artifact):
 
 def test_parser_agrees_with_safetensors_numpy(tmp_path):
     rng = np.random.default_rng(0)
-    tensors = {"a": rng.normal(size=(3, 5)).astype(np.float32), "b": rng.normal(size=7), "scalar": np.array(2.5),
-               "empty": np.zeros((0, 4), dtype=np.float32), "cube": rng.normal(size=(2, 3, 4)).astype(np.float32)}
+    tensors = {
+        "a": rng.normal(size=(3, 5)).astype(np.float32),
+        "b": rng.normal(size=7),
+        "scalar": np.array(2.5),
+        "empty": np.zeros((0, 4), dtype=np.float32),
+        "cube": rng.normal(size=(2, 3, 4)).astype(np.float32),
+    }
     path = tmp_path / "t.safetensors"
     save_file(tensors, path, metadata={"format": "test"})
     ours, theirs = read_safetensors(path), load_file(path)
@@ -220,8 +241,9 @@ def test_malformed_weights_are_refused_naming_file_and_problem(case, artifact, t
 # --- the artifact: card, hashes, tensors ------------------------------------------------------
 
 
-def copy_artifact(artifact: Path, tmp_path: Path, *, weights: bytes | None = None, tensors: dict | None = None,
-                  card=None, rehash: bool = True) -> Path:
+def copy_artifact(
+    artifact: Path, tmp_path: Path, *, weights: bytes | None = None, tensors: dict | None = None, card=None, rehash: bool = True
+) -> Path:
     """A copy of the artifact with new weights bytes or tensors and an edited card; with
     `rehash` the card's hashes and version are made to match again, so what is tested is the
     reader's check of the content itself."""
@@ -266,6 +288,7 @@ def _delete(*path):
         for key in path[:-1]:
             card = card[key]
         del card[path[-1]]
+
     return edit
 
 
@@ -274,6 +297,7 @@ def _set(value, *path):
         for key in path[:-1]:
             card = card[key]
         card[path[-1]] = value
+
     return edit
 
 
@@ -282,9 +306,14 @@ CARDS = {
     "no format": (_delete("format"), "format None is not"),
     "version not the weights' hash": (_set("0123456789ab", "version"), "version '0123456789ab' is not the first 12 hex"),
     "unknown activation": (_set("relu6", "architecture", "activation"), "unknown activation 'relu6'"),
-    "hidden widths disagree": (_set([64, 32], "architecture", "hidden"), r"architecture.hidden is \[64, 32\], expected \[64, 64\]"),
-    "inputs in another order": (_set(["l2", "l1", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta"], "architecture", "inputs"),
-                                "architecture.inputs"),
+    "hidden widths disagree": (
+        _set([64, 32], "architecture", "hidden"),
+        r"architecture.hidden is \[64, 32\], expected \[64, 64\]",
+    ),
+    "inputs in another order": (
+        _set(["l2", "l1", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta"], "architecture", "inputs"),
+        "architecture.inputs",
+    ),
     "no robot hash": (_delete("robot", "content_hash"), "missing field 'robot.content_hash'"),
     "weights not listed": (_delete("files", "model.safetensors"), "does not list model.safetensors"),
     "file outside the folder": (_set("0" * 64, "files", "../card.json"), "is not a file name in the artifact folder"),
@@ -321,17 +350,32 @@ def _replaced(name, value):
 TENSORS = {
     "missing bias": (_without("layers.1.bias"), "missing tensor 'layers.1.bias'"),
     "missing normalisation": (_without("output_std"), "missing tensor 'output_std'"),
-    "unexpected tensor": (_replaced("input_norm.running_mean", np.zeros(10, np.float32)), "unexpected tensor 'input_norm.running_mean'"),
-    "layers do not chain": (_replaced("layers.1.weight", np.zeros((64, 32), np.float32)),
-                            r"layers.1.weight has shape \(64, 32\), expected \(out, 64\) to take the 64 outputs of layers.0"),
+    "unexpected tensor": (
+        _replaced("input_norm.running_mean", np.zeros(10, np.float32)),
+        "unexpected tensor 'input_norm.running_mean'",
+    ),
+    "layers do not chain": (
+        _replaced("layers.1.weight", np.zeros((64, 32), np.float32)),
+        r"layers.1.weight has shape \(64, 32\), expected \(out, 64\) to take the 64 outputs of layers.0",
+    ),
     "first layer not 10 inputs": (_replaced("layers.0.weight", np.zeros((64, 9), np.float32)), "to take the network's 10 inputs"),
     "last layer not 3 outputs": (_replaced("layers.2.weight", np.zeros((4, 64), np.float32)), "must give the 3 pose outputs"),
-    "bias of the wrong size": (_replaced("layers.0.bias", np.zeros(63, np.float32)), r"layers.0.bias has shape \(63,\), expected \(64,\)"),
-    "non-finite weight": (lambda t: t | {"layers.1.weight": np.where(np.eye(64, dtype=bool), np.nan, t["layers.1.weight"])},
-                          "tensor 'layers.1.weight' has 64 non-finite values"),
-    "zero input std": (lambda t: t | {"input_std": np.where(np.arange(10) == 2, 0, t["input_std"]).astype(np.float32)},
-                       "'input_std' is zero for input 'l3'"),
-    "normalisation of the wrong size": (_replaced("output_mean", np.zeros(4, np.float32)), r"'output_mean' has shape \(4,\), expected \(3,\)"),
+    "bias of the wrong size": (
+        _replaced("layers.0.bias", np.zeros(63, np.float32)),
+        r"layers.0.bias has shape \(63,\), expected \(64,\)",
+    ),
+    "non-finite weight": (
+        lambda t: t | {"layers.1.weight": np.where(np.eye(64, dtype=bool), np.nan, t["layers.1.weight"])},
+        "tensor 'layers.1.weight' has 64 non-finite values",
+    ),
+    "zero input std": (
+        lambda t: t | {"input_std": np.where(np.arange(10) == 2, 0, t["input_std"]).astype(np.float32)},
+        "'input_std' is zero for input 'l3'",
+    ),
+    "normalisation of the wrong size": (
+        _replaced("output_mean", np.zeros(4, np.float32)),
+        r"'output_mean' has shape \(4,\), expected \(3,\)",
+    ),
 }
 
 
@@ -347,5 +391,11 @@ def test_bad_tensors_are_refused(case, artifact, tmp_path):
 def test_float64_weights_are_read(artifact, network, tmp_path, samples):
     tensors = {k: v.astype(np.float64) for k, v in artifact_tensors(artifact).items()}
     q, _ = samples
-    assert np.max(np.abs(PoseNetwork(copy_artifact(artifact, tmp_path, tensors=tensors), dtype=np.float64).predict(q)
-                          - network.predict(q))) < 1e-15
+    assert (
+        np.max(
+            np.abs(
+                PoseNetwork(copy_artifact(artifact, tmp_path, tensors=tensors), dtype=np.float64).predict(q) - network.predict(q)
+            )
+        )
+        < 1e-15
+    )

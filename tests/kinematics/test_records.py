@@ -16,13 +16,16 @@ def test_a_nested_field_of_its_type_is_returned():
     assert typed_field(RECORD, "flag", bool) is True
 
 
-@pytest.mark.parametrize("dotted, kind, message", [
-    ("robot.version", str, "missing field 'robot.version'"),
-    ("seed.low", int, "missing field 'seed.low'"),
-    ("robot.hash", str, "field 'robot.hash' must be of type str, got None"),
-    ("flag", int, "field 'flag' must be of type int, got True"),
-    ("inputs", (dict, str), "field 'inputs' must be of type dict or str, got []"),
-])
+@pytest.mark.parametrize(
+    "dotted, kind, message",
+    [
+        ("robot.version", str, "missing field 'robot.version'"),
+        ("seed.low", int, "missing field 'seed.low'"),
+        ("robot.hash", str, "field 'robot.hash' must be of type str, got None"),
+        ("flag", int, "field 'flag' must be of type int, got True"),
+        ("inputs", (dict, str), "field 'inputs' must be of type dict or str, got []"),
+    ],
+)
 def test_a_missing_or_mistyped_field_is_named(dotted, kind, message):
     with pytest.raises(UserError) as caught:
         typed_field(RECORD, dotted, kind)

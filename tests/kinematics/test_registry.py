@@ -44,8 +44,11 @@ def test_resolve_a_full_version_a_unique_prefix_or_an_alias(registry):
 def test_unknown_ambiguous_and_dangling_names_say_what_exists(registry):
     with pytest.raises(UnknownVersion, match="several versions: 3f2b00000000, 3f2a9c01b7d4"):
         registry.resolve("3f2")
-    with pytest.raises(UnknownVersion, match=r"no version or alias 'nope' \(versions: 3f2b00000000, 3f2a9c01b7d4, a1b2c3d4e5f6; "
-                                          r"aliases: champion -> 3f2a9c01b7d4, old -> 0000deadbeef\)"):
+    with pytest.raises(
+        UnknownVersion,
+        match=r"no version or alias 'nope' \(versions: 3f2b00000000, 3f2a9c01b7d4, a1b2c3d4e5f6; "
+        r"aliases: champion -> 3f2a9c01b7d4, old -> 0000deadbeef\)",
+    ):
         registry.resolve("nope")
     with pytest.raises(UnknownVersion, match="alias 'old' points to version '0000deadbeef', which is not in the registry"):
         registry.resolve("old")

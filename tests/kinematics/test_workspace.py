@@ -19,8 +19,10 @@ def test_grid_is_every_lattice_pose_inside_the_workspace(robot):
     assert np.allclose(np.degrees(poses[:, 2]) / step_deg, np.round(np.degrees(poses[:, 2]) / step_deg), atol=1e-9)
     # Exactly the lattice points of the pose bounds that pass the workspace test.
     lo, hi = robot.pose_bounds(config)
-    axes = [np.arange(np.ceil(lo[0, k] / s), np.floor(hi[0, k] / s) + 1) * s
-            for k, s in enumerate((step_m, step_m, np.radians(step_deg)))]
+    axes = [
+        np.arange(np.ceil(lo[0, k] / s), np.floor(hi[0, k] / s) + 1) * s
+        for k, s in enumerate((step_m, step_m, np.radians(step_deg)))
+    ]
     lattice = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     inside = lattice[robot.in_workspace(lattice, config, min_tension_factor=0.05)]
     assert len(inside) == len(poses)

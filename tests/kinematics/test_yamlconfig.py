@@ -36,8 +36,14 @@ class Machine:
     retries: int = cfg.count(minimum=0, default=3)
 
 
-GOOD = {"name": "m1", "gain": 2.0, "share": 0.5, "shape": [[1, 2], [3, 4]], "limits": {"travel_m": [0.0, 1.5]},
-        "motor": {"kind": "stepper", "poles": 8}}
+GOOD = {
+    "name": "m1",
+    "gain": 2.0,
+    "share": 0.5,
+    "shape": [[1, 2], [3, 4]],
+    "limits": {"travel_m": [0.0, 1.5]},
+    "motor": {"kind": "stepper", "poles": 8},
+}
 
 
 def machine(**changes) -> Machine:
@@ -67,8 +73,9 @@ def test_a_good_section_is_read_with_optional_defaults():
 
 
 def test_unknown_keys_are_refused_naming_what_is_allowed():
-    assert refusal(colour="red") == (f"{SOURCE}: colour: unknown key "
-                                     "(allowed here: gain, limits, motor, name, retries, shape, share, spare)")
+    assert refusal(colour="red") == (
+        f"{SOURCE}: colour: unknown key (allowed here: gain, limits, motor, name, retries, shape, share, spare)"
+    )
     assert refusal(motor__colour="red") == f"{SOURCE}: motor.colour: unknown key (allowed here: kind, poles)"
     assert refusal(limits__extra=1) == f"{SOURCE}: limits.extra: unknown key (allowed here: travel_m)"
 
@@ -92,8 +99,9 @@ def test_wrong_types_and_shapes_are_refused():
 
 def test_non_finite_numbers_are_refused():
     assert refusal(gain=float("inf")) == f"{SOURCE}: gain: expected a finite number, got inf"
-    assert refusal(shape=[[1, 2], [3, float("nan")]]) == (f"{SOURCE}: shape: expected 2 x 2 finite numbers, "
-                                                         "got a non-finite value in [[1, 2], [3, nan]]")
+    assert refusal(shape=[[1, 2], [3, float("nan")]]) == (
+        f"{SOURCE}: shape: expected 2 x 2 finite numbers, got a non-finite value in [[1, 2], [3, nan]]"
+    )
 
 
 def test_values_out_of_bounds_are_refused():

@@ -21,9 +21,16 @@ from tests.recorder.helpers import record
 def write_recipe(folder: Path, name: str = "small", **changes) -> Path:
     """A recipe small enough for a test: random configurations around the published one."""
     recipe = {
-        "name": name, "robot": str(PAPER_YAML), "seed": 0,
-        "configurations": {"kind": "random", "count": 40, "u_offset_m": [-0.25, 0.25], "alpha_deg": [28.0, 38.0],
-                           "beta_deg": [40.0, 50.0]},
+        "name": name,
+        "robot": str(PAPER_YAML),
+        "seed": 0,
+        "configurations": {
+            "kind": "random",
+            "count": 40,
+            "u_offset_m": [-0.25, 0.25],
+            "alpha_deg": [28.0, 38.0],
+            "beta_deg": [40.0, 50.0],
+        },
         "poses": {"kind": "random", "per_configuration": 25, "min_tension_factor": 0.05, "min_cable_m": 0.05},
         "split": {"fractions": [0.8, 0.1, 0.1], "group": "configuration"},
     }
@@ -59,8 +66,9 @@ def _old_name(split: str) -> str:
     return "val" if split == "validation" else split
 
 
-def record_run(folder: Path, trajectory: str, seconds: float, seed: int, tracker: bool = True,
-               simulated_robot: Path = PAPER_YAML) -> Path:
+def record_run(
+    folder: Path, trajectory: str, seconds: float, seed: int, tracker: bool = True, simulated_robot: Path = PAPER_YAML
+) -> Path:
     """A run recorded with the drawing's robot file, played by `simulated_robot` (the real one)
     with clean clocks and links and one tick of encoder noise."""
     robot = Robot.from_yaml(simulated_robot)

@@ -60,9 +60,13 @@ def test_same_inputs_same_id_bit_for_bit_and_seed_changes_it(tmp_path):
 
 
 def test_grid_recipe_matches_its_lattice_and_splits_per_sample(tmp_path):
-    path = write_recipe(tmp_path, "grid", configurations={"kind": "nominal"},
-                        poses={"kind": "grid", "step_m": 0.04, "step_deg": 10.0, "min_tension_factor": 0.0, "min_cable_m": 0.0,
-                               "limit": 300}, split={"fractions": [0.8, 0.1, 0.1], "group": "sample"})
+    path = write_recipe(
+        tmp_path,
+        "grid",
+        configurations={"kind": "nominal"},
+        poses={"kind": "grid", "step_m": 0.04, "step_deg": 10.0, "min_tension_factor": 0.0, "min_cable_m": 0.0, "limit": 300},
+        split={"fractions": [0.8, 0.1, 0.1], "group": "sample"},
+    )
     manifest, _ = Store(tmp_path / "s").build(load_recipe(path), BuildOptions())
     assert manifest["rows"] == 300 and manifest["counts"]["synthetic"] == {"train": 240, "validation": 30, "test": 30}
     poses = columns(Store(tmp_path / "s").table(manifest["id"]), ("x", "y"))
@@ -73,7 +77,10 @@ def test_a_version_of_format_1_reads_its_val_split_as_validation(tmp_path):
     store = Store(tmp_path / "s")
     manifest, _ = store.build(load_recipe(write_recipe(tmp_path)), BuildOptions(workers=1))
     assert manifest["format"] == "cablesquad-dataset/2" and set(store.table(manifest["id"]).column("split").to_pylist()) == {
-        "train", "validation", "test"}
+        "train",
+        "validation",
+        "test",
+    }
     as_format_1(tmp_path / "s" / manifest["id"])
     old = store.manifest(manifest["id"])
     assert old["format"] == "cablesquad-dataset/1" and old["counts"] == manifest["counts"]
@@ -83,8 +90,9 @@ def test_a_version_of_format_1_reads_its_val_split_as_validation(tmp_path):
 
 def test_field_logs_become_samples_one_run_per_split(tmp_path, field_logs):
     recipe = load_recipe(write_recipe(tmp_path))
-    options = BuildOptions(logs=(field_logs["walk"], field_logs["zigzag"], field_logs["untracked"]), synthetic=False,
-                           field_weight=2.0)
+    options = BuildOptions(
+        logs=(field_logs["walk"], field_logs["zigzag"], field_logs["untracked"]), synthetic=False, field_weight=2.0
+    )
     manifest, _ = Store(tmp_path / "s").build(recipe, options)
     skipped = [i for i in manifest["inputs"] if i.get("skipped")]
     assert [i["path"] for i in skipped] == [str(field_logs["untracked"])] and "no reference pose" in skipped[0]["skipped"]
@@ -102,7 +110,7 @@ def test_field_logs_become_samples_one_run_per_split(tmp_path, field_logs):
     for group, split in zip(table.column("group").to_pylist(), table.column("split").to_pylist()):
         per_run.setdefault(group, set()).add(split)
     assert len(per_run) == 2 and all(len(s) == 1 for s in per_run.values())
-    assert np.all(np.diff(table.column("time_ns").to_numpy()[: 10]) > 0)
+    assert np.all(np.diff(table.column("time_ns").to_numpy()[:10]) > 0)
 
 
 def test_bad_inputs_are_refused_and_leave_no_partial_version(tmp_path, field_logs):
@@ -162,8 +170,12 @@ def test_a_build_killed_halfway_leaves_the_store_as_it_was(tmp_path):
     store = tmp_path / "s"
     first = Store(store).build(load_recipe(write_recipe(tmp_path, "first")), BuildOptions(workers=1))[0]["id"]
     big = write_recipe(tmp_path, "big", configurations__count=400, poses__per_configuration=200)
-    build = subprocess.Popen([str(BIN / "pipeline"), "build-dataset", str(big), "--store", str(store), "--workers", "1"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    build = subprocess.Popen(
+        [str(BIN / "pipeline"), "build-dataset", str(big), "--store", str(store), "--workers", "1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 60
     while not any(store.glob(".staging-*/synthetic-*.parquet")) and time.monotonic() < deadline:
         time.sleep(0.05)  # kill it once it has written part of its data

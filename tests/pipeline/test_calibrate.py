@@ -75,8 +75,20 @@ def test_calibrate_command_writes_a_robot_file_that_fits(tmp_path):
     text = tmp_path / "field.txt"
     np.savetxt(text, to_paper_text(q, lengths, poses), fmt="%.12g")
     out = tmp_path / "calibrated.yaml"
-    run = subprocess.run([str(Path(sys.executable).parent / "pipeline"), "calibrate", str(PAPER_YAML), "--paper-txt", str(text),
-                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "pipeline"),
+            "calibrate",
+            str(PAPER_YAML),
+            "--paper-txt",
+            str(text),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     assert "RMS" in run.stderr and str(out) in run.stdout
     calibrated = load_robot_config(out)
@@ -88,10 +100,12 @@ def test_calibration_from_recorded_runs_of_a_perturbed_robot(tmp_path):
     """The field journey: the robot on the bridge differs from the drawing; the simulator plays
     the real geometry, the recorder logs with the drawing's calibration, and calibrating on the
     logs gives back the real geometry."""
-    nominal, truth = perturbed_truth(7)
+    _nominal, truth = perturbed_truth(7)
     real = tmp_path / "real.yaml"
     real.write_text(robot_yaml(truth))
-    logs = [record_run(tmp_path / name, name, 6.0, seed=20 + k, simulated_robot=real) for k, name in enumerate(("line", "zigzag"))]
+    logs = [
+        record_run(tmp_path / name, name, 6.0, seed=20 + k, simulated_robot=real) for k, name in enumerate(("line", "zigzag"))
+    ]
     robot = Robot.from_yaml(PAPER_YAML)
     samples = [field_samples(log, robot, max_gap_s=0.25, strict=True) for log in logs]
     q, lengths, poses = (np.concatenate([getattr(x, k) for x in samples]) for k in ("q", "lengths", "poses"))

@@ -54,7 +54,9 @@ def test_build_list_show_diff_export_and_reimport(tmp_path):
     # %.12g in cm and degrees keeps 12 significant digits: at most 5e-12 relative.
     assert np.allclose(np.sort(back[:, numeric], axis=0), np.sort(original[:, numeric], axis=0), rtol=5e-12, atol=1e-15)
     parquet = tmp_path / "a.parquet"
-    assert pipeline("export", a, "--format", "parquet", "--split", "validation", "--out", parquet, "--store", store).returncode == 0
+    assert (
+        pipeline("export", a, "--format", "parquet", "--split", "validation", "--out", parquet, "--store", store).returncode == 0
+    )
     again = pipeline("export", a, "--format", "csv", "--out", csv_a, "--store", store)
     assert again.returncode == 1 and "exists" in again.stderr
 
@@ -64,19 +66,26 @@ def test_user_mistakes_are_clear_errors(tmp_path):
     assert unknown.returncode == 1 and "no dataset 'deadbeef'" in unknown.stderr and "Traceback" not in unknown.stderr
     missing = pipeline("build-dataset", write_recipe(tmp_path), "--log", tmp_path / "nope.mcap", "--store", tmp_path / "s")
     assert missing.returncode == 1 and "no such log file or folder" in missing.stderr
-    bad = pipeline("build-dataset", write_recipe(tmp_path, "bad", split={"fractions": [0.5, 0.1, 0.1], "group": "sample"}),
-                   "--store", tmp_path / "s")
+    bad = pipeline(
+        "build-dataset",
+        write_recipe(tmp_path, "bad", split={"fractions": [0.5, 0.1, 0.1], "group": "sample"}),
+        "--store",
+        tmp_path / "s",
+    )
     assert bad.returncode == 1 and "split.fractions: expected three non-negative fractions summing to 1" in bad.stderr
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"poses__kind": "spiral"}, "poses.kind: expected one of grid, random"),
-    ({"seed": -1}, "seed: expected a non-negative integer"),
-    ({"robot": "missing.yaml"}, "robot: no robot file"),
-    ({"configurations__count": 2.5}, "configurations.count: expected a whole number"),
-    ({"poses__min_tension_factor": 1.5}, "poses.min_tension_factor: expected a value in [0, 1)"),
-    ({"configurations__alpha_deg": [38.0, 28.0]}, "configurations.alpha_deg: expected [min, max] with min < max"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"poses__kind": "spiral"}, "poses.kind: expected one of grid, random"),
+        ({"seed": -1}, "seed: expected a non-negative integer"),
+        ({"robot": "missing.yaml"}, "robot: no robot file"),
+        ({"configurations__count": 2.5}, "configurations.count: expected a whole number"),
+        ({"poses__min_tension_factor": 1.5}, "poses.min_tension_factor: expected a value in [0, 1)"),
+        ({"configurations__alpha_deg": [38.0, 28.0]}, "configurations.alpha_deg: expected [min, max] with min < max"),
+    ],
+)
 def test_bad_recipes_are_refused(tmp_path, change, message):
     with pytest.raises(ConfigError) as info:
         load_recipe(write_recipe(tmp_path, **change))

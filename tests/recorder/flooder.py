@@ -35,8 +35,10 @@ def datagrams(rng: np.random.Generator) -> tuple[list[bytes], int]:
     unknown = [sealed(HEADER.pack(b"CQ", 1, int(s), 0, 0, 16) + bytes(16)) for s in rng.integers(8, 256, 100)]
     huge = [rng.bytes(HUGE_BYTES) for _ in range(4)]
     base = 10**9
-    hopping = [encode(1 + k % 4, base - (k // 2) * (SEQUENCE_WINDOW + 10) + (k % 2) * (SEQUENCE_WINDOW - 1), k, (k, k))
-               for k in range(400)]
+    hopping = [
+        encode(1 + k % 4, base - (k // 2) * (SEQUENCE_WINDOW + 10) + (k % 2) * (SEQUENCE_WINDOW - 1), k, (k, k))
+        for k in range(400)
+    ]
     return noise + flipped + lying + wrong_size + unknown + huge + hopping, len(hopping)
 
 
@@ -59,8 +61,17 @@ def main() -> None:
             except OSError:  # the sender's own buffer is full: a flood does not wait
                 refused += 1
     elapsed = time.perf_counter() - start
-    print(json.dumps({"sent": sent, "refused_by_own_kernel": refused, "seconds": elapsed, "rate": sent / elapsed,
-                      "valid_share": valid / len(mix)}))
+    print(
+        json.dumps(
+            {
+                "sent": sent,
+                "refused_by_own_kernel": refused,
+                "seconds": elapsed,
+                "rate": sent / elapsed,
+                "valid_share": valid / len(mix),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ class RecorderProcess(StartedRecorder):
     """`recorder record` on free loopback ports; `stop()` sends SIGINT and returns the log paths.
     Every one started is killed at the end of its test if still running (tests/conftest.py)."""
 
-    running: list["RecorderProcess"] = []
+    running: list[RecorderProcess] = []
 
     def __init__(self, out: Path, *extra: str) -> None:
         started = start_recorder("--out", str(out), "--udp-port", "0", "--tcp-port", "0", "--no-status", *extra)

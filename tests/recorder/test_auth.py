@@ -27,8 +27,11 @@ def test_an_authenticated_frame_round_trips_only_with_its_key():
     assert frame[2] == AUTHENTICATED and len(frame) == len(encode(1, 7, 123, (10, 20))) + MAC_SIZE
     decoded = decode(frame, KEY)
     assert isinstance(decoded, Frame) and decoded.values == (10, 20) and decoded.sequence == 7
-    for data, key, reason in ((frame, OTHER, Reason.BAD_MAC), (encode(1, 7, 123, (10, 20)), KEY, Reason.MISSING_MAC),
-                              (frame, None, Reason.UNEXPECTED_MAC)):
+    for data, key, reason in (
+        (frame, OTHER, Reason.BAD_MAC),
+        (encode(1, 7, 123, (10, 20)), KEY, Reason.MISSING_MAC),
+        (frame, None, Reason.UNEXPECTED_MAC),
+    ):
         rejected = decode(data, key)
         assert isinstance(rejected, Rejection) and rejected.reason is reason
 
@@ -44,7 +47,7 @@ def test_changing_any_byte_of_payload_or_tag_is_caught(position, flip):
     index = (18 + position) if position < 16 else len(frame) - MAC_SIZE + position - 16
     frame[index] ^= flip
     if index < end:
-        frame[end:end + 4] = zlib.crc32(bytes(frame[:end])).to_bytes(4, "little")
+        frame[end : end + 4] = zlib.crc32(bytes(frame[:end])).to_bytes(4, "little")
     rejected = decode(bytes(frame), KEY)
     assert isinstance(rejected, Rejection) and rejected.reason is Reason.BAD_MAC
 
@@ -77,9 +80,26 @@ def test_a_forged_frame_is_not_recorded(tmp_path):
 def test_a_short_or_unreadable_key_is_refused(tmp_path):
     (tmp_path / "short.key").write_text("00ff")
     (tmp_path / "text.key").write_text("not hex at all")
-    for key, words in (("short.key", "at least 16 are needed"), ("text.key", "expected hex text"),
-                       ("missing.key", "cannot read the key file")):
-        done = subprocess.run([str(BIN / "recorder"), "record", "--out", str(tmp_path / "logs"), "--udp-port", "0",
-                               "--duration", "0.1", "--auth-key-file", str(tmp_path / key)],
-                              capture_output=True, text=True, timeout=60)
+    for key, words in (
+        ("short.key", "at least 16 are needed"),
+        ("text.key", "expected hex text"),
+        ("missing.key", "cannot read the key file"),
+    ):
+        done = subprocess.run(
+            [
+                str(BIN / "recorder"),
+                "record",
+                "--out",
+                str(tmp_path / "logs"),
+                "--udp-port",
+                "0",
+                "--duration",
+                "0.1",
+                "--auth-key-file",
+                str(tmp_path / key),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert done.returncode != 0 and words in done.stderr and "Traceback" not in done.stderr

@@ -13,23 +13,50 @@ from recorder.cdr import ENCODERS
 from recorder.log_format import SCHEMAS
 
 text = st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=12)
-stamp = st.fixed_dictionaries({"sec": st.integers(-2**31, 2**31 - 1), "nanosec": st.integers(0, 2**32 - 1)})
+stamp = st.fixed_dictionaries({"sec": st.integers(-(2**31), 2**31 - 1), "nanosec": st.integers(0, 2**32 - 1)})
 header = st.fixed_dictionaries({"stamp": stamp, "frame_id": text})
 number = st.floats(allow_nan=False)
 MESSAGES = {
     "cablesquad_msgs/msg/RawFrame": st.fixed_dictionaries(
-        {"receive_stamp": stamp, "transport": text, "reason": text, "data": st.binary(max_size=80)}),
+        {"receive_stamp": stamp, "transport": text, "reason": text, "data": st.binary(max_size=80)}
+    ),
     "sensor_msgs/msg/JointState": st.fixed_dictionaries(
-        {"header": header, "name": st.lists(text, max_size=3), "position": st.lists(number, max_size=3),
-         "velocity": st.lists(number, max_size=2), "effort": st.lists(number, max_size=2)}),
+        {
+            "header": header,
+            "name": st.lists(text, max_size=3),
+            "position": st.lists(number, max_size=3),
+            "velocity": st.lists(number, max_size=2),
+            "effort": st.lists(number, max_size=2),
+        }
+    ),
     "geometry_msgs/msg/PoseStamped": st.fixed_dictionaries(
-        {"header": header, "pose": st.fixed_dictionaries({
-            "position": st.fixed_dictionaries({k: number for k in "xyz"}),
-            "orientation": st.fixed_dictionaries({k: number for k in "xyzw"})})}),
+        {
+            "header": header,
+            "pose": st.fixed_dictionaries(
+                {
+                    "position": st.fixed_dictionaries({k: number for k in "xyz"}),
+                    "orientation": st.fixed_dictionaries({k: number for k in "xyzw"}),
+                }
+            ),
+        }
+    ),
     "diagnostic_msgs/msg/DiagnosticArray": st.fixed_dictionaries(
-        {"header": header, "status": st.lists(st.fixed_dictionaries(
-            {"level": st.integers(0, 3), "name": text, "message": text, "hardware_id": text,
-             "values": st.lists(st.fixed_dictionaries({"key": text, "value": text}), max_size=3)}), max_size=3)}),
+        {
+            "header": header,
+            "status": st.lists(
+                st.fixed_dictionaries(
+                    {
+                        "level": st.integers(0, 3),
+                        "name": text,
+                        "message": text,
+                        "hardware_id": text,
+                        "values": st.lists(st.fixed_dictionaries({"key": text, "value": text}), max_size=3),
+                    }
+                ),
+                max_size=3,
+            ),
+        }
+    ),
 }
 
 

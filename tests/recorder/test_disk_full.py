@@ -30,11 +30,12 @@ def test_a_full_disk_stops_the_recorder_cleanly_and_the_log_recovers(tmp_path):
         deadline = time.monotonic() + 20
         while process.poll() is None and time.monotonic() < deadline:
             for _ in range(200):
-                sender.sendto(encode(1 + sent % 4, sent, time.time_ns(), (sent * 7919 % 100_000, sent * 104729 % 300_000)),
-                              address)
+                sender.sendto(
+                    encode(1 + sent % 4, sent, time.time_ns(), (sent * 7919 % 100_000, sent * 104729 % 300_000)), address
+                )
                 sent += 1
             time.sleep(0.01)
-    out, err = process.communicate(timeout=30)
+    _out, err = process.communicate(timeout=30)
     assert process.returncode == 1, err
     assert "stopped recording: cannot write the log (File too large)" in err and "recorder recover" in err
     assert "Traceback" not in err

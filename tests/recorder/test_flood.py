@@ -30,7 +30,7 @@ def good_stream(address: tuple[str, int], transport: str, source_id: int, second
         emit = sock.sendall
     else:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        emit = lambda data: sock.sendto(data, address)  # noqa: E731
+        emit = lambda data: sock.sendto(data, address)
     count = int(seconds * GOOD_HZ)
     values = (0.1, 0.2, 0.3) if source_id == 7 else (33_000_000,)
     for k in range(count):
@@ -46,8 +46,12 @@ def flood(tmp_path, rate: float = 0.0) -> dict:
     recorder = RecorderProcess(tmp_path)
     host, port = recorder.addresses["udp"]
     baseline_kb = rss_kb(recorder.process.pid)
-    flooder = subprocess.Popen([sys.executable, "-m", "tests.recorder.flooder", host, str(port), str(FLOOD_S), str(rate)],
-                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    flooder = subprocess.Popen(
+        [sys.executable, "-m", "tests.recorder.flooder", host, str(port), str(FLOOD_S), str(rate)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     sent = {}
 
     def genuine(transport: str, source_id: int) -> None:
@@ -68,10 +72,16 @@ def flood(tmp_path, rate: float = 0.0) -> dict:
     paths, stderr = recorder.stop()
     kept = [d for d in (decode(b) for _, b in raw_frames(paths[0])) if isinstance(d, Frame)]
     summary = describe(paths[0])["end"]["summary"]
-    return {"offered": offered, "sent": sent, "growth_mb": (peak_kb - baseline_kb) / 1024, "stderr": stderr,
-            "tracker": sorted(f.sequence for f in kept if f.source.id == 7),
-            "inclinometer": summary["sources"]["inclinometer_alpha"], "rejected": summary["rejected"],
-            "flood_recorded": sum(summary["sources"].get(f"anchor{i}", {}).get("received", 0) for i in range(1, 5))}
+    return {
+        "offered": offered,
+        "sent": sent,
+        "growth_mb": (peak_kb - baseline_kb) / 1024,
+        "stderr": stderr,
+        "tracker": sorted(f.sequence for f in kept if f.source.id == 7),
+        "inclinometer": summary["sources"]["inclinometer_alpha"],
+        "rejected": summary["rejected"],
+        "flood_recorded": sum(summary["sources"].get(f"anchor{i}", {}).get("received", 0) for i in range(1, 5)),
+    }
 
 
 def test_a_flood_far_beyond_capacity_does_not_stop_the_recorder_or_starve_tcp(tmp_path):
@@ -85,8 +95,10 @@ def test_a_flood_far_beyond_capacity_does_not_stop_the_recorder_or_starve_tcp(tm
     assert inclinometer["received"] > 0
     assert {"bad_magic", "bad_crc", "oversized", "bad_length", "unknown_source", "truncated"} <= set(found["rejected"])
     assert "rejected:" in found["stderr"]
-    print(f"flood {found['offered']['rate']:,.0f} datagrams/s; memory +{found['growth_mb']:.1f} MB; "
-          f"inclinometer {inclinometer['received']}/{found['sent'][5]} received; rejected {sum(found['rejected'].values()):,}")
+    print(
+        f"flood {found['offered']['rate']:,.0f} datagrams/s; memory +{found['growth_mb']:.1f} MB; "
+        f"inclinometer {inclinometer['received']}/{found['sent'][5]} received; rejected {sum(found['rejected'].values()):,}"
+    )
 
 
 def test_a_flood_at_three_times_the_rated_load_loses_no_good_frame(tmp_path):
@@ -99,5 +111,7 @@ def test_a_flood_at_three_times_the_rated_load_loses_no_good_frame(tmp_path):
     assert (found["inclinometer"]["received"], found["inclinometer"]["lost"]) == (found["sent"][5], 0)
     # Every flood datagram reached the recorder: each is recorded (its valid anchor frames) or counted.
     assert found["flood_recorded"] + sum(found["rejected"].values()) == found["offered"]["sent"]
-    print(f"paced flood {found['offered']['rate']:,.0f} datagrams/s; memory +{found['growth_mb']:.1f} MB; "
-          f"rejected {sum(found['rejected'].values()):,}")
+    print(
+        f"paced flood {found['offered']['rate']:,.0f} datagrams/s; memory +{found['growth_mb']:.1f} MB; "
+        f"rejected {sum(found['rejected'].values()):,}"
+    )

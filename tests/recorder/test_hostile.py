@@ -22,11 +22,19 @@ PER_EXAMPLE = 200  # 100,000 malformed frames in all
 HUGE = 65_000  # near the largest UDP datagram
 
 
-valid = st.builds(lambda s, q, t, a, b: encode(s, q, t, (a, b)), st.integers(1, 4), st.integers(0, 2**32 - 1),
-                  st.integers(-2**63, 2**63 - 1), st.integers(-2**63, 2**63 - 1), st.integers(-2**63, 2**63 - 1))
+valid = st.builds(
+    lambda s, q, t, a, b: encode(s, q, t, (a, b)),
+    st.integers(1, 4),
+    st.integers(0, 2**32 - 1),
+    st.integers(-(2**63), 2**63 - 1),
+    st.integers(-(2**63), 2**63 - 1),
+    st.integers(-(2**63), 2**63 - 1),
+)
 malformed = st.one_of(
     st.binary(max_size=120),
-    st.tuples(valid, st.integers(0, 37), st.integers(1, 255)).map(lambda v: v[0][: v[1]] + bytes([v[0][v[1]] ^ v[2]]) + v[0][v[1] + 1 :]),
+    st.tuples(valid, st.integers(0, 37), st.integers(1, 255)).map(
+        lambda v: v[0][: v[1]] + bytes([v[0][v[1]] ^ v[2]]) + v[0][v[1] + 1 :]
+    ),
     st.tuples(valid, st.integers(0, 39)).map(lambda v: v[0][: v[1]]),
     st.tuples(valid, st.binary(min_size=1, max_size=200)).map(lambda v: v[0] + v[1]),
     st.tuples(valid, st.integers(2, 255)).map(lambda v: sealed(v[0][:2] + bytes([v[1]]) + v[0][3:-4])),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from kinematics.robot_config import load_robot_config
@@ -71,14 +73,14 @@ def test_a_source_that_goes_away_and_comes_back_is_an_event():
     quiet = 2_500 * MS
     after = anchor_run(ingest, 100 + 250, 50, epoch + 1_000 * MS + quiet, 1_000 * MS + quiet)
     assert stamps_and_events(before)[1] == []
-    stamps, events = stamps_and_events(after)
+    _stamps, events = stamps_and_events(after)
     assert [e["name"] for e in events] == ["recorder/anchor1/silence"]
     values = {v["key"]: v["value"] for v in events[0]["values"]}
     assert float(values["silent_s"]) == pytest.approx((quiet + 10 * MS) / 1e9)  # last frame to first frame back
     assert values["sequence"] == "350"
     counts = ingest.summary()["sources"]["anchor1"]
     assert (counts["silences"], counts["silent_s"], counts["lost"]) == (1, round((quiet + 10 * MS) / 1e9, 3), 250)
-    assert SILENCE_NS < quiet
+    assert quiet > SILENCE_NS
 
 
 def test_a_source_restarting_its_sequence_after_a_silence_is_not_taken_for_duplicates():
@@ -117,7 +119,7 @@ def test_a_jumping_sender_clock_is_flagged_and_the_timeline_stays_on_the_receive
     assert {v["key"]: v["value"] for v in events[0]["values"]}["jump_s"] == f"{jump_s:+.3f}"
     receive = [r[2] for r in records if r[0] == TOPIC_JOINTS]
     assert max(abs(r - s) for r, s in zip(receive, stamps)) == 0  # every frame here arrives with the least delay
-    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert all(b > a for a, b in itertools.pairwise(stamps))
     assert ingest.summary()["sources"]["anchor1"]["clock_jumps"] == 1
     assert abs(jump) > CLOCK_JUMP_NS
 

@@ -40,7 +40,7 @@ def test_every_delivered_frame_is_logged_and_calibrated_to_encoder_resolution(tm
     recorder = RecorderProcess(tmp_path, "--bridge", "B7", "--cables", "C12,C13", "--note", "test run")
     send(frames, recorder.addresses[transport], transport, speed=1.0)
     time.sleep(0.3)
-    paths, err = recorder.stop()
+    paths, _err = recorder.stop()
     assert len(paths) == 1
     raw = [decode(blob) for _, blob in raw_frames(paths[0])]
     assert sorted((f.source.id, f.sequence) for f in raw) == sorted(frame_ids(f.frame for f in frames))
@@ -75,7 +75,7 @@ def test_imperfect_run_counts_loss_duplicates_and_reordering(tmp_path, robot):
     recorder = RecorderProcess(tmp_path)
     send(frames, recorder.addresses["udp"], "udp", speed=10.0)
     time.sleep(0.3)
-    paths, err = recorder.stop(signal.SIGTERM)
+    paths, _err = recorder.stop(signal.SIGTERM)
     sent = frame_ids(f.frame for f in frames)
     unique = set(sent)
     logged = frame_ids(blob for _, blob in raw_frames(paths[0]))
@@ -105,8 +105,22 @@ def test_reader_synchronises_without_inventing_samples(tmp_path, robot):
 
 def test_info_and_cli_summary(tmp_path, robot):
     recorder = RecorderProcess(tmp_path, "--note", "cli")
-    sim = subprocess.run([str(BIN / "recorder"), "simulate", "--to", "%s:%d" % recorder.addresses["udp"],
-                          "--duration", "2", "--speed", "10", "--clean"], capture_output=True, text=True, timeout=60)
+    sim = subprocess.run(
+        [
+            str(BIN / "recorder"),
+            "simulate",
+            "--to",
+            "%s:%d" % recorder.addresses["udp"],
+            "--duration",
+            "2",
+            "--speed",
+            "10",
+            "--clean",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert sim.returncode == 0, sim.stderr
     time.sleep(0.3)
     paths, err = recorder.stop()
@@ -122,8 +136,9 @@ def test_clock_offsets_are_removed_from_the_stamps(tmp_path, robot):
     """Sources whose clocks are off by up to 0.5 s: the measurement stamps land on the
     recorder's clock (within network delay), the raw frames keep the source's own time."""
     truth = make_truth(robot, "line", 2.0, seed=7)
-    frames = schedule(robot, truth, Imperfections(**{**vars(CLEAN), "clock_offset_ms": 500.0}), DEFAULT_RATES,
-                      seed=8, epoch_ns=time.time_ns())
+    frames = schedule(
+        robot, truth, Imperfections(**{**vars(CLEAN), "clock_offset_ms": 500.0}), DEFAULT_RATES, seed=8, epoch_ns=time.time_ns()
+    )
     paths = record(tmp_path, frames)
     raw = [(receive_ns, decode(blob)) for receive_ns, blob in raw_frames(paths[0])]
     joints = decode_topics(salvage(paths[0]), ("/squad/joint_states",))["/squad/joint_states"]
@@ -159,19 +174,25 @@ def test_a_damaged_log_is_read_with_a_warning(tmp_path, robot):
     with pytest.warns(DamagedLogWarning, match="not closed properly"):
         streams = read_log(recorder.log)
     assert streams.damaged and len(streams.joints["l1"][0]) > 100
-    bad = subprocess.run([str(BIN / "recorder"), "recover", str(PAPER_YAML), "--out", str(tmp_path / "x.mcap")],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [str(BIN / "recorder"), "recover", str(PAPER_YAML), "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True
+    )
     assert bad.returncode == 1 and "no readable MCAP records" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_user_mistakes_get_clear_errors(tmp_path):
     blocked = tmp_path / "file"
     blocked.write_text("not a folder")
-    run = subprocess.run([str(BIN / "recorder"), "record", "--out", str(blocked), "--udp-port", "0", "--duration", "1"],
-                         capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [str(BIN / "recorder"), "record", "--out", str(blocked), "--udp-port", "0", "--duration", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 1 and f"cannot write logs to {blocked}" in run.stderr and "Traceback" not in run.stderr
-    run = subprocess.run([str(BIN / "recorder"), "simulate", "--to", "localhost", "--duration", "0.1"],
-                         capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [str(BIN / "recorder"), "simulate", "--to", "localhost", "--duration", "0.1"], capture_output=True, text=True, timeout=60
+    )
     assert run.returncode == 2 and "expected HOST:PORT" in run.stderr
 
 
@@ -215,8 +236,22 @@ def test_the_ready_file_names_the_free_ports_picked_and_frames_sent_there_are_re
 
 
 def test_a_ready_file_that_cannot_be_written_refuses_the_run_and_closes_the_log(tmp_path):
-    run = subprocess.run([str(BIN / "recorder"), "record", "--out", str(tmp_path), "--udp-port", "0", "--no-status",
-                          "--ready-file", str(tmp_path / "missing" / "ready.json")], capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [
+            str(BIN / "recorder"),
+            "record",
+            "--out",
+            str(tmp_path),
+            "--udp-port",
+            "0",
+            "--no-status",
+            "--ready-file",
+            str(tmp_path / "missing" / "ready.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 1 and "cannot write the ready file" in run.stderr and "Traceback" not in run.stderr
     assert describe(next(tmp_path.glob("*.mcap")))["complete"]
 

@@ -27,8 +27,17 @@ def events(path) -> list[dict]:
 
 
 def simulate(address: tuple[str, int], transport: str) -> None:
-    command = [str(BIN / "recorder"), "simulate", "--to", f"{address[0]}:{address[1]}", "--transport", transport,
-               "--duration", "1.5", "--clean"]
+    command = [
+        str(BIN / "recorder"),
+        "simulate",
+        "--to",
+        f"{address[0]}:{address[1]}",
+        "--transport",
+        transport,
+        "--duration",
+        "1.5",
+        "--clean",
+    ]
     run = subprocess.run(command, capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
 

@@ -63,8 +63,7 @@ def test_decode_never_raises_and_never_accepts_noise(data):
 
 
 @settings(max_examples=500, deadline=None)
-@given(st.lists(st.one_of(st.binary(max_size=40), st.sampled_from([GOOD, *BAD.values()])), max_size=30),
-       st.integers(1, 50))
+@given(st.lists(st.one_of(st.binary(max_size=40), st.sampled_from([GOOD, *BAD.values()])), max_size=30), st.integers(1, 50))
 def test_stream_decoder_accounts_for_every_byte(pieces, step):
     stream = b"".join(pieces)
     decoder = StreamDecoder()

@@ -43,8 +43,10 @@ def model(trained, tmp_path_factory) -> dict:
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> dict[str, Path]:
     folder = tmp_path_factory.mktemp("replay-logs")
-    return {"tracked": record_run(folder / "a", "walk", 3.0, 21),
-            "untracked": record_run(folder / "b", "line", 1.5, 22, tracker=False)}
+    return {
+        "tracked": record_run(folder / "a", "walk", 3.0, 21),
+        "untracked": record_run(folder / "b", "line", 1.5, 22, tracker=False),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -52,14 +54,23 @@ def tracked(model, logs, tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("replayed") / "out"
     done = replay("run", logs["tracked"], "--registry", model["registry"], "--out", out, "--baseline")
     assert done.returncode == 0, done.stderr
-    return {"out": out, "done": done, "summary": json.loads((out / "summary.json").read_text()),
-            "samples": pq.read_table(out / "samples.parquet").to_pandas()}
+    return {
+        "out": out,
+        "done": done,
+        "summary": json.loads((out / "summary.json").read_text()),
+        "samples": pq.read_table(out / "samples.parquet").to_pandas(),
+    }
 
 
 def test_run_writes_every_output(tracked):
     out, summary, samples = tracked["out"], tracked["summary"], tracked["samples"]
-    assert sorted(p.name for p in out.iterdir()) == ["errors.png", "estimates.mcap", "replay.rrd", "samples.parquet",
-                                                     "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "errors.png",
+        "estimates.mcap",
+        "replay.rrd",
+        "samples.parquet",
+        "summary.json",
+    ]
     assert (out / "errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert summary["samples"] == len(samples) > 50 and summary["has_reference"]
     assert summary["verdicts"]["converged"] == int((samples["verdict"] == "converged").sum())
@@ -77,8 +88,9 @@ def test_cascade_matches_the_least_squares_solution_of_the_measured_lengths(trac
     reference = samples[["reference_x", "reference_y", "reference_phi"]].to_numpy()
     cascade = samples[["cascade_x", "cascade_y", "cascade_phi"]].to_numpy()
     for k in np.flatnonzero(valid.to_numpy()):
-        exact = least_squares(lambda pose: robot.inverse(pose[None], q[k, 4:])[0] - q[k, :4], reference[k],
-                              xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+        exact = least_squares(
+            lambda pose: robot.inverse(pose[None], q[k, 4:])[0] - q[k, :4], reference[k], xtol=1e-15, ftol=1e-15, gtol=1e-15
+        ).x
         np.testing.assert_allclose(cascade[k], exact, atol=1e-6)
 
 
@@ -123,7 +135,7 @@ def test_log_with_a_damaged_tail_is_replayed_with_a_warning(model, logs, tmp_pat
     assert done.returncode == 0, done.stderr
     assert "not closed properly" in done.stderr
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert 0 < summary["samples"] and summary["warnings"]
+    assert summary["samples"] > 0 and summary["warnings"]
 
 
 def test_model_for_another_robot_is_refused(model, logs, tmp_path):
@@ -156,15 +168,28 @@ def test_log_of_another_robot_is_refused(model, tmp_path):
 def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
     from pipeline.store import Store
 
-    on_split = replay("evaluate", "--data", model["dataset"], "--split", "validation", "--store", model["store"],
-                      "--registry", model["registry"], "--json", "--residual-tol-mm", "1e-6")
+    on_split = replay(
+        "evaluate",
+        "--data",
+        model["dataset"],
+        "--split",
+        "validation",
+        "--store",
+        model["store"],
+        "--registry",
+        model["registry"],
+        "--json",
+        "--residual-tol-mm",
+        "1e-6",
+    )
     assert on_split.returncode == 0, on_split.stderr
     report = json.loads(on_split.stdout)
     card = json.loads((model["registry"] / model["version"] / "card.json").read_text())
     assert report["samples"] == card["metrics"]["validation"]["samples"]
     assert report["cascade_convergence"] == card["metrics"]["validation"]["cascade_convergence"]
-    np.testing.assert_allclose(report["network"]["x"]["error_max"], card["metrics"]["validation"]["axes"]["x"]["error_max"],
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        report["network"]["x"]["error_max"], card["metrics"]["validation"]["axes"]["x"]["error_max"], rtol=1e-9
+    )
     text = tmp_path / "validation.txt"
     Store(model["store"]).export(model["dataset"], "paper-txt", text, "validation")
     on_text = replay("evaluate", "--data", text, "--registry", model["registry"])
@@ -173,8 +198,17 @@ def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
 
 
 def test_paper_experiment_reports_table_4(model, tmp_path):
-    done = replay("paper-experiment", "--registry", model["registry"], "--dataset", model["dataset"], "--store", model["store"],
-                  "--out", tmp_path / "paper")
+    done = replay(
+        "paper-experiment",
+        "--registry",
+        model["registry"],
+        "--dataset",
+        model["dataset"],
+        "--store",
+        model["store"],
+        "--out",
+        tmp_path / "paper",
+    )
     assert done.returncode == 0, done.stderr
     results = json.loads((tmp_path / "paper" / "results.json").read_text())["results"]
     trajectory = results["published trajectory (50 points)"]
@@ -196,8 +230,16 @@ def test_untrusted_poses_are_never_filled_in(tracked):
 BACKWARDS = range(20, 30)  # samples whose source clock was set back 2.5 s, then put right
 
 
-def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", bad: float = float("nan"), nan_reference: int = 0,
-                backwards: bool = False) -> Path:
+def _faulty_log(
+    path: Path,
+    robot: Robot,
+    *,
+    drop: str = "",
+    nan_in: str = "",
+    bad: float = float("nan"),
+    nan_reference: int = 0,
+    backwards: bool = False,
+) -> Path:
     """A log written directly with the log format: the published trajectory at the nominal
     configuration, 10 Hz, with one joint stream missing, NaNs (or `bad`) in one, NaN reference
     poses, or stamps that go 2.5 s back in time for the samples in BACKWARDS."""
@@ -214,21 +256,28 @@ def _faulty_log(path: Path, robot: Robot, *, drop: str = "", nan_in: str = "", b
         t = start + k * 100_000_000 - (2_500_000_000 if backwards and k in BACKWARDS else 0)
         names = [n for n in JOINT_NAMES if n != drop]
         values = [bad if n == nan_in and k % 4 == 1 else float(row[JOINT_NAMES.index(n)]) for n in names]
-        writer.write(TOPIC_JOINTS, {"header": {"stamp": stamp(t), "frame_id": "test"}, "name": names, "position": values,
-                                    "velocity": [], "effort": []}, t, t)
+        writer.write(
+            TOPIC_JOINTS,
+            {"header": {"stamp": stamp(t), "frame_id": "test"}, "name": names, "position": values, "velocity": [], "effort": []},
+            t,
+            t,
+        )
         reference = np.full(3, np.nan) if k < nan_reference else pose
         writer.write(TOPIC_REFERENCE, pose_message(t, "tracker", *reference.tolist()), t, t)
     writer.close(run_metadata())
     return path
 
 
-@pytest.mark.parametrize("fault, expected", [
-    ({"drop": "alpha"}, "no measurements of alpha"),
-    ({"nan_in": "l2"}, "non-finite values of l2"),
-    ({"nan_in": "beta", "bad": float("inf")}, "non-finite values of beta"),
-    ({"nan_reference": 5}, "5 non-finite reference poses"),
-    ({"backwards": True}, f"time goes backwards in l1: {len(BACKWARDS)} samples stamped up to 2.400 s before"),
-])
+@pytest.mark.parametrize(
+    "fault, expected",
+    [
+        ({"drop": "alpha"}, "no measurements of alpha"),
+        ({"nan_in": "l2"}, "non-finite values of l2"),
+        ({"nan_in": "beta", "bad": float("inf")}, "non-finite values of beta"),
+        ({"nan_reference": 5}, "5 non-finite reference poses"),
+        ({"backwards": True}, f"time goes backwards in l1: {len(BACKWARDS)} samples stamped up to 2.400 s before"),
+    ],
+)
 def test_faulty_logs_are_reported_and_the_rest_replayed(model, tmp_path, fault, expected):
     robot = Robot.from_yaml(PAPER_YAML)
     log = _faulty_log(tmp_path / "faulty.mcap", robot, **fault)

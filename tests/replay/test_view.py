@@ -43,9 +43,16 @@ def replay_result(robot: Robot, with_reference: bool = True) -> ReplayResult:
     verdict[NOT_CONVERGED_ROWS] = Verdict.NOT_CONVERGED
     network = poses + NETWORK_OFFSET
     return ReplayResult(
-        name="published-trajectory", time_ns=1_700_000_000_000_000_000 + np.arange(n, dtype=np.int64) * PERIOD_NS,
-        q=q, network=network, cascade=cascade, verdict=verdict, residual=np.linspace(1e-12, 1e-10, n),
-        iterations=np.arange(n) % 7 + 1, solve_seconds=np.full(n, 25e-6), start=network,
+        name="published-trajectory",
+        time_ns=1_700_000_000_000_000_000 + np.arange(n, dtype=np.int64) * PERIOD_NS,
+        q=q,
+        network=network,
+        cascade=cascade,
+        verdict=verdict,
+        residual=np.linspace(1e-12, 1e-10, n),
+        iterations=np.arange(n) % 7 + 1,
+        solve_seconds=np.full(n, 25e-6),
+        start=network,
         reference=poses if with_reference else None,
     )
 
@@ -67,8 +74,9 @@ class Recording:
                 else:
                     self.seconds[row["sample"]] = row["time"].total_seconds()
                     self.temporal[chunk.entity_path].setdefault(row.pop("sample"), {}).update(row)
-        self.blueprint = [row for store in reader.blueprints() for chunk in reader.stream(store=store).to_chunks()
-                          for row in _with_path(chunk)]
+        self.blueprint = [
+            row for store in reader.blueprints() for chunk in reader.stream(store=store).to_chunks() for row in _with_path(chunk)
+        ]
 
     @property
     def entities(self) -> set[str]:
@@ -108,8 +116,15 @@ def outline(pose: np.ndarray) -> np.ndarray:
 
 def test_scene_and_series_entities_exist(recorded):
     _, rec = recorded
-    expected = {"/scene/stay_cables", "/scene/anchors", "/scene/cables", "/series/residual_m", "/series/iterations",
-                "/series/solve_time_us", "/series/verdict"}
+    expected = {
+        "/scene/stay_cables",
+        "/scene/anchors",
+        "/scene/cables",
+        "/series/residual_m",
+        "/series/iterations",
+        "/series/solve_time_us",
+        "/series/verdict",
+    }
     for name in ("reference", "network", "cascade"):
         expected |= {f"/scene/{name}/platform", f"/scene/{name}/trajectory", f"/scene/{name}/position"}
     for name in ("network", "cascade"):
@@ -132,8 +147,9 @@ def test_platform_outlines_are_the_rotated_attachment_points(recorded):
 
 def test_colours_are_the_papers(recorded):
     _, rec = recorded
-    packed = {name: rec.static[f"/scene/{name}/platform"]["LineStrips2D:colors"][0]
-              for name in ("reference", "network", "cascade")}
+    packed = {
+        name: rec.static[f"/scene/{name}/platform"]["LineStrips2D:colors"][0] for name in ("reference", "network", "cascade")
+    }
     (r, g, b), black, red = ([(c >> shift) & 255 for shift in (24, 16, 8)] for c in packed.values())
     assert b > max(r, g) and black == [0, 0, 0] and red[0] > max(red[1:])
 
@@ -219,8 +235,10 @@ def test_recording_can_be_written_twice_in_one_process(paper_robot, tmp_path):
 
 def test_an_empty_replay_writes_a_recording_and_a_figure(paper_robot, tmp_path):
     full = replay_result(paper_robot)
-    empty = dataclasses.replace(full, **{f.name: getattr(full, f.name)[:0] for f in dataclasses.fields(full)
-                                         if isinstance(getattr(full, f.name), np.ndarray)})
+    empty = dataclasses.replace(
+        full,
+        **{f.name: getattr(full, f.name)[:0] for f in dataclasses.fields(full) if isinstance(getattr(full, f.name), np.ndarray)},
+    )
     rec = Recording(view.write_recording(tmp_path / "empty.rrd", paper_robot, empty))
     assert not rec.temporal
     assert figure.error_figure(tmp_path / "empty.png", empty).stat().st_size > 0

@@ -10,11 +10,19 @@ import yaml
 
 BIN = Path(sys.executable).parent
 SMALL_TRAIN = {
-    "name": "small", "seed": 0,
+    "name": "small",
+    "seed": 0,
     "model": {"hidden": [32, 32], "activation": "silu", "normalisation": "standard", "bias_init": 0.1},
     "optim": {"lr": 5e-3, "weight_decay": 0.0, "batch_size": 256, "loss": "mse", "schedule": "onecycle"},
-    "trainer": {"max_epochs": 20, "max_minutes": 0, "accelerator": "cpu", "devices": 1, "num_nodes": 1,
-                "strategy": "auto", "logger": "csv"},
+    "trainer": {
+        "max_epochs": 20,
+        "max_minutes": 0,
+        "accelerator": "cpu",
+        "devices": 1,
+        "num_nodes": 1,
+        "strategy": "auto",
+        "logger": "csv",
+    },
 }
 
 

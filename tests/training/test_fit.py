@@ -61,8 +61,20 @@ def test_numpy_runtime_matches_torch(trained):
 
 
 def test_same_config_and_dataset_give_the_same_weights(trained, tmp_path):
-    again = training("fit", "--dataset", trained["dataset"], "--config", trained["config"], "--store", trained["store"],
-                     "--registry", tmp_path / "models", "--logs", tmp_path / "logs", "--no-progress")
+    again = training(
+        "fit",
+        "--dataset",
+        trained["dataset"],
+        "--config",
+        trained["config"],
+        "--store",
+        trained["store"],
+        "--registry",
+        tmp_path / "models",
+        "--logs",
+        tmp_path / "logs",
+        "--no-progress",
+    )
     assert again.returncode == 0, again.stderr
     assert again.stdout.split()[-1] == trained["version"]
     card = json.loads((tmp_path / "models" / trained["version"] / "card.json").read_text())
@@ -90,8 +102,25 @@ def test_ddp_with_two_cpu_processes_gives_a_valid_model(small_store, tmp_path):
     from tests.training.helpers import write_train_config
 
     config = write_train_config(tmp_path, trainer__max_epochs=3)
-    done = training("fit", "--dataset", dataset, "--config", config, "--store", store, "--registry", tmp_path / "models",
-                    "--logs", tmp_path / "logs", "--no-progress", "--devices", "2", "--strategy", "ddp", timeout=600)
+    done = training(
+        "fit",
+        "--dataset",
+        dataset,
+        "--config",
+        config,
+        "--store",
+        store,
+        "--registry",
+        tmp_path / "models",
+        "--logs",
+        tmp_path / "logs",
+        "--no-progress",
+        "--devices",
+        "2",
+        "--strategy",
+        "ddp",
+        timeout=600,
+    )
     assert done.returncode == 0, done.stderr
     version = done.stdout.split()[-1]
     network = PoseNetwork(tmp_path / "models" / version)

@@ -58,8 +58,19 @@ def test_tampered_artifact_is_refused(trained, tmp_path, name):
 
 def test_evaluate_on_a_split_and_on_paper_text(trained, tmp_path):
     card = json.loads((trained["registry"] / trained["version"] / "card.json").read_text())
-    on_split = training("evaluate", trained["version"], "--dataset", trained["dataset"], "--split", "test", "--json",
-                        "--store", trained["store"], "--registry", trained["registry"])
+    on_split = training(
+        "evaluate",
+        trained["version"],
+        "--dataset",
+        trained["dataset"],
+        "--split",
+        "test",
+        "--json",
+        "--store",
+        trained["store"],
+        "--registry",
+        trained["registry"],
+    )
     assert on_split.returncode == 0, on_split.stderr
     assert json.loads(on_split.stdout) == card["metrics"]["test"]
     text = tmp_path / "test.txt"
@@ -73,8 +84,20 @@ def test_evaluate_on_a_split_and_on_paper_text(trained, tmp_path):
 
 
 def _fit(store, dataset, tmp_path, config=None):
-    return training("fit", "--dataset", dataset, "--config", config or write_train_config(tmp_path), "--store", store,
-                    "--registry", tmp_path / "models", "--logs", tmp_path / "logs", "--no-progress")
+    return training(
+        "fit",
+        "--dataset",
+        dataset,
+        "--config",
+        config or write_train_config(tmp_path),
+        "--store",
+        store,
+        "--registry",
+        tmp_path / "models",
+        "--logs",
+        tmp_path / "logs",
+        "--no-progress",
+    )
 
 
 def _refused(done, *words):
@@ -144,6 +167,7 @@ def test_a_model_for_another_robot_is_refused_by_evaluate(trained, tmp_path):
     card = json.loads(card_path.read_text())
     card["robot"]["content_hash"] = "f" * 64
     card_path.write_text(json.dumps(card))
-    done = training("evaluate", trained["version"], "--dataset", trained["dataset"], "--store", trained["store"],
-                    "--registry", registry)
+    done = training(
+        "evaluate", trained["version"], "--dataset", trained["dataset"], "--store", trained["store"], "--registry", registry
+    )
     _refused(done, "trained for robot", "paper-table3")

@@ -22,21 +22,39 @@ def job(tmp_path_factory):
     """A retraining config watching an empty log folder, with small recipes and a small net."""
     folder = tmp_path_factory.mktemp("retrain")
     (folder / "field").mkdir()
-    narrow = {"configurations__u_offset_m": [-0.05, 0.05], "configurations__alpha_deg": [32.0, 34.0],
-              "configurations__beta_deg": [44.0, 46.0]}
-    config = {"name": "test", "logs": "field", "robot": str(PAPER_YAML), "start": "fine-tune",
-              "recipe": write_recipe(folder, "mix", configurations__count=20, poses__per_configuration=100, **narrow).name,
-              "train": write_train_config(folder, trainer__max_epochs=30).name,
-              "benchmark": {"recipe": write_recipe(folder, "bench", seed=7, configurations__count=10, **narrow).name,
-                            "split": "test"},
-              "field_residual_tol_mm": 1.0, "gates": {"r2_tolerance": 0.5}}
+    narrow = {
+        "configurations__u_offset_m": [-0.05, 0.05],
+        "configurations__alpha_deg": [32.0, 34.0],
+        "configurations__beta_deg": [44.0, 46.0],
+    }
+    config = {
+        "name": "test",
+        "logs": "field",
+        "robot": str(PAPER_YAML),
+        "start": "fine-tune",
+        "recipe": write_recipe(folder, "mix", configurations__count=20, poses__per_configuration=100, **narrow).name,
+        "train": write_train_config(folder, trainer__max_epochs=30).name,
+        "benchmark": {"recipe": write_recipe(folder, "bench", seed=7, configurations__count=10, **narrow).name, "split": "test"},
+        "field_residual_tol_mm": 1.0,
+        "gates": {"r2_tolerance": 0.5},
+    }
     (folder / "nightly.yaml").write_text(yaml.safe_dump(config))
     return folder
 
 
 def _retrain(job):
-    return training("retrain", "--config", job / "nightly.yaml", "--store", job / "store", "--registry", job / "models",
-                    "--logs", job / "logs", timeout=600)
+    return training(
+        "retrain",
+        "--config",
+        job / "nightly.yaml",
+        "--store",
+        job / "store",
+        "--registry",
+        job / "models",
+        "--logs",
+        job / "logs",
+        timeout=600,
+    )
 
 
 def _state(job) -> tuple[list[str], dict]:
@@ -85,9 +103,22 @@ def test_a_second_run_refuses_while_one_holds_the_registry(job):
 def test_a_run_killed_halfway_leaves_the_registry_as_it_was(job):
     before = _state(job)
     record_run(job / "field" / "day3", "line", 2.0, 13)
-    process = subprocess.Popen([str(BIN / "training"), "retrain", "--config", job / "nightly.yaml", "--store", job / "store",
-                                "--registry", job / "models", "--logs", job / "logs"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        [
+            str(BIN / "training"),
+            "retrain",
+            "--config",
+            job / "nightly.yaml",
+            "--store",
+            job / "store",
+            "--registry",
+            job / "models",
+            "--logs",
+            job / "logs",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     datasets = set((job / "store").iterdir())
     deadline = time.monotonic() + 120
     while set((job / "store").iterdir()) == datasets and time.monotonic() < deadline:
