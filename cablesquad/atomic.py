@@ -136,7 +136,7 @@ def remove_abandoned(parent: Path) -> None:
     parent = Path(parent)
     for lock_path in parent.glob(f"{STAGING}*.lock"):
         try:
-            lock = open(lock_path)
+            lock = open(lock_path)  # noqa: SIM115 (held in the `with` below; opening may race its writer's cleanup)
         except FileNotFoundError:
             continue  # that writer just finished
         with lock:

@@ -21,7 +21,7 @@ CONSTANT_STD = 1e-6  # m or rad: a target this steady has no variance to standar
 _SCALE = np.array([1000.0, 1000.0, 180.0 / np.pi])
 
 
-def regression_metrics(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+def regression_metrics(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
     """SMAE, SMSE and R^2 averaged over the three outputs; None (undefined, never hidden) when a
     prediction is NaN or a target does not vary (std below CONSTANT_STD: nothing to standardise
     by, e.g. a field run at constant phi)."""
@@ -39,11 +39,11 @@ def _finite(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
+def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, str | float]]:
     """Per axis: error (prediction - truth) mean, std and max |error|, in mm or degrees."""
     predicted, truth = _checked(predicted, truth)
     error = (predicted - truth) * _SCALE
-    out = {}
+    out: dict[str, dict[str, str | float]] = {}
     for k, axis in enumerate(AXES):
         e = error[:, k]
         out[axis] = {

@@ -31,9 +31,11 @@ def _erfc_log_part(u: np.ndarray) -> np.ndarray:
     return np.array([math.log(math.erfc(v) * (2.0 + v) / 2.0) + v * v for v in z.tolist()])
 
 
+# Annotated: numpy's stub expects `func` to return a scalar, though it is called on the array of nodes.
+_ERFC_CHEBYSHEV: np.ndarray = chebyshev.chebinterpolate(_erfc_log_part, ERFC_DEGREE)
 # Monomial coefficients in u, highest first, for Horner's rule in place: well conditioned here
 # (their absolute sum is about 1.05, F is about 1).
-_ERFC_COEFFICIENTS = chebyshev.cheb2poly(chebyshev.chebinterpolate(_erfc_log_part, ERFC_DEGREE))[::-1].tolist()
+_ERFC_COEFFICIENTS = chebyshev.cheb2poly(_ERFC_CHEBYSHEV)[::-1].tolist()
 CHUNK = 8192  # elements per block of the batch kernels: the temporaries stay in cache
 
 

@@ -9,15 +9,18 @@ values out of bounds are refused the same way in every config of the project.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence, Set
 from dataclasses import MISSING, Field, field, fields
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from cablesquad.errors import UserError
 from cablesquad.paths import packaged_config
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 class ConfigError(UserError):
@@ -70,7 +73,7 @@ class Section:
         """An error about `key` of this section."""
         return ConfigError(self.source, self._key(key), message)
 
-    def check_keys(self, required: set[str], optional: set[str] = frozenset()) -> None:
+    def check_keys(self, required: Set[str], optional: Set[str] = frozenset()) -> None:
         """Refuse unknown and missing keys."""
         keys = set(map(str, self.data))
         unknown = sorted(keys - required - optional)
@@ -160,7 +163,7 @@ def _is_numeric_nest(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-T = TypeVar("T")
+T = TypeVar("T", bound="DataclassInstance")
 Check = Callable[[Any], str | None]
 
 

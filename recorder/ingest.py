@@ -82,20 +82,20 @@ class SourceStats:
             self.skipped.clear()
             self.highest = sequence
         elif step > 0:
-            skipped = range(self.highest + 1, sequence)
+            skipped = range(sequence - step + 1, sequence)  # just past the highest so far, up to this one
             self.missing.update(skipped)
             self.skipped.extend(skipped)
             self.highest = sequence
-            self._forget_old_gaps()
+            self._forget_old_gaps(sequence)
         else:
             self.reordered += 1
             self.missing.discard(sequence)
         return True
 
-    def _forget_old_gaps(self) -> None:
+    def _forget_old_gaps(self, highest: int) -> None:
         """Gaps older than the window will not be filled any more; count them and let go, so
         memory stays flat on long lossy runs."""
-        horizon = self.highest - SEQUENCE_WINDOW
+        horizon = highest - SEQUENCE_WINDOW
         while self.skipped and self.skipped[0] < horizon:
             gap = self.skipped.popleft()
             if gap in self.missing:

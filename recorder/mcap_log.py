@@ -27,7 +27,7 @@ class LogWriter:
         self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int, topics: dict[str, str] = TOPIC_SCHEMAS
     ) -> None:
         self.path = path
-        self.file = open(path, "xb")
+        self.file = open(path, "xb")  # noqa: SIM115 (the writer owns its file; close() closes it)
         self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
         self.mcap.start(profile="ros2", library=f"cablesquad recorder, mcap {mcap.__version__}")
         schema_ids = {name: self.mcap.register_schema(name, SchemaEncoding.ROS2, text.encode()) for name, text in SCHEMAS.items()}
@@ -81,7 +81,7 @@ class LogSeries:
 
     def writer(self, now_ns: int) -> LogWriter:
         """The file to write to now, rolling over when the policy says so."""
-        if self.current is not None and self._full(now_ns):
+        if self.current is not None and self._full(self.current, now_ns):
             self.current.close({"end_time_ns": str(now_ns), "continued_in": f"{self.stem}_{len(self.paths)}.mcap"})
             self.current = None
         if self.current is None:
@@ -92,9 +92,9 @@ class LogSeries:
             self.opened_ns = now_ns
         return self.current
 
-    def _full(self, now_ns: int) -> bool:
+    def _full(self, current: LogWriter, now_ns: int) -> bool:
         policy = self.policy
-        too_big = policy.max_bytes and self.current.size() >= policy.max_bytes
+        too_big = policy.max_bytes and current.size() >= policy.max_bytes
         too_long = policy.max_seconds and (now_ns - self.opened_ns) >= policy.max_seconds * 1e9
         return bool(too_big or too_long)
 

@@ -4,10 +4,13 @@ arrays, and their synchronisation onto a common timeline without inventing sampl
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from mcap_ros2.decoder import DecoderFactory
 
 from recorder.ingest import CLOCK_JUMP_NS
@@ -52,12 +55,12 @@ def read_log(path: str | Path) -> LogStreams:
             stacklevel=2,
         )
     decoded = decode_topics(found, (TOPIC_JOINTS, TOPIC_REFERENCE))
-    joints = {name: ([], []) for name in JOINT_NAMES}
+    joints: dict[str, tuple[list[int], list[float]]] = {name: ([], []) for name in JOINT_NAMES}
     for message in decoded.get(TOPIC_JOINTS, []):
-        t = stamp_ns(message.header.stamp)
+        stamp = stamp_ns(message.header.stamp)
         for name, value in zip(message.name, message.position):
             if name in joints:
-                joints[name][0].append(t)
+                joints[name][0].append(stamp)
                 joints[name][1].append(value)
     reference = decoded.get(TOPIC_REFERENCE, [])
     ref_t = np.array([stamp_ns(m.header.stamp) for m in reference], dtype=np.int64)
@@ -66,14 +69,15 @@ def read_log(path: str | Path) -> LogStreams:
     ).reshape(-1, 3)
     run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), {})
     robot_yaml = next((a.data for a in found.attachments if a.name == ATTACHMENT_ROBOT), b"")
-    backwards = {}
-    streams = {}
-    for name, (t, v) in [*joints.items(), ("reference", (ref_t, ref_pose))]:
-        t = np.array(t, dtype=np.int64)
+    backwards: dict[str, tuple[int, float]] = {}
+    streams: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    stamped: list[tuple[str, tuple[npt.ArrayLike, npt.ArrayLike]]] = [*joints.items(), ("reference", (ref_t, ref_pose))]
+    for name, (times, values) in stamped:
+        t = np.array(times, dtype=np.int64)
         keep, step = forward_in_time(t)
         if not keep.all():
             backwards[name] = (int((~keep).sum()), step)
-        streams[name] = _sorted(t[keep], np.asarray(v, dtype=float)[keep])
+        streams[name] = _sorted(t[keep], np.asarray(values, dtype=float)[keep])
     ref_t, ref_pose = streams.pop("reference")
     return LogStreams(path, dict(run), robot_yaml, streams, ref_t, ref_pose.reshape(-1, 3), not found.complete, backwards)
 
@@ -107,7 +111,8 @@ def raw_frames(path: str | Path) -> list[tuple[int, bytes]]:
 def decode_topics(found: Salvage, topics: tuple[str, ...]) -> dict[str, list]:
     """Decoded ROS 2 messages of the given topics, per topic, in log order."""
     factory = DecoderFactory()
-    decoders, out = {}, {}
+    decoders: dict[int, Callable[[bytes], Any] | None] = {}
+    out: dict[str, list] = {}
     for message in found.messages:
         channel = found.channels.get(message.channel_id)
         if channel is None or channel.topic not in topics:

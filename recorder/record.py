@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import cast
 
 from cablesquad.atomic import write_file
 from cablesquad.errors import CablesquadError
@@ -131,7 +132,7 @@ class Recorder:
             self.failure = f"cannot finish the log ({exc.strerror or exc}); `recorder recover` it"
         finally:
             for key in list(self.selector.get_map().values()):
-                key.fileobj.close()
+                cast(socket.socket, key.fileobj).close()
             self.selector.close()
 
     def stop(self) -> None:
@@ -198,7 +199,7 @@ class Recorder:
         """Read what the kernel still holds for UDP before closing."""
         for key in list(self.selector.get_map().values()):
             if key.data == self._read_udp:
-                self._read_udp(key.fileobj)
+                self._read_udp(cast(socket.socket, key.fileobj))
 
 
 def write_ready_file(path: Path, recorder: Recorder) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -182,7 +183,7 @@ def send(frames: list[Scheduled], address: tuple[str, int], transport: str, spee
     how many were sent."""
     if transport == "udp":
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        emit = lambda data: sock.sendto(data, address)
+        emit: Callable[[bytes], object] = lambda data: sock.sendto(data, address)
     else:
         sock = socket.create_connection(address, timeout=10)
         emit = sock.sendall

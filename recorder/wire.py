@@ -173,7 +173,7 @@ class StreamDecoder:
     def feed(self, chunk: bytes) -> list[tuple[bytes, Frame | Rejection]]:
         """Append bytes; return (raw bytes, decoded frame or rejection) for each complete frame."""
         self.buffer += chunk
-        out = []
+        out: list[tuple[bytes, Frame | Rejection]] = []
         while True:
             start = self.buffer.find(MAGIC)
             if start < 0:

@@ -315,32 +315,31 @@ def open_viewer(path: Path, *, spawn: bool, serve: bool) -> str | None:
 def _serve(path: Path) -> str:
     """Start `rerun FILE --serve-web` on loopback and wait until its web port accepts connections."""
     grpc_port, web_port = _free_port(), _free_port()
-    output = tempfile.TemporaryFile()
-    process = subprocess.Popen(
-        [
-            _rerun_binary(),
-            str(path),
-            "--serve-web",
-            "--bind",
-            "127.0.0.1",
-            "--port",
-            str(grpc_port),
-            "--web-viewer-port",
-            str(web_port),
-        ],
-        stdin=subprocess.DEVNULL,
-        stdout=output,
-        stderr=subprocess.STDOUT,
-    )
-    _served.append(process)
-    deadline = time.monotonic() + SERVE_TIMEOUT_S
-    while not _listening(web_port):
-        if process.poll() is not None or time.monotonic() > deadline:
-            _stop(process)
-            output.seek(0)
-            raise RuntimeError(f"rerun web viewer for {path} did not start: {output.read().decode(errors='replace')}")
-        time.sleep(0.05)
-    output.close()
+    with tempfile.TemporaryFile() as output:
+        process = subprocess.Popen(
+            [
+                _rerun_binary(),
+                str(path),
+                "--serve-web",
+                "--bind",
+                "127.0.0.1",
+                "--port",
+                str(grpc_port),
+                "--web-viewer-port",
+                str(web_port),
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+        )
+        _served.append(process)
+        deadline = time.monotonic() + SERVE_TIMEOUT_S
+        while not _listening(web_port):
+            if process.poll() is not None or time.monotonic() > deadline:
+                _stop(process)
+                output.seek(0)
+                raise RuntimeError(f"rerun web viewer for {path} did not start: {output.read().decode(errors='replace')}")
+            time.sleep(0.05)
     proxy = quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
     return f"http://127.0.0.1:{web_port}/?url={proxy}"
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -272,14 +273,14 @@ def test_tampered_weights_are_refused(artifact, tmp_path):
     data = bytearray((artifact / "model.safetensors").read_bytes())
     data[-10] ^= 0x01
     folder = copy_artifact(artifact, tmp_path, weights=bytes(data), rehash=False)
-    with pytest.raises(ArtifactError, match="model.safetensors: sha256 .* does not match its recorded hash"):
+    with pytest.raises(ArtifactError, match=r"model\.safetensors: sha256 .* does not match its recorded hash"):
         PoseNetwork(folder)
 
 
 def test_tampered_state_dict_is_refused(artifact, tmp_path):
     folder = copy_artifact(artifact, tmp_path, rehash=False)
     (folder / "model.pth").write_bytes((folder / "model.pth").read_bytes() + b"x")
-    with pytest.raises(ArtifactError, match="model.pth: sha256 .* does not match its recorded hash"):
+    with pytest.raises(ArtifactError, match=r"model\.pth: sha256 .* does not match its recorded hash"):
         PoseNetwork(folder)
 
 
@@ -331,11 +332,11 @@ def test_bad_cards_are_refused(case, artifact, tmp_path):
 
 
 def test_a_folder_without_a_card_or_with_broken_json_is_refused(artifact, tmp_path):
-    with pytest.raises(ArtifactError, match="no card.json, not a model artifact folder"):
+    with pytest.raises(ArtifactError, match=re.escape("no card.json, not a model artifact folder")):
         PoseNetwork(tmp_path)
     folder = copy_artifact(artifact, tmp_path)
     (folder / "card.json").write_text("{not json")
-    with pytest.raises(ArtifactError, match="card.json: cannot be read as JSON"):
+    with pytest.raises(ArtifactError, match=re.escape("card.json: cannot be read as JSON")):
         PoseNetwork(folder)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -65,8 +66,8 @@ def test_an_empty_or_missing_registry(tmp_path):
 
 def test_a_malformed_alias_file_is_refused(registry):
     (registry.root / "aliases.json").write_text(json.dumps(["champion"]))
-    with pytest.raises(ArtifactError, match="aliases.json: expected a JSON object of alias -> version strings"):
+    with pytest.raises(ArtifactError, match=re.escape("aliases.json: expected a JSON object of alias -> version strings")):
         registry.aliases()
     (registry.root / "aliases.json").write_text("{")
-    with pytest.raises(ArtifactError, match="aliases.json: cannot be read as JSON"):
+    with pytest.raises(ArtifactError, match=re.escape("aliases.json: cannot be read as JSON")):
         registry.resolve("champion")

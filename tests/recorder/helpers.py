@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import ClassVar
 
 from testkit.recorder import StartedRecorder, start_recorder
 
@@ -15,7 +16,7 @@ class RecorderProcess(StartedRecorder):
     """`recorder record` on free loopback ports; `stop()` sends SIGINT and returns the log paths.
     Every one started is killed at the end of its test if still running (tests/conftest.py)."""
 
-    running: list[RecorderProcess] = []
+    running: ClassVar[list[RecorderProcess]] = []
 
     def __init__(self, out: Path, *extra: str) -> None:
         started = start_recorder("--out", str(out), "--udp-port", "0", "--tcp-port", "0", "--no-status", *extra)

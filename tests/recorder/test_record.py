@@ -110,7 +110,7 @@ def test_info_and_cli_summary(tmp_path, robot):
             str(BIN / "recorder"),
             "simulate",
             "--to",
-            "%s:%d" % recorder.addresses["udp"],
+            "{}:{}".format(*recorder.addresses["udp"]),
             "--duration",
             "2",
             "--speed",

@@ -161,7 +161,7 @@ def test_log_of_another_robot_is_refused(model, tmp_path):
     assert not (tmp_path / "out").exists()
     from replay.run import ReplayError, open_log
 
-    with pytest.raises(ReplayError, match="recorded with robot config .* but the robot given is 'paper-table3'"):
+    with pytest.raises(ReplayError, match=r"recorded with robot config .* but the robot given is 'paper-table3'"):
         open_log(log, Robot.from_yaml(tmp_path / "other.yaml"))
 
 
