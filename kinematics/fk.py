@@ -35,6 +35,7 @@ class Verdict(IntEnum):
     SINGULAR = lm.SINGULAR
     LEFT_WORKSPACE = lm.LEFT_WORKSPACE
     INVALID_INPUT = lm.INVALID_INPUT
+    AMBIGUOUS = 5  # the estimator's policy only: a second pose fits the lengths as well (kinematics.policy)
 
 
 RETRIED = (Verdict.NOT_CONVERGED, Verdict.LEFT_WORKSPACE)

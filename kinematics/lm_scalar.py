@@ -139,6 +139,7 @@ class Geometry:
             xs.append(sx - u * cos_t)
             ys.append(sy + u * sin_t)
         self.cables = [(ax, ay, bx, by, m) for ax, ay, (bx, by), m in zip(xs, ys, robot.attachments_list, lengths)]
+        self.columns = robot.angle_column_list
         r = robot.platform_radius
         self.lo = [min(xs) - r, min(ys) - r, robot.phi_limits[0]]
         self.hi = [max(xs) + r, max(ys) + r, robot.phi_limits[1]]

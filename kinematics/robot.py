@@ -6,12 +6,14 @@ Shapes: poses (N, 3) as (x, y, phi); configurations (N, 6) as (u1..u4, alpha, be
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cablesquad.errors import UserError
+from kinematics.noise import NoiseModel, resolution_noise
 from kinematics.robot_config import RobotConfig, load_robot_config
 
 if TYPE_CHECKING:
@@ -53,6 +55,7 @@ class Robot:
         self.base_list = [tuple(p) for p in base.tolist()]
         self.angle_column_list = angle.tolist()
         self.attachments_list = [tuple(p) for p in self.attachments.tolist()]
+        self.noise = noise_model(config)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> Robot:
@@ -129,6 +132,25 @@ class Robot:
                 & np.all((lengths >= shortest) & (lengths <= self.length_limits[1]), axis=0)
                 & np.all((poses >= lo) & (poses <= hi), axis=0)
             )
+
+    def configuration_sensitivity(self, poses: np.ndarray, configs: np.ndarray) -> np.ndarray:
+        """d l_i / d (u_i, alpha, beta), shape (N, 4, 3): how each cable length moves with its own
+        anchor's position and with the inclination of each stay cable (zero for the other one)."""
+        poses = as_poses(poses)
+        configs = as_configs(configs, len(poses))
+        vx, vy, _, _ = self.cable_vectors(poses.T, self.anchor_xy(configs))
+        lengths = np.sqrt(vx * vx + vy * vy)
+        angles = configs[:, 4:6].T[self.angle_column]  # (4, N): each cable's stay cable inclination
+        cos_t, sin_t = np.cos(angles), np.sin(angles)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            du = (-vx * cos_t + vy * sin_t) / lengths
+            dtheta = configs[:, :4].T * (vx * sin_t + vy * cos_t) / lengths
+        out = np.zeros((len(poses), 4, 3))
+        out[:, :, 0] = du.T
+        for column in (0, 1):
+            mine = self.angle_column == column
+            out[:, mine, 1 + column] = dtheta[mine].T
+        return out
 
     def pose_bounds(self, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Box that holds every pose the platform can take: the anchors' bounding box grown by
@@ -207,6 +229,19 @@ class Robot:
         return random_start(self, lengths, configs, seed=seed, **options)
 
 
+def noise_model(config: RobotConfig) -> NoiseModel:
+    """The robot file's noise model; where it states none, the encoders' quantisation: one tick
+    of the coarsest winch and wheel encoder, and one micro-degree of the inclinometers (the wire
+    format's unit), each over sqrt(12)."""
+    if config.noise is not None:
+        noise = config.noise
+        return NoiseModel(noise.length_mm * 1e-3, noise.anchor_mm * 1e-3, math.radians(noise.inclination_deg),
+                          noise.timing_ms * 1e-3)
+    length, inclination = resolution_noise(min(map(abs, config.encoders.winch.ticks_per_m)))
+    anchor, _ = resolution_noise(min(map(abs, config.encoders.wheel.ticks_per_m)))
+    return NoiseModel(length, anchor, inclination)
+
+
 def length_jacobian(vx, vy, rbx, rby):
     """Cable lengths and their derivatives by x, y and phi, cable-major (4, N), from `cable_vectors`."""
     lengths = np.sqrt(vx * vx + vy * vy)
@@ -273,4 +308,5 @@ def _widened(interval: tuple[float, float], margin: float) -> tuple[float, float
 
 
 def _radians(interval_deg: tuple[float, float]) -> tuple[float, float]:
-    return tuple(float(np.radians(v)) for v in interval_deg)
+    lo, hi = interval_deg
+    return float(np.radians(lo)), float(np.radians(hi))

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from kinematics import yamlconfig as cfg
+from kinematics.noise import TIMING_S
 from kinematics.yamlconfig import ConfigError, Section, load_yaml
 
 STAY_CABLES = ("alpha", "beta")
@@ -63,6 +64,17 @@ class Nominal:
     beta_deg: float = cfg.number()
 
 
+@dataclass(frozen=True)
+class Noise:
+    """One standard deviation of each sensor's reading (what the estimator's acceptance test
+    and the pose covariance rest on)."""
+
+    length_mm: float = cfg.number(positive=True)
+    anchor_mm: float = cfg.number(positive=True)
+    inclination_deg: float = cfg.number(positive=True)
+    timing_ms: float = cfg.number(minimum=0.0, default=TIMING_S * 1e3)
+
+
 def _each_anchor_once(cables: dict[str, StayCable]) -> str | None:
     seen = sorted(a for cable in cables.values() for a in cable.anchors)
     if seen != list(ANCHORS):
@@ -72,15 +84,15 @@ def _each_anchor_once(cables: dict[str, StayCable]) -> str | None:
 
 def _holds_the_platform(points: tuple[tuple[float, float], ...]) -> str | None:
     """Why B_1..B_4 cannot hold the platform (coincident or collinear points); None where they can."""
-    points = np.asarray(points)
+    array = np.asarray(points, dtype=float)
     for i in range(4):
         for j in range(i + 1, 4):
-            if np.linalg.norm(points[i] - points[j]) < MIN_ATTACHMENT_SPACING_M:
+            if np.linalg.norm(array[i] - array[j]) < MIN_ATTACHMENT_SPACING_M:
                 return (
                     f"B_{i + 1} and B_{j + 1} coincide (closer than {MIN_ATTACHMENT_SPACING_M} m); "
                     "expected four distinct attachment points"
                 )
-    spread = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    spread = np.linalg.svd(array - array.mean(axis=0), compute_uv=False)
     if spread[1] < MIN_ATTACHMENT_SPACING_M * 1e-3 * max(spread[0], 1.0):
         return "attachment points are collinear; the platform's rotation could not be controlled"
     return None
@@ -101,11 +113,13 @@ class RobotConfig:
     platform_mass_kg: float = cfg.number(positive=True)
     encoders: Encoders = cfg.section(Encoders)
     nominal: Nominal | None = cfg.section(Nominal, default=None)
+    noise: Noise | None = cfg.section(Noise, default=None)  # None: the encoders' quantisation (Robot.noise)
 
     def content(self) -> dict:
-        """Everything that affects kinematics and calibration (the name does not)."""
+        """Everything that affects kinematics and calibration (the name does not, nor the noise
+        model: a network trained for a robot serves it whatever its sensors' noise)."""
         data = asdict(self)
-        del data["name"]
+        del data["name"], data["noise"]
         return data
 
     @property
@@ -123,17 +137,17 @@ def load_robot_config(path: str | Path) -> RobotConfig:
 def parse_robot_config(root: Section) -> RobotConfig:
     config = cfg.read(RobotConfig, root)
     if config.nominal is not None:
-        _check_nominal(root.section("nominal"), config)
+        _check_nominal(root.section("nominal"), config.nominal, config)
     return config
 
 
-def _check_nominal(section: Section, config: RobotConfig) -> None:
+def _check_nominal(section: Section, nominal: Nominal, config: RobotConfig) -> None:
     """The nominal configuration must lie within the configuration limits."""
-    u, (lo, hi) = config.nominal.u_m, config.u_m
+    u, (lo, hi) = nominal.u_m, config.u_m
     if min(u) < lo or max(u) > hi:
         raise section.error("u_m", f"expected values within configuration_limits.u_m {[lo, hi]}, got {list(u)}")
     for key, (lo, hi) in (("alpha_deg", config.alpha_deg), ("beta_deg", config.beta_deg)):
-        angle = getattr(config.nominal, key)
+        angle = getattr(nominal, key)
         if not lo <= angle <= hi:
             raise section.error(key, f"expected a value within configuration_limits.{key} [{lo}, {hi}], got {angle}")
 

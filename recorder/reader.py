@@ -123,6 +123,35 @@ def decode_topics(found: Salvage, topics: tuple[str, ...]) -> dict[str, list]:
     return out
 
 
+def alignment_spread(streams: LogStreams, times_ns: np.ndarray, timing_s: float) -> np.ndarray:
+    """How far each value that `synchronise` interpolates may be off (1 sigma, SI units), (T, 10).
+    Two parts: the streams' clocks are aligned to within `timing_s` (1 sigma), which at the
+    stream's speed s is s * timing_s; and for motion of locally constant acceleration a, linear
+    interpolation between readings at t0 and t1 errs by a (t - t0)(t1 - t) / 2, with a taken from
+    the change of slope at the bracket's two ends. So a sample at rest is exact, one interpolated
+    across a lost burst during a change of speed gets an honest uncertainty instead of a wrong pose.
+    Where a neighbouring reading is not finite, the curvature at the bracket's other end stands in."""
+    times_ns = np.asarray(times_ns, dtype=np.int64)
+    out = np.full((len(times_ns), len(JOINT_NAMES)), np.nan)
+    for k, name in enumerate(JOINT_NAMES):
+        t, v = streams.joints[name]
+        if len(t) < 2:
+            continue
+        seconds = (t - t[0]) * 1e-9
+        slope = np.diff(v) / np.maximum(np.diff(seconds), 1e-9)  # of each bracket
+        change = np.abs(np.diff(slope)) / np.maximum((seconds[2:] - seconds[:-2]) / 2, 1e-9)  # at each inner reading
+        curvature = np.concatenate([[0.0], change, [0.0]])  # per reading; none known at the ends
+        after = np.clip(np.searchsorted(t, times_ns, side="right"), 1, len(t) - 1)
+        before = after - 1
+        a = np.nan_to_num(np.fmax(curvature[before], curvature[after]), nan=0.0)  # a NaN reading: the other end's
+        query = (times_ns - t[0]) * 1e-9
+        tau0 = np.clip(query - seconds[before], 0.0, None)
+        tau1 = np.clip(seconds[after] - query, 0.0, None)
+        speed = np.abs(np.nan_to_num(slope[before], nan=0.0))
+        out[:, k] = np.hypot(a * tau0 * tau1 / 2.0, speed * timing_s)
+    return out
+
+
 def _sorted(t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(t, kind="stable")
     return t[order], v[order]

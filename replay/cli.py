@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -57,17 +58,52 @@ robot_option = click.option(
     show_default=True,
     help="Robot config (the log's and the model's; a file or a packaged name).",
 )
-tolerance_option = click.option(
-    "--residual-tol-mm",
-    default=1.0,
-    show_default=True,
-    help="RMS cable-length residual (mm) below which a refined pose is trusted; at least the encoders' noise.",
+POSITIVE = click.FloatRange(0.0, min_open=True)
+ACCEPTANCE_OPTIONS = (
+    click.option("--length-noise-mm", type=POSITIVE, help="Cable length noise, 1 sigma [the robot file's noise model]."),
+    click.option("--anchor-noise-mm", type=POSITIVE, help="Anchor position noise, 1 sigma [the robot file's]."),
+    click.option("--inclination-noise-deg", type=POSITIVE, help="Stay cable inclination noise, 1 sigma [the robot file's]."),
+    click.option("--timing-noise-ms", type=click.FloatRange(0.0),
+                 help="How well the log's streams are aligned in time, 1 sigma [the robot file's, else 0.5]."),
+    click.option("--false-alarm", type=click.FloatRange(0.0, 0.5, min_open=True, max_open=True),
+                 help="Probability that the acceptance test refuses a correct pose [1e-4]."),
+    click.option("--residual-tol-mm", type=POSITIVE,
+                 help="Expert override: trust a pose below this RMS length residual instead of the statistical test."),
+    click.option("--max-solve-ms", type=POSITIVE, help="Cap on one sample's solve; a sample cut short is not converged."),
 )
+ACCEPTANCE = ("length_noise_mm", "anchor_noise_mm", "inclination_noise_deg", "timing_noise_ms", "false_alarm", "residual_tol_mm",
+              "max_solve_ms")
 
 
-def _estimator(robot_path: Path, registry_dir: Path, model: str, residual_tol_mm: float) -> CascadeEstimator:
+def acceptance_options(command):
+    """The noise model, its test and the solve cap, gathered into one `acceptance` argument."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        return command(*args, acceptance={k: kwargs.pop(k) for k in ACCEPTANCE}, **kwargs)
+
+    for option in reversed(ACCEPTANCE_OPTIONS):
+        wrapper = option(wrapper)
+    return wrapper
+
+
+def _estimator(robot_path: Path, registry_dir: Path, model: str, acceptance: dict) -> CascadeEstimator:
+    """The estimator with the robot file's noise model, as overridden on the command line."""
     network = PoseNetwork(ModelRegistry(registry_dir).resolve(model))
-    return CascadeEstimator(Robot.from_yaml(robot_path), network, residual_tol=residual_tol_mm * 1e-3)
+    robot = Robot.from_yaml(robot_path)
+    noise = robot.noise.with_changes(
+        length_m=_scaled(acceptance["length_noise_mm"], 1e-3),
+        anchor_m=_scaled(acceptance["anchor_noise_mm"], 1e-3),
+        inclination_rad=_scaled(acceptance["inclination_noise_deg"], np.pi / 180),
+        timing_s=_scaled(acceptance["timing_noise_ms"], 1e-3),
+        false_alarm=acceptance["false_alarm"],
+    )
+    return CascadeEstimator(robot, network, noise=noise, residual_tol=_scaled(acceptance["residual_tol_mm"], 1e-3),
+                            max_solve_s=_scaled(acceptance["max_solve_ms"], 1e-3))
+
+
+def _scaled(value: float | None, factor: float) -> float | None:
+    return None if value is None else value * factor
 
 
 @click.group(context_settings=CONTEXT_SETTINGS)
@@ -94,13 +130,13 @@ def main() -> None:
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest encoder gap (s) interpolated across.")
 @click.option("--spawn", is_flag=True, help="Open the Rerun viewer on the recording.")
 @click.option("--serve", is_flag=True, help="Serve the recording in the web viewer on 127.0.0.1 until Ctrl-C.")
-@tolerance_option
+@acceptance_options
 @robot_option
 @registry_option
 @reported
-def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residual_tol_mm, robot_path, registry_dir) -> None:
+def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, acceptance, robot_path, registry_dir) -> None:
     """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure."""
-    estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm)
+    estimator = _estimator(robot_path, registry_dir, model, acceptance)
     started = time.perf_counter()
     with console.status(f"replaying {log.name}"):
         replayed = replay_log(log, estimator.robot, estimator, warm_start=warm_start, baseline=baseline, max_gap_s=max_gap)
@@ -140,13 +176,13 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, residu
 @click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True)
 @store_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-@tolerance_option
+@acceptance_options
 @robot_option
 @registry_option
 @reported
-def evaluate(model, data, split, store_dir, as_json, residual_tol_mm, robot_path, registry_dir) -> None:
+def evaluate(model, data, split, store_dir, as_json, acceptance, robot_path, registry_dir) -> None:
     """The replay's evaluation on a paper text file or a dataset split, with the same summary."""
-    estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm)
+    estimator = _estimator(robot_path, registry_dir, model, acceptance)
     path = Path(data)
     if path.is_file():
         samples, name = text_arrays(path), path.name
@@ -179,7 +215,7 @@ def evaluate(model, data, split, store_dir, as_json, residual_tol_mm, robot_path
 def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_path, registry_dir) -> None:
     """The published evaluation with our code: 50-point trajectory (and a validation split),
     random-start Newton-Raphson vs network alone vs cascade, next to the paper's table 4."""
-    estimator = _estimator(robot_path, registry_dir, model, residual_tol_mm=1e-6)
+    estimator = _estimator(robot_path, registry_dir, model, dict.fromkeys(ACCEPTANCE))
     validation = split_for_robot(Store(store_dir), dataset, "validation", estimator.network.robot_hash) if dataset else None
     with console.status("running the published experiment"):
         paths = _write_outputs(out_dir, lambda folder: paper_experiment(folder, estimator, validation, seed=seed))

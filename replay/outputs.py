@@ -3,6 +3,7 @@ overlay in Foxglove), a Parquet row per sample, and the summary a crew reads fir
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -18,6 +19,10 @@ from recorder.mcap_log import LogWriter
 from replay.results import ReplayResult
 
 
+STAGES = ("first", "near", "wide", "global")  # kinematics.policy FIRST .. GLOBAL
+COVARIANCE_ENTRIES = tuple((a, b) for a, b in itertools.combinations_with_replacement(enumerate(("x", "y", "phi")), 2))
+
+
 def summary(result: ReplayResult) -> dict:
     """Convergence, verdict counts, latency, and with a reference the per-axis errors of the
     network alone and of the cascade (over the samples it converged on)."""
@@ -29,6 +34,8 @@ def summary(result: ReplayResult) -> dict:
         "cascade_convergence": float(converged.mean()) if len(result) else 0.0,
         "verdicts": {v.name.lower(): int(np.sum(result.verdict == v)) for v in Verdict},
         "warm_starts": int(np.sum(result.start == 1)),
+        "stages": {name: int(np.sum(result.stage == k)) for k, name in enumerate(STAGES)},
+        "std": _std_summary(result.covariance[converged]),
         "latency_us": {
             "p50": _percentile(result.solve_seconds, 50),
             "p99": _percentile(result.solve_seconds, 99),
@@ -49,6 +56,15 @@ def summary(result: ReplayResult) -> dict:
     return out
 
 
+def _std_summary(covariance: np.ndarray) -> dict | None:
+    """Median and worst standard deviation per axis of the converged poses (mm, mm, deg)."""
+    if not len(covariance):
+        return None
+    std = np.sqrt(np.diagonal(covariance, axis1=1, axis2=2)) * [1e3, 1e3, np.degrees(1.0)]
+    return {axis: {"median": float(np.median(std[:, k])), "worst": float(np.max(std[:, k]))}
+            for k, axis in enumerate(("x_mm", "y_mm", "phi_deg"))}
+
+
 def _percentile(seconds: np.ndarray, q: float) -> float | None:
     return float(np.percentile(seconds, q) * 1e6) if len(seconds) else None
 
@@ -60,7 +76,9 @@ def write_summary(path: Path, report: dict) -> Path:
 
 def write_parquet(path: Path, result: ReplayResult) -> Path:
     """One row per sample: time, q, network and cascade poses, verdict, residual, iterations,
-    solve time, start used, and reference and baseline where present."""
+    solve time, start used, the acceptance test's T, the policy stage, the pose covariance
+    (`cov_xx` ... `cov_phiphi`, SI units; NaN unless converged), and reference and baseline
+    where present."""
     columns: dict[str, np.ndarray] = {"time_ns": result.time_ns}
     columns |= {name: result.q[:, k] for k, name in enumerate(INPUTS)}
     estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference, "baseline": result.baseline}
@@ -73,7 +91,10 @@ def write_parquet(path: Path, result: ReplayResult) -> Path:
         "iterations": result.iterations,
         "solve_us": result.solve_seconds * 1e6,
         "start": np.where(result.start == 1, "warm", "network").astype(object),
+        "statistic": result.statistic,
+        "stage": np.array([STAGES[s] for s in result.stage], dtype=object),
     }
+    columns |= {f"cov_{a}{b}": result.covariance[:, i, j] for (i, a), (j, b) in COVARIANCE_ENTRIES}
     pq.write_table(pa.table(columns), path, compression="zstd")
     return path
 

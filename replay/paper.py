@@ -76,6 +76,9 @@ def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arra
         traj.iterations,
         traj.seconds,
         np.zeros(n, int),
+        traj.covariance,
+        traj.statistic,
+        traj.stage,
         trajectory.poses,
     )
     paths = {

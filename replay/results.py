@@ -12,7 +12,9 @@ import numpy as np
 class ReplayResult:
     """Per-sample estimates over one timeline (N samples; SI units, radians).
 
-    `cascade` is NaN wherever `verdict` is not CONVERGED: an untrusted pose is never replaced.
+    `cascade` and `covariance` (N, 3, 3) are NaN wherever `verdict` is not CONVERGED: an
+    untrusted pose is never replaced. `statistic` is the acceptance test's T, `stage` how far the
+    refinement policy went (kinematics.policy FIRST .. GLOBAL).
     `reference` is None for a log without a reference tracker. `baseline` (random-start
     Newton-Raphson) is None unless it was asked for.
     """
@@ -27,6 +29,9 @@ class ReplayResult:
     iterations: np.ndarray
     solve_seconds: np.ndarray
     start: np.ndarray
+    covariance: np.ndarray
+    statistic: np.ndarray
+    stage: np.ndarray
     reference: np.ndarray | None = None
     baseline: np.ndarray | None = None
     baseline_verdict: np.ndarray | None = None

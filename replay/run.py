@@ -3,6 +3,7 @@ optionally the random-start baseline) on every sample, in the order a control lo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import numpy as np
 from cablesquad.errors import UserError
 from kinematics.cascade import CascadeEstimator
 from kinematics.robot import Robot
-from recorder.reader import LogStreams, read_log_noting_damage, synchronise
+from recorder.reader import LogStreams, alignment_spread, read_log_noting_damage, synchronise
 from replay.results import ReplayResult
 
 
@@ -92,6 +93,7 @@ def replay_log(
     if not len(times):
         raise ReplayError(f"{path}: no encoder samples to replay")
     q, valid = synchronise(streams, times, max_gap_s)
+    spread = alignment_spread(streams, times, estimator.noise.timing_s)
     if not valid.all():
         notes.append(
             f"{int((~valid).sum())} of {len(times)} samples lack encoder readings on both sides (before the first, "
@@ -102,7 +104,9 @@ def replay_log(
         _, first = np.unique(streams.reference_times, return_index=True)
         reference = streams.reference_poses[first]
     return LogReplay(
-        estimate(path.stem, times, q, estimator, reference, warm_start=warm_start, baseline=baseline, seed=seed), streams, notes
+        estimate(path.stem, times, q, estimator, reference, warm_start=warm_start, baseline=baseline, seed=seed, spread=spread),
+        streams,
+        notes,
     )
 
 
@@ -116,14 +120,17 @@ def estimate(
     warm_start: bool,
     baseline: bool,
     seed: int = 0,
+    spread: np.ndarray | None = None,
 ) -> ReplayResult:
     """Network alone (every sample, even where the cascade warm-started), streaming cascade and
-    optionally the baseline, judged at the estimator's residual tolerance, on samples q (N, 10)."""
-    cascade = estimator.stream(q, warm_start=warm_start)
+    optionally the baseline, the latter two judged by the estimator's acceptance, on samples q
+    (N, 10); `spread` (N, 10) is the inputs' uncertainty from time alignment."""
+    cascade = estimator.stream(q, warm_start=warm_start, spread=spread)
     network = estimator.network.predict(q)
     base = None
     if baseline:
-        base = estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=estimator.residual_tol)
+        base = estimator.policy.judged(estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=math.inf),
+                                       q[:, :4], q[:, 4:], spread)
     return ReplayResult(
         name,
         np.asarray(times, dtype=np.int64),
@@ -135,6 +142,9 @@ def estimate(
         cascade.iterations,
         cascade.seconds,
         cascade.start,
+        cascade.covariance,
+        cascade.statistic,
+        cascade.stage,
         reference,
         None if base is None else base.poses,
         None if base is None else base.verdict,

@@ -44,7 +44,9 @@ MODEL=$("$BIN/training" fit --dataset "$DATASET" --config "$TRAIN" --store "$OUT
     --registry "$OUT/models" --logs "$OUT/training-logs" --promote --no-progress)
 
 step "4/5 replaying the run through the network alone, the cascade and the random-start baseline"
-"$BIN/replay" run "$LOG" --model champion --registry "$OUT/models" --out "$OUT/replay" --baseline
+# the simulated encoders: 1 tick of noise and 3 of bias (100,000 ticks/m), inclinometers 0.001 deg
+"$BIN/replay" run "$LOG" --model champion --registry "$OUT/models" --out "$OUT/replay" --baseline \
+    --length-noise-mm 0.032 --anchor-noise-mm 0.032 --inclination-noise-deg 0.001
 
 step "5/5 the published experiment with this model"
 "$BIN/replay" paper-experiment --registry "$OUT/models" --out "$OUT/paper" > /dev/null

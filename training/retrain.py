@@ -17,7 +17,6 @@ from cablesquad.paths import logs_dir
 from kinematics import yamlconfig as cfg
 from kinematics.accuracy import evaluate_estimator
 from kinematics.cascade import CascadeEstimator
-from kinematics.fk import RESIDUAL_TOL_M
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import load_yaml
@@ -134,7 +133,7 @@ def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Arrays:
 def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path | None, evaluation: dict[str, Arrays]) -> dict:
     """Metrics of both models on the benchmark (exact lengths) and on the new logs (measured
     lengths: refined poses are trusted down to the encoders' noise), and the gates."""
-    tolerance = {"benchmark": RESIDUAL_TOL_M, "new logs": config.field_residual_tol_mm * 1e-3}
+    tolerance = {"benchmark": None, "new logs": config.field_residual_tol_mm * 1e-3}
     results = {}
     for name, samples in evaluation.items():
         models = {"challenger": challenger, "champion": champion}

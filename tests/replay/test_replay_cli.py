@@ -49,10 +49,15 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     }
 
 
+# The logs' simulated encoders have one tick (10 um) of noise (tests/pipeline/helpers.record_run);
+# the replay is told so, as a crew states its sensors' noise in the robot file.
+SIMULATED_NOISE = ("--length-noise-mm", "0.01", "--anchor-noise-mm", "0.01")
+
+
 @pytest.fixture(scope="module")
 def tracked(model, logs, tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("replayed") / "out"
-    done = replay("run", logs["tracked"], "--registry", model["registry"], "--out", out, "--baseline")
+    done = replay("run", logs["tracked"], "--registry", model["registry"], "--out", out, "--baseline", *SIMULATED_NOISE)
     assert done.returncode == 0, done.stderr
     return {
         "out": out,
@@ -118,7 +123,7 @@ def test_recording_shows_reference_network_and_cascade(tracked):
 
 
 def test_log_without_reference_is_labelled(model, logs, tmp_path):
-    done = replay("run", logs["untracked"], "--registry", model["registry"], "--out", tmp_path / "out")
+    done = replay("run", logs["untracked"], "--registry", model["registry"], "--out", tmp_path / "out", *SIMULATED_NOISE)
     assert done.returncode == 0, done.stderr
     assert "no reference pose in this log" in done.stdout
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
@@ -131,7 +136,7 @@ def test_log_with_a_damaged_tail_is_replayed_with_a_warning(model, logs, tmp_pat
     data = logs["tracked"].read_bytes()
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(data[: int(len(data) * 0.6)])
-    done = replay("run", damaged, "--registry", model["registry"], "--out", tmp_path / "out")
+    done = replay("run", damaged, "--registry", model["registry"], "--out", tmp_path / "out", *SIMULATED_NOISE)
     assert done.returncode == 0, done.stderr
     assert "not closed properly" in done.stderr
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())

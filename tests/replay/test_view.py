@@ -53,6 +53,9 @@ def replay_result(robot: Robot, with_reference: bool = True) -> ReplayResult:
         iterations=np.arange(n) % 7 + 1,
         solve_seconds=np.full(n, 25e-6),
         start=network,
+        covariance=np.where(verdict[:, None, None] == Verdict.CONVERGED, np.eye(3) * 1e-8, np.nan),
+        statistic=np.linspace(0.0, 2.0, n),
+        stage=np.zeros(n, dtype=np.int8),
         reference=poses if with_reference else None,
     )
 

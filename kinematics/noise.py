@@ -1,0 +1,212 @@
+"""The sensors' noise model, and what it says about a solved pose.
+
+Four cable lengths fix three pose coordinates, so a least-squares solution leaves one degree of
+freedom in the residual: at a stationary point r = l(k) - l_measured lies along the unit null
+vector n of J^T (J = dl/dk, 4 x 3). With sensor noise of covariance S (4 x 4, in length space:
+the winch encoders' own noise plus the anchor positions' and inclinations' noise carried
+through the geometry), n^T r is normal with variance n^T S n, so
+
+    T = (n^T r)^2 / (n^T S n)  ~  chi-square with 1 degree of freedom
+
+is the acceptance test at a stated false-alarm rate, and the (unweighted) least-squares pose has
+covariance A S A^T with A = (J^T J)^-1 J^T, to first order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from statistics import NormalDist
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from cablesquad.errors import UserError
+
+if TYPE_CHECKING:
+    from kinematics.lm_scalar import Geometry
+    from kinematics.robot import Robot
+
+FALSE_ALARM = 1e-4  # probability that a correct pose is refused: about one sample in 100 s at 100 Hz
+TIMING_S = 5e-4  # how well a log's streams are aligned in time; about 0.3 ms was measured on loopback
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """One standard deviation of each sensor's reading: cable length and anchor position (m),
+    stay cable inclination (rad), and of the alignment in time of a log's streams (s, used where
+    readings are interpolated onto a common timeline); plus the acceptance test's false-alarm rate."""
+
+    length_m: float
+    anchor_m: float
+    inclination_rad: float
+    timing_s: float = TIMING_S
+    false_alarm: float = FALSE_ALARM
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "anchor_m", "inclination_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise UserError(f"noise model: {name} must be a positive finite number, got {value}")
+        if not (math.isfinite(self.timing_s) and self.timing_s >= 0):
+            raise UserError(f"noise model: timing_s must be a finite number >= 0, got {self.timing_s}")
+        if not (0 < self.false_alarm < 0.5):
+            raise UserError(f"noise model: false_alarm must lie in (0, 0.5), got {self.false_alarm}")
+
+    @property
+    def threshold(self) -> float:
+        """The largest T accepted: the chi-square(1) quantile at 1 - false_alarm."""
+        return NormalDist().inv_cdf(1.0 - self.false_alarm / 2.0) ** 2
+
+    def with_changes(self, **changes: float | None) -> NoiseModel:
+        """A copy with the given fields replaced (command-line overrides); None keeps a field."""
+        values = {k: getattr(self, k) for k in ("length_m", "anchor_m", "inclination_rad", "timing_s", "false_alarm")}
+        return NoiseModel(**(values | {k: v for k, v in changes.items() if v is not None}))
+
+
+def resolution_noise(ticks_per_m: float, microdegree: float = 1e-6) -> tuple[float, float]:
+    """The quantisation noise (1 sigma) of an encoder with `ticks_per_m` and of an inclinometer
+    reporting whole micro-degrees: one step over sqrt(12)."""
+    return 1.0 / (abs(ticks_per_m) * math.sqrt(12.0)), math.radians(microdegree) / math.sqrt(12.0)
+
+
+def assess(robot: Robot, poses: np.ndarray, lengths: np.ndarray, configs: np.ndarray, noise: NoiseModel,
+           spread: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """T (N,) and the pose covariance (N, 3, 3) of solved `poses` (N, 3) for measured `lengths`
+    (N, 4) at `configs` (N, 6). `spread` (N, 10) is a further standard deviation of each input
+    (l1..l4, u1..u4 in m, alpha, beta in rad) on top of the noise model, e.g. from interpolating
+    a reading in time. NaN poses give T = inf and a NaN covariance."""
+    poses = np.asarray(poses, dtype=float)
+    configs = np.asarray(configs, dtype=float)
+    vx, vy, rbx, rby = robot.cable_vectors(poses.T, robot.anchor_xy(configs))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        model = np.sqrt(vx * vx + vy * vy)
+        jx, jy, jp = -vx / model, -vy / model, (rby * vx - rbx * vy) / model
+        theta = configs[:, 4:6].T[robot.angle_column]
+        cos_t, sin_t = np.cos(theta), np.sin(theta)
+        du = (-vx * cos_t + vy * sin_t) / model
+        dtheta = configs[:, :4].T * (vx * sin_t + vy * cos_t) / model
+    sigma_l, sigma_u = np.full((4, len(poses)), noise.length_m), np.full((4, len(poses)), noise.anchor_m)
+    sigma_angle = np.full((2, len(poses)), noise.inclination_rad)
+    if spread is not None:
+        spread = np.asarray(spread, dtype=float).T
+        sigma_l, sigma_u = np.hypot(sigma_l, spread[:4]), np.hypot(sigma_u, spread[4:8])
+        sigma_angle = np.hypot(sigma_angle, spread[8:10])
+    diagonal = sigma_l**2 + (du * sigma_u) ** 2
+    stays = [np.where((robot.angle_column == column)[:, None], dtheta * sigma_angle[column], 0.0) for column in (0, 1)]
+    n = _null_vectors(jx, jy, jp)
+    residual = model - np.asarray(lengths, dtype=float).T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        variance = np.sum(n * n * diagonal, axis=0) + sum(np.sum(n * g, axis=0) ** 2 for g in stays)
+        statistic = np.sum(n * residual, axis=0) ** 2 / variance
+    rows = np.stack([jx, jy, jp])  # (3, 4, N): J^T
+    normal = np.einsum("ain,bin->nab", rows, rows)
+    cross = np.einsum("ain,in,bin->nab", rows, diagonal, rows)
+    for g in stays:
+        jg = np.einsum("ain,in->na", rows, g)
+        cross += jg[:, :, None] * jg[:, None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inverse = _inverse3(normal)
+        covariance = inverse @ cross @ inverse
+    return np.where(np.isfinite(statistic), statistic, np.inf), covariance
+
+
+def _null_vectors(jx: np.ndarray, jy: np.ndarray, jp: np.ndarray) -> np.ndarray:
+    """The unit vector n (4, N) with J^T n = 0, from the signed 3 x 3 minors of J^T."""
+    minors = []
+    for i in range(4):
+        a, b, c = (k for k in range(4) if k != i)
+        det = (jx[a] * (jy[b] * jp[c] - jy[c] * jp[b]) - jx[b] * (jy[a] * jp[c] - jy[c] * jp[a])
+               + jx[c] * (jy[a] * jp[b] - jy[b] * jp[a]))
+        minors.append(det if i % 2 == 0 else -det)
+    n = np.stack(minors)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return n / np.sqrt(np.sum(n * n, axis=0))
+
+
+def _inverse3(m: np.ndarray) -> np.ndarray:
+    """Inverses of symmetric 3 x 3 matrices (N, 3, 3) by cofactors (NaN or inf where singular)."""
+    a, b, c, d, e, f = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2], m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    out = np.stack([np.stack([ca, cb, cc], -1), np.stack([cb, cd, ce], -1), np.stack([cc, ce, cf], -1)], -2)
+    return out / det[:, None, None]
+
+
+def assess_one(geometry: Geometry, q: list[float], pose: list[float], noise: NoiseModel,
+               spread: list[float] | None = None) -> tuple[float, list[list[float]]]:
+    """Scalar twin of `assess` for one sample (the control loop's path, where numpy's per-call
+    cost would dominate): T and the 3 x 3 pose covariance, in plain floats."""
+    x, y, phi = pose
+    cos_p, sin_p = math.cos(phi), math.sin(phi)
+    trig = ((math.cos(q[4]), math.sin(q[4])), (math.cos(q[5]), math.sin(q[5])))
+    sl = [noise.length_m**2] * 4
+    su = [noise.anchor_m**2] * 4
+    sa = [noise.inclination_rad**2] * 2
+    if spread is not None:
+        sl = [v + s * s for v, s in zip(sl, spread[:4])]
+        su = [v + s * s for v, s in zip(su, spread[4:8])]
+        sa = [v + s * s for v, s in zip(sa, spread[8:10])]
+    j, res, diag, g = [], [], [], ([0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0])
+    a = b = c = d = e = f = 0.0  # J^T J
+    pa = pb = pc = pd = pe = pf = 0.0  # J^T diag(S) J
+    for i in range(4):
+        ax, ay, bx, by, measured = geometry.cables[i]
+        column = geometry.columns[i]
+        rbx = cos_p * bx - sin_p * by
+        rby = sin_p * bx + cos_p * by
+        vx, vy = ax - x - rbx, ay - y - rby
+        length = math.sqrt(vx * vx + vy * vy)
+        cos_t, sin_t = trig[column]
+        jx, jy, jp = -vx / length, -vy / length, (rby * vx - rbx * vy) / length
+        du = (-vx * cos_t + vy * sin_t) / length
+        g[column][i] = q[i] * (vx * sin_t + vy * cos_t) / length
+        w = sl[i] + du * du * su[i]
+        j.append((jx, jy, jp))
+        res.append(length - measured)
+        diag.append(w)
+        a, b, c, d, e, f = a + jx * jx, b + jx * jy, c + jx * jp, d + jy * jy, e + jy * jp, f + jp * jp
+        pa, pb, pc = pa + w * jx * jx, pb + w * jx * jy, pc + w * jx * jp
+        pd, pe, pf = pd + w * jy * jy, pe + w * jy * jp, pf + w * jp * jp
+    n = _null_vector_one(j)
+    variance = n[0] * n[0] * diag[0] + n[1] * n[1] * diag[1] + n[2] * n[2] * diag[2] + n[3] * n[3] * diag[3]
+    for gc, s2 in zip(g, sa):
+        ng = n[0] * gc[0] + n[1] * gc[1] + n[2] * gc[2] + n[3] * gc[3]
+        variance += s2 * ng * ng
+        g0 = j[0][0] * gc[0] + j[1][0] * gc[1] + j[2][0] * gc[2] + j[3][0] * gc[3]
+        g1 = j[0][1] * gc[0] + j[1][1] * gc[1] + j[2][1] * gc[2] + j[3][1] * gc[3]
+        g2 = j[0][2] * gc[0] + j[1][2] * gc[1] + j[2][2] * gc[2] + j[3][2] * gc[3]
+        pa, pb, pc = pa + s2 * g0 * g0, pb + s2 * g0 * g1, pc + s2 * g0 * g2
+        pd, pe, pf = pd + s2 * g1 * g1, pe + s2 * g1 * g2, pf + s2 * g2 * g2
+    nr = n[0] * res[0] + n[1] * res[1] + n[2] * res[2] + n[3] * res[3]
+    statistic = nr * nr / variance if variance > 0.0 else math.inf
+    inverse = _inverse3_one(((a, b, c), (b, d, e), (c, e, f)))
+    spread = ((pa, pb, pc), (pb, pd, pe), (pc, pe, pf))
+    left = [[inverse[r][0] * spread[0][k] + inverse[r][1] * spread[1][k] + inverse[r][2] * spread[2][k] for k in range(3)]
+            for r in range(3)]
+    covariance = [[left[r][0] * inverse[0][k] + left[r][1] * inverse[1][k] + left[r][2] * inverse[2][k] for k in range(3)]
+                  for r in range(3)]
+    return statistic if math.isfinite(statistic) else math.inf, covariance
+
+
+def _null_vector_one(j: list[tuple[float, float, float]]) -> list[float]:
+    """Scalar twin of `_null_vectors`: the unit n (4,) with J^T n = 0."""
+    n = []
+    for i, (k0, k1, k2) in enumerate(((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))):
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = j[k0], j[k1], j[k2]
+        det = a0 * (b1 * c2 - c1 * b2) - b0 * (a1 * c2 - c1 * a2) + c0 * (a1 * b2 - b1 * a2)
+        n.append(-det if i % 2 else det)
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
+    return [v / norm for v in n] if norm > 0.0 else [math.nan] * 4
+
+
+def _inverse3_one(m: tuple[tuple[float, float, float], ...]) -> list[list[float]]:
+    """Scalar twin of `_inverse3`."""
+    (a, b, c), (_, d, e), (_, _, f) = m
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    if det == 0.0:
+        return [[math.nan] * 3 for _ in range(3)]
+    return [[ca / det, cb / det, cc / det], [cb / det, cd / det, ce / det], [cc / det, ce / det, cf / det]]

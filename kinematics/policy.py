@@ -1,0 +1,374 @@
+"""The refinement policy: how one sample's pose is found and when it is trusted.
+
+Every path of the estimator (batch, one sample, stream) goes through `RefinementPolicy`, so the
+same sample gets the same verdict and pose whichever way it comes in. Per sample:
+
+1. Levenberg-Marquardt from the start (the network's guess; in a stream first the previous pose).
+2. Where that fails, near retries: the 26 neighbours of the guess at 2 cm / 5 deg.
+3. Then a wide retry: the 26 neighbours at 10 cm / 25 deg.
+4. Then the global search: for phi on a 1 deg grid over the pose limits, each pair of cables'
+   circles (centre A_i - R(phi) B_i, radius l_i) meet in at most two positions; the local minima
+   of the four-cable residual along each such branch start LM. The true pose lies on every
+   branch of every pair at its phi, so a start within half a grid step of it is always among them.
+
+A solve is accepted when it is stationary, of full rank, within the pose bounds (a pose on a
+bound that fits is a pose within the limits: noise can push the unbounded fit past them), and
+passes the noise model's chi-square test (`kinematics.noise`). Where the residual is not tiny (T above its
+99th percentile), the pose is poorly determined (WELL_DETERMINED), or a retry was needed, the global search also looks for a second
+pose that passes the test: if there is one, farther than the covariance allows, the sample is
+AMBIGUOUS and carries no pose.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+from kinematics import lm
+from kinematics.fk import FKResult, Verdict, retry_offsets
+from kinematics.lm_scalar import Geometry, levenberg_marquardt_one
+from kinematics.noise import NoiseModel, assess, assess_one
+from kinematics.robot import Robot
+
+FIRST, NEAR, WIDE, GLOBAL = range(4)  # the stage that produced a sample's outcome
+NEAR_RADIUS = (0.02, 5.0)  # m, deg
+WIDE_RADIUS = (0.1, 25.0)
+GLOBAL_PHI_STEP_DEG = 1.0
+GLOBAL_STARTS = 16  # local minima of the branch residuals that start LM, lowest first
+TINY_STATISTIC = NormalDist().inv_cdf(0.995) ** 2  # T below its 99th percentile: no search for a second pose
+WELL_DETERMINED = (1e-3, 1e-3, math.radians(0.1))  # std (m, m, rad) at or below which no search either
+DISTINCT_D2 = 30.0  # two accepted poses farther apart than this (Mahalanobis d^2) are two answers
+WARM_REACH = (0.04, 0.04, math.radians(10.0))  # a warm start's solve is trusted this close to the previous pose
+PAIRS = tuple(itertools.combinations(range(4), 2))
+SCREEN_ITERATIONS = 25  # LM steps each global start takes before the survivors are solved to the end
+SCREEN_REACH = 1e4  # a screened start survives while its squared residual is within this many length variances
+SAME_BASIN = (1e-3, math.radians(0.1))  # screened end points this close (m, rad) are one start
+SCALAR_BELOW = 64  # starts that run one by one on the scalar path rather than vectorised
+
+
+@dataclass(slots=True)
+class Solutions:
+    """Per sample: `poses` and `covariance` NaN unless `verdict` is CONVERGED; `iterates` the
+    last solve's end point; `residual` RMS (m); `statistic` the chi-square test's T; `stage`
+    FIRST, NEAR, WIDE or GLOBAL; `iterations` over every solve."""
+
+    poses: np.ndarray
+    covariance: np.ndarray
+    iterates: np.ndarray
+    residual: np.ndarray
+    statistic: np.ndarray
+    iterations: np.ndarray
+    verdict: np.ndarray
+    stage: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> Solutions:
+        nan3 = np.full((n, 3), np.nan)
+        return cls(nan3, np.full((n, 3, 3), np.nan), nan3.copy(), np.full(n, np.nan), np.full(n, np.inf),
+                   np.zeros(n, dtype=np.int64), np.full(n, Verdict.INVALID_INPUT, dtype=np.int8), np.zeros(n, dtype=np.int8))
+
+
+@dataclass(slots=True)
+class Solution:
+    """One sample's outcome (fields as in `Solutions`, for one row)."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    residual: float
+    statistic: float
+    iterations: int
+    verdict: Verdict
+    stage: int
+    warm: bool = False
+    guess: np.ndarray | None = None
+
+
+class RefinementPolicy:
+    """Start, retries, global search, acceptance and verdict for one robot and noise model.
+
+    `residual_tol` (m, RMS) is the expert override that replaces the chi-square test by a fixed
+    tolerance; `max_solve_s` caps one sample's time in `solve_one` (a sample cut short is
+    NOT_CONVERGED, never a guess)."""
+
+    def __init__(self, robot: Robot, noise: NoiseModel, *, residual_tol: float | None = None, max_iter: int = 200,
+                 max_solve_s: float | None = None) -> None:
+        self.robot = robot
+        self.noise = noise
+        self.residual_tol = residual_tol
+        self.max_iter = max_iter
+        self.max_solve_s = max_solve_s
+        self._threshold = noise.threshold
+
+    def solve_batch(self, lengths: np.ndarray, configs: np.ndarray, guesses: np.ndarray,
+                    spread: np.ndarray | None = None) -> Solutions:
+        """Poses for N samples from their guesses (N, 3), the first solve vectorised over all."""
+        n = len(lengths)
+        out = Solutions.empty(n)
+        valid = self.robot.valid_lengths(lengths) & self.robot.valid_configurations(configs)
+        rows = np.flatnonzero(valid)
+        if rows.size:
+            starts = np.where(np.isfinite(guesses[rows]), guesses[rows], np.nan)
+            self._first(rows, lengths, configs, starts, spread, out)
+        for row in rows:
+            if out.verdict[row] != Verdict.CONVERGED or self._needs_second_look(out, row):
+                self._escalate(row, lengths[row], configs[row], guesses[row],
+                               None if spread is None else spread[row], out, None)
+        return out
+
+    def solve_one(self, lengths: np.ndarray, config: np.ndarray, guess: np.ndarray | Callable[[], np.ndarray],
+                  warm: np.ndarray | None = None, spread: np.ndarray | None = None) -> Solution:
+        """One sample, the control loop's path: scalar solves first, the batch machinery only
+        for the rare sample that needs retries or a second look. With `warm` (the previous pose),
+        that start is tried first and trusted only within WARM_REACH of it; `guess` may be a
+        function, called only when the warm start does not settle (a stream's network call)."""
+        began = time.perf_counter()
+        spent = 0
+        extra = None if spread is None else spread.tolist()
+        if warm is not None:
+            found = self._scalar(lengths, config, warm, extra)
+            spent = found[3]
+            if found[5] and _within_reach(found[0], warm):
+                return self._accepted_one(found, spent, warm=True)
+        if callable(guess):
+            guess = guess()
+        found = self._scalar(lengths, config, guess, extra)
+        spent += found[3]
+        if found[4] == Verdict.INVALID_INPUT:
+            return Solution(np.full(3, np.nan), np.full((3, 3), np.nan), math.nan, math.inf, spent, Verdict.INVALID_INPUT,
+                            FIRST, guess=guess)
+        if found[5]:
+            return self._accepted_one(found, spent, guess=guess)
+        out = Solutions.empty(1)
+        pose, residual, statistic, iterations, verdict, _, covariance = found
+        out.iterates[0], out.residual[0], out.statistic[0], out.iterations[0] = pose, residual, statistic, spent
+        out.verdict[0] = verdict
+        if verdict == Verdict.CONVERGED:
+            out.poses[0], out.covariance[0] = pose, covariance
+        deadline = None if self.max_solve_s is None else began + self.max_solve_s
+        self._escalate(0, lengths, config, guess, spread, out, deadline)
+        return Solution(out.poses[0], out.covariance[0], float(out.residual[0]), float(out.statistic[0]),
+                        int(out.iterations[0]), Verdict(int(out.verdict[0])), int(out.stage[0]), guess=guess)
+
+    def judged(self, found: FKResult, lengths: np.ndarray, configs: np.ndarray, spread: np.ndarray | None = None) -> FKResult:
+        """Another solver's results (the random-start baseline, solved with no tolerance) under
+        this policy's acceptance, so both are compared on equal terms."""
+        statistic, _ = assess(self.robot, found.iterates, lengths, configs, self.noise, spread)
+        verdict = found.verdict.copy()
+        verdict[(verdict == Verdict.CONVERGED) & ~self._passes(found.residual, statistic)] = Verdict.NOT_CONVERGED
+        poses = np.where((verdict == Verdict.CONVERGED)[:, None], found.iterates, np.nan)
+        return FKResult(poses, found.iterates, found.residual, found.iterations, verdict)
+
+    def _accepted_one(self, found, spent: int, warm: bool = False, guess: np.ndarray | None = None) -> Solution:
+        pose, residual, statistic, _, _, _, covariance = found
+        return Solution(np.array(pose), np.array(covariance), residual, statistic, spent, Verdict.CONVERGED, FIRST, warm,
+                        guess)
+
+    def _scalar(self, lengths, config, start, extra):
+        """One scalar solve: (pose, residual, T, iterations, verdict, settled, covariance);
+        `settled` means accepted with nothing left to check."""
+        x, residual, iterations, verdict = levenberg_marquardt_one(self.robot, lengths, config, start, math.inf, self.max_iter)
+        if verdict != Verdict.CONVERGED:
+            return x, residual, math.inf, iterations, verdict, False, None
+        geometry = Geometry(self.robot, config.tolist(), lengths.tolist())
+        statistic, covariance = assess_one(geometry, config.tolist(), x, self.noise, extra)
+        if not self._passes(residual, statistic):
+            failed = Verdict.LEFT_WORKSPACE if _on_bound(x, geometry.lo, geometry.hi) else Verdict.NOT_CONVERGED
+            return x, residual, statistic, iterations, failed, False, None
+        settled = self._tiny(statistic) and _well_determined(covariance)
+        return x, residual, statistic, iterations, Verdict.CONVERGED, settled, covariance
+
+    def _passes(self, residual, statistic):
+        return residual <= self.residual_tol if self.residual_tol is not None else statistic <= self._threshold
+
+    def _first(self, rows, lengths, configs, starts, spread, out: Solutions) -> None:
+        """The first solve of every valid sample with a finite start, vectorised."""
+        usable = np.all(np.isfinite(starts), axis=1)
+        out.verdict[rows[~usable]] = Verdict.NOT_CONVERGED
+        rows, starts = rows[usable], starts[usable]
+        if not rows.size:
+            return
+        found = self._solve_many(lengths[rows], configs[rows], starts, None if spread is None else spread[rows])
+        out.iterates[rows], out.residual[rows], out.statistic[rows], out.iterations[rows], out.verdict[rows] = found[:5]
+        ok = found[4] == Verdict.CONVERGED
+        out.poses[rows[ok]], out.covariance[rows[ok]] = found[0][ok], found[5][ok]
+
+    def _solve_many(self, lengths, configs, starts, spread):
+        """LM from `starts` (M, 3) and the verdict of each end point under the policy's
+        acceptance: (poses, residual, T, iterations, verdict, covariance). Few starts (retries, the
+        global search) run one by one on the scalar path, where numpy's per-call cost would dominate."""
+        if len(starts) <= SCALAR_BELOW:
+            return self._solve_each(lengths, configs, starts, spread)
+        anchors = self.robot.anchor_xy(configs)
+        lo, hi = self.robot.bounds_of_anchors(anchors)
+        l = np.ascontiguousarray(lengths.T)
+        xs, its, stationary, cost, normal = lm.levenberg_marquardt(self.robot, l, anchors, np.ascontiguousarray(starts.T),
+                                                                   lo, hi, self.max_iter)
+        verdict, residual = lm.verdicts(self.robot, xs, cost, normal, stationary, lo, hi, math.inf, bounded=True)
+        poses = xs.T.copy()
+        statistic, covariance = assess(self.robot, poses, lengths, configs, self.noise, spread)
+        failed = (verdict == Verdict.CONVERGED) & ~self._passes(residual, statistic)
+        on_bound = np.any((xs <= lo) | (xs >= hi), axis=0)
+        verdict[failed] = np.where(on_bound[failed], Verdict.LEFT_WORKSPACE, Verdict.NOT_CONVERGED)
+        return poses, residual, statistic, its, verdict, covariance
+
+    def _solve_each(self, lengths, configs, starts, spread):
+        """`_solve_many` one start at a time with the scalar solver and test."""
+        m = len(starts)
+        poses, residual, statistic = np.full((m, 3), np.nan), np.full(m, np.nan), np.full(m, np.inf)
+        its, verdict, covariance = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int8), np.full((m, 3, 3), np.nan)
+        for k in range(m):
+            extra = None if spread is None else spread[k].tolist()
+            x, residual[k], t, its[k], verdict[k], _, cov = self._scalar(lengths[k], configs[k], starts[k], extra)
+            poses[k], statistic[k] = x, t
+            if cov is not None:
+                covariance[k] = cov
+        return poses, residual, statistic, its, verdict, covariance
+
+    def _needs_second_look(self, out: Solutions, row: int) -> bool:
+        return not (self._tiny(out.statistic[row]) and _well_determined(out.covariance[row]))
+
+    def _tiny(self, statistic: float) -> bool:
+        """Whether the residual is too small to hint at a second pose (always so under a fixed
+        tolerance, which says nothing of the noise)."""
+        return self.residual_tol is not None or statistic <= TINY_STATISTIC
+
+    def _escalate(self, row, lengths, config, guess, extra, out: Solutions, deadline: float | None) -> None:
+        """Retries and the global search for one sample whose first solve failed or needs a
+        second look; writes its final outcome into row `row` of `out`."""
+        if out.verdict[row] != Verdict.CONVERGED and np.all(np.isfinite(guess)):
+            for stage, (radius_m, radius_deg) in ((NEAR, NEAR_RADIUS), (WIDE, WIDE_RADIUS)):
+                if _past(deadline):
+                    out.verdict[row] = Verdict.NOT_CONVERGED
+                    return
+                starts = guess + retry_offsets(radius_m, radius_deg)
+                found = self._solve_many(np.repeat(lengths[None], len(starts), 0), np.repeat(config[None], len(starts), 0),
+                                         starts, None if extra is None else np.repeat(extra[None], len(starts), 0))
+                out.iterations[row] += int(found[3].sum())
+                hits = np.flatnonzero(found[4] == Verdict.CONVERGED)
+                if hits.size:
+                    self._take(out, row, found, hits[0], stage)
+                    break
+        if out.verdict[row] == Verdict.CONVERGED and not (out.stage[row] != FIRST or self._needs_second_look(out, row)):
+            return
+        if _past(deadline):
+            out.verdict[row], out.poses[row], out.covariance[row] = Verdict.NOT_CONVERGED, np.nan, np.nan
+            return
+        self._global(row, lengths, config, extra, out)
+
+    def _screened(self, starts: np.ndarray, lengths: np.ndarray, config: np.ndarray) -> tuple[np.ndarray, int]:
+        """The global search's starts after a few LM steps each, one per basin, keeping those whose
+        residual is within reach of the test (noisy lengths converge slowly: only these few are
+        then solved to the end); returns them and the iterations spent."""
+        kept: list[list[float]] = []
+        spent = 0
+        floor = self.noise.length_m**2 * 4.0
+        for start in starts:
+            x, residual, iterations, verdict = levenberg_marquardt_one(self.robot, lengths, config, start, math.inf,
+                                                                       SCREEN_ITERATIONS)
+            spent += iterations
+            if verdict in (Verdict.INVALID_INPUT, Verdict.SINGULAR) or residual**2 * 4.0 > SCREEN_REACH * floor:
+                continue
+            if all(abs(x[0] - y[0]) > SAME_BASIN[0] or abs(x[1] - y[1]) > SAME_BASIN[0] or abs(x[2] - y[2]) > SAME_BASIN[1]
+                   for y in kept):
+                kept.append(x)
+        return np.array(kept).reshape(-1, 3), spent
+
+    def _take(self, out: Solutions, row: int, found, k: int, stage: int) -> None:
+        poses, residual, statistic, _, verdict, covariance = found
+        out.poses[row], out.covariance[row], out.iterates[row] = poses[k], covariance[k], poses[k]
+        out.residual[row], out.statistic[row], out.verdict[row], out.stage[row] = residual[k], statistic[k], verdict[k], stage
+
+    def _global(self, row, lengths, config, extra, out: Solutions) -> None:
+        """The global search: every pose within the limits that passes the test; one is the
+        answer, two or more distinct ones make the sample AMBIGUOUS, none leave it failed."""
+        starts, spent = self._screened(global_starts(self.robot, lengths, config), lengths, config)
+        m = len(starts)
+        found = self._solve_many(np.repeat(lengths[None], m, 0), np.repeat(config[None], m, 0), starts,
+                                 None if extra is None else np.repeat(extra[None], m, 0))
+        out.iterations[row] += spent + int(found[3].sum())
+        poses, covariance = found[0], found[5]
+        accepted = [k for k in np.argsort(found[2]) if found[4][k] == Verdict.CONVERGED]
+        answers = [] if out.verdict[row] != Verdict.CONVERGED else [(out.poses[row].copy(), out.covariance[row].copy())]
+        for k in accepted:
+            if all(_distinct(poses[k], covariance[k], pose, cov) for pose, cov in answers):
+                answers.append((poses[k], covariance[k]))
+        if len(answers) > 1:
+            out.verdict[row], out.poses[row], out.covariance[row], out.stage[row] = Verdict.AMBIGUOUS, np.nan, np.nan, GLOBAL
+        elif answers and out.verdict[row] != Verdict.CONVERGED:
+            self._take(out, row, found, accepted[0], GLOBAL)
+        elif not answers and m:
+            best = int(np.argmin(found[1]))
+            out.iterates[row], out.residual[row], out.statistic[row] = poses[best], found[1][best], found[2][best]
+            out.verdict[row], out.stage[row] = found[4][best], GLOBAL
+            out.poses[row], out.covariance[row] = np.nan, np.nan
+        elif not answers:
+            out.stage[row] = GLOBAL  # no start came near enough to fit: the earlier stage's verdict stands
+
+
+def global_starts(robot: Robot, lengths: np.ndarray, config: np.ndarray) -> np.ndarray:
+    """Starts (M, 3) for the global search: the local minima, lowest first, of the four-cable
+    residual along each branch of each cable pair's circle intersections over the phi grid."""
+    lo_phi, hi_phi = robot.phi_limits
+    phi = np.linspace(lo_phi, hi_phi, int(math.ceil(math.degrees(hi_phi - lo_phi) / GLOBAL_PHI_STEP_DEG)) + 1)
+    ax, ay = robot.anchor_xy(config[None])
+    anchors = np.stack([ax[:, 0], ay[:, 0]], axis=-1)  # (4, 2)
+    c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    bx, by = robot.attachments[:, 0], robot.attachments[:, 1]
+    centres = np.stack([anchors[:, 0] - (c * bx - s * by), anchors[:, 1] - (s * bx + c * by)], axis=-1)  # (F, 4, 2)
+    points = []
+    for i, j in PAIRS:
+        d = centres[:, j] - centres[:, i]
+        dist = np.linalg.norm(d, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = (lengths[i] ** 2 - lengths[j] ** 2 + dist**2) / (2.0 * dist)
+            h = np.sqrt(np.maximum(lengths[i] ** 2 - a**2, 0.0))  # 0 where the circles miss: their nearest approach
+            unit = d / dist[:, None]
+        base = centres[:, i] + a[:, None] * unit
+        normal = np.stack([-unit[:, 1], unit[:, 0]], axis=-1)
+        points += [base + h[:, None] * normal, base - h[:, None] * normal]
+    points = np.stack(points, axis=1)  # (F, B, 2): B = 12 branches
+    distances = np.linalg.norm(centres[:, None, :, :] - points[:, :, None, :], axis=-1)  # (F, B, 4)
+    cost = np.sum((distances - lengths) ** 2, axis=-1)
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    before = np.vstack([np.full((1, cost.shape[1]), np.inf), cost[:-1]])
+    after = np.vstack([cost[1:], np.full((1, cost.shape[1]), np.inf)])
+    f, b = np.nonzero((cost <= before) & (cost <= after) & np.isfinite(cost))
+    order = np.argsort(cost[f, b], kind="stable")[:GLOBAL_STARTS]
+    starts = np.column_stack([points[f[order], b[order]], phi[f[order]]])
+    lo, hi = robot.pose_bounds(config[None])
+    return np.clip(starts, lo, hi)
+
+
+def _distinct(pose, covariance, other, other_covariance) -> bool:
+    """Whether two accepted poses are two answers: farther apart than either's covariance allows."""
+    delta = pose - other
+    for cov in (covariance, other_covariance):
+        try:
+            d2 = float(delta @ np.linalg.solve(cov, delta))
+        except np.linalg.LinAlgError:
+            return False
+        if not d2 > DISTINCT_D2:  # NaN included: no evidence of a second answer
+            return False
+    return True
+
+
+def _well_determined(covariance) -> bool:
+    return all(covariance[k][k] <= WELL_DETERMINED[k] ** 2 for k in range(3))
+
+
+def _within_reach(x, previous) -> bool:
+    return all(abs(x[k] - previous[k]) <= WARM_REACH[k] for k in range(3))
+
+
+def _on_bound(x, lo, hi) -> bool:
+    return not all(lo[k] < x[k] < hi[k] for k in range(3))
+
+
+def _past(deadline: float | None) -> bool:
+    return deadline is not None and time.perf_counter() > deadline
