@@ -8,6 +8,7 @@ pose is reported only where the policy says CONVERGED, never the guess.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -83,8 +84,16 @@ class CascadeEstimator:
     override of the statistical test; `max_solve_s` caps one sample's time in `estimate_one`
     and `stream` (a sample cut short is NOT_CONVERGED)."""
 
-    def __init__(self, robot: Robot, network: PoseNetwork, *, noise: NoiseModel | None = None,
-                 residual_tol: float | None = None, max_iter: int = 200, max_solve_s: float | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        network: PoseNetwork,
+        *,
+        noise: NoiseModel | None = None,
+        residual_tol: float | None = None,
+        max_iter: int = 200,
+        max_solve_s: float | None = None,
+    ) -> None:
         if network.robot_hash != robot.content_hash:
             trained_for = network.card.get("robot", {}).get("name", "?")
             raise RobotMismatch(
@@ -93,8 +102,9 @@ class CascadeEstimator:
             )
         self.robot = robot
         self.network = network
-        self.policy = RefinementPolicy(robot, noise or robot.noise, residual_tol=residual_tol, max_iter=max_iter,
-                                       max_solve_s=max_solve_s)
+        self.policy = RefinementPolicy(
+            robot, noise or robot.noise, residual_tol=residual_tol, max_iter=max_iter, max_solve_s=max_solve_s
+        )
 
     @property
     def noise(self) -> NoiseModel:
@@ -120,8 +130,17 @@ class CascadeEstimator:
             raise ValueError(f"q ({', '.join(INPUTS)}): expected shape (10,), got shape {q.shape}")
         guess = self.network.predict_one(q)
         found = self.policy.solve_one(q[:4], q[4:], guess, spread=spread)
-        return CascadeSample(found.pose, found.covariance, guess, found.residual, found.statistic, found.iterations,
-                             found.verdict, found.stage, time.perf_counter() - began)
+        return CascadeSample(
+            found.pose,
+            found.covariance,
+            guess,
+            found.residual,
+            found.statistic,
+            found.iterations,
+            found.verdict,
+            found.stage,
+            time.perf_counter() - began,
+        )
 
     def stream(self, q: np.ndarray, warm_start: bool = True, spread: np.ndarray | None = None) -> CascadeResult:
         """Samples q (N, 10) one at a time in order, as a control loop sees them. With
@@ -137,12 +156,16 @@ class CascadeEstimator:
             began = time.perf_counter()
             extra = None if spread is None else spread[i]
             warm = previous if warm_start else None
-            found = self.policy.solve_one(row[:4], row[4:], lambda row=row: self.network.predict_one(row), warm, extra)
+            found = self.policy.solve_one(row[:4], row[4:], functools.partial(self.network.predict_one, row), warm, extra)
             if found.guess is not None:
                 guesses[i] = found.guess
             start[i] = WARM if found.warm else NETWORK
-            out.poses[i], out.covariance[i], out.residual[i], out.statistic[i] = (found.pose, found.covariance,
-                                                                                 found.residual, found.statistic)
+            out.poses[i], out.covariance[i], out.residual[i], out.statistic[i] = (
+                found.pose,
+                found.covariance,
+                found.residual,
+                found.statistic,
+            )
             out.iterations[i], out.verdict[i], out.stage[i] = found.iterations, found.verdict, found.stage
             previous = found.pose if found.verdict == Verdict.CONVERGED else None
             seconds[i] = time.perf_counter() - began
@@ -150,8 +173,18 @@ class CascadeEstimator:
 
 
 def _result(found: Solutions, guesses: np.ndarray, seconds: np.ndarray, start: np.ndarray) -> CascadeResult:
-    return CascadeResult(found.poses, found.covariance, guesses, found.residual, found.statistic, found.iterations,
-                         found.verdict, found.stage, seconds, start)
+    return CascadeResult(
+        found.poses,
+        found.covariance,
+        guesses,
+        found.residual,
+        found.statistic,
+        found.iterations,
+        found.verdict,
+        found.stage,
+        seconds,
+        start,
+    )
 
 
 def _as_inputs(q: np.ndarray) -> np.ndarray:

@@ -70,8 +70,9 @@ def resolution_noise(ticks_per_m: float, microdegree: float = 1e-6) -> tuple[flo
     return 1.0 / (abs(ticks_per_m) * math.sqrt(12.0)), math.radians(microdegree) / math.sqrt(12.0)
 
 
-def assess(robot: Robot, poses: np.ndarray, lengths: np.ndarray, configs: np.ndarray, noise: NoiseModel,
-           spread: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def assess(
+    robot: Robot, poses: np.ndarray, lengths: np.ndarray, configs: np.ndarray, noise: NoiseModel, spread: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """T (N,) and the pose covariance (N, 3, 3) of solved `poses` (N, 3) for measured `lengths`
     (N, 4) at `configs` (N, 6). `spread` (N, 10) is a further standard deviation of each input
     (l1..l4, u1..u4 in m, alpha, beta in rad) on top of the noise model, e.g. from interpolating
@@ -116,8 +117,11 @@ def _null_vectors(jx: np.ndarray, jy: np.ndarray, jp: np.ndarray) -> np.ndarray:
     minors = []
     for i in range(4):
         a, b, c = (k for k in range(4) if k != i)
-        det = (jx[a] * (jy[b] * jp[c] - jy[c] * jp[b]) - jx[b] * (jy[a] * jp[c] - jy[c] * jp[a])
-               + jx[c] * (jy[a] * jp[b] - jy[b] * jp[a]))
+        det = (
+            jx[a] * (jy[b] * jp[c] - jy[c] * jp[b])
+            - jx[b] * (jy[a] * jp[c] - jy[c] * jp[a])
+            + jx[c] * (jy[a] * jp[b] - jy[b] * jp[a])
+        )
         minors.append(det if i % 2 == 0 else -det)
     n = np.stack(minors)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -134,8 +138,9 @@ def _inverse3(m: np.ndarray) -> np.ndarray:
     return out / det[:, None, None]
 
 
-def assess_one(geometry: Geometry, q: list[float], pose: list[float], noise: NoiseModel,
-               spread: list[float] | None = None) -> tuple[float, list[list[float]]]:
+def assess_one(
+    geometry: Geometry, q: list[float], pose: list[float], noise: NoiseModel, spread: list[float] | None = None
+) -> tuple[float, list[list[float]]]:
     """Scalar twin of `assess` for one sample (the control loop's path, where numpy's per-call
     cost would dominate): T and the 3 x 3 pose covariance, in plain floats."""
     x, y, phi = pose
@@ -182,11 +187,14 @@ def assess_one(geometry: Geometry, q: list[float], pose: list[float], noise: Noi
     nr = n[0] * res[0] + n[1] * res[1] + n[2] * res[2] + n[3] * res[3]
     statistic = nr * nr / variance if variance > 0.0 else math.inf
     inverse = _inverse3_one(((a, b, c), (b, d, e), (c, e, f)))
-    spread = ((pa, pb, pc), (pb, pd, pe), (pc, pe, pf))
-    left = [[inverse[r][0] * spread[0][k] + inverse[r][1] * spread[1][k] + inverse[r][2] * spread[2][k] for k in range(3)]
-            for r in range(3)]
-    covariance = [[left[r][0] * inverse[0][k] + left[r][1] * inverse[1][k] + left[r][2] * inverse[2][k] for k in range(3)]
-                  for r in range(3)]
+    middle = ((pa, pb, pc), (pb, pd, pe), (pc, pe, pf))
+    left = [
+        [inverse[r][0] * middle[0][k] + inverse[r][1] * middle[1][k] + inverse[r][2] * middle[2][k] for k in range(3)]
+        for r in range(3)
+    ]
+    covariance = [
+        [left[r][0] * inverse[0][k] + left[r][1] * inverse[1][k] + left[r][2] * inverse[2][k] for k in range(3)] for r in range(3)
+    ]
     return statistic if math.isfinite(statistic) else math.inf, covariance
 
 

@@ -70,8 +70,16 @@ class Solutions:
     @classmethod
     def empty(cls, n: int) -> Solutions:
         nan3 = np.full((n, 3), np.nan)
-        return cls(nan3, np.full((n, 3, 3), np.nan), nan3.copy(), np.full(n, np.nan), np.full(n, np.inf),
-                   np.zeros(n, dtype=np.int64), np.full(n, Verdict.INVALID_INPUT, dtype=np.int8), np.zeros(n, dtype=np.int8))
+        return cls(
+            nan3,
+            np.full((n, 3, 3), np.nan),
+            nan3.copy(),
+            np.full(n, np.nan),
+            np.full(n, np.inf),
+            np.zeros(n, dtype=np.int64),
+            np.full(n, Verdict.INVALID_INPUT, dtype=np.int8),
+            np.zeros(n, dtype=np.int8),
+        )
 
 
 @dataclass(slots=True)
@@ -96,8 +104,15 @@ class RefinementPolicy:
     tolerance; `max_solve_s` caps one sample's time in `solve_one` (a sample cut short is
     NOT_CONVERGED, never a guess)."""
 
-    def __init__(self, robot: Robot, noise: NoiseModel, *, residual_tol: float | None = None, max_iter: int = 200,
-                 max_solve_s: float | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        noise: NoiseModel,
+        *,
+        residual_tol: float | None = None,
+        max_iter: int = 200,
+        max_solve_s: float | None = None,
+    ) -> None:
         self.robot = robot
         self.noise = noise
         self.residual_tol = residual_tol
@@ -105,8 +120,9 @@ class RefinementPolicy:
         self.max_solve_s = max_solve_s
         self._threshold = noise.threshold
 
-    def solve_batch(self, lengths: np.ndarray, configs: np.ndarray, guesses: np.ndarray,
-                    spread: np.ndarray | None = None) -> Solutions:
+    def solve_batch(
+        self, lengths: np.ndarray, configs: np.ndarray, guesses: np.ndarray, spread: np.ndarray | None = None
+    ) -> Solutions:
         """Poses for N samples from their guesses (N, 3), the first solve vectorised over all."""
         n = len(lengths)
         out = Solutions.empty(n)
@@ -116,13 +132,18 @@ class RefinementPolicy:
             starts = np.where(np.isfinite(guesses[rows]), guesses[rows], np.nan)
             self._first(rows, lengths, configs, starts, spread, out)
         for row in rows:
-            if out.verdict[row] != Verdict.CONVERGED or self._needs_second_look(out, row):
-                self._escalate(row, lengths[row], configs[row], guesses[row],
-                               None if spread is None else spread[row], out, None)
+            if out.verdict[row] != Verdict.CONVERGED or self._needs_second_look(out, int(row)):
+                self._escalate(row, lengths[row], configs[row], guesses[row], None if spread is None else spread[row], out, None)
         return out
 
-    def solve_one(self, lengths: np.ndarray, config: np.ndarray, guess: np.ndarray | Callable[[], np.ndarray],
-                  warm: np.ndarray | None = None, spread: np.ndarray | None = None) -> Solution:
+    def solve_one(
+        self,
+        lengths: np.ndarray,
+        config: np.ndarray,
+        guess: np.ndarray | Callable[[], np.ndarray],
+        warm: np.ndarray | None = None,
+        spread: np.ndarray | None = None,
+    ) -> Solution:
         """One sample, the control loop's path: scalar solves first, the batch machinery only
         for the rare sample that needs retries or a second look. With `warm` (the previous pose),
         that start is tried first and trusted only within WARM_REACH of it; `guess` may be a
@@ -140,20 +161,29 @@ class RefinementPolicy:
         found = self._scalar(lengths, config, guess, extra)
         spent += found[3]
         if found[4] == Verdict.INVALID_INPUT:
-            return Solution(np.full(3, np.nan), np.full((3, 3), np.nan), math.nan, math.inf, spent, Verdict.INVALID_INPUT,
-                            FIRST, guess=guess)
+            return Solution(
+                np.full(3, np.nan), np.full((3, 3), np.nan), math.nan, math.inf, spent, Verdict.INVALID_INPUT, FIRST, guess=guess
+            )
         if found[5]:
             return self._accepted_one(found, spent, guess=guess)
         out = Solutions.empty(1)
-        pose, residual, statistic, iterations, verdict, _, covariance = found
+        pose, residual, statistic, _iterations, verdict, _, covariance = found
         out.iterates[0], out.residual[0], out.statistic[0], out.iterations[0] = pose, residual, statistic, spent
         out.verdict[0] = verdict
         if verdict == Verdict.CONVERGED:
             out.poses[0], out.covariance[0] = pose, covariance
         deadline = None if self.max_solve_s is None else began + self.max_solve_s
         self._escalate(0, lengths, config, guess, spread, out, deadline)
-        return Solution(out.poses[0], out.covariance[0], float(out.residual[0]), float(out.statistic[0]),
-                        int(out.iterations[0]), Verdict(int(out.verdict[0])), int(out.stage[0]), guess=guess)
+        return Solution(
+            out.poses[0],
+            out.covariance[0],
+            float(out.residual[0]),
+            float(out.statistic[0]),
+            int(out.iterations[0]),
+            Verdict(int(out.verdict[0])),
+            int(out.stage[0]),
+            guess=guess,
+        )
 
     def judged(self, found: FKResult, lengths: np.ndarray, configs: np.ndarray, spread: np.ndarray | None = None) -> FKResult:
         """Another solver's results (the random-start baseline, solved with no tolerance) under
@@ -166,8 +196,7 @@ class RefinementPolicy:
 
     def _accepted_one(self, found, spent: int, warm: bool = False, guess: np.ndarray | None = None) -> Solution:
         pose, residual, statistic, _, _, _, covariance = found
-        return Solution(np.array(pose), np.array(covariance), residual, statistic, spent, Verdict.CONVERGED, FIRST, warm,
-                        guess)
+        return Solution(np.array(pose), np.array(covariance), residual, statistic, spent, Verdict.CONVERGED, FIRST, warm, guess)
 
     def _scalar(self, lengths, config, start, extra):
         """One scalar solve: (pose, residual, T, iterations, verdict, settled, covariance);
@@ -207,8 +236,9 @@ class RefinementPolicy:
         anchors = self.robot.anchor_xy(configs)
         lo, hi = self.robot.bounds_of_anchors(anchors)
         l = np.ascontiguousarray(lengths.T)
-        xs, its, stationary, cost, normal = lm.levenberg_marquardt(self.robot, l, anchors, np.ascontiguousarray(starts.T),
-                                                                   lo, hi, self.max_iter)
+        xs, its, stationary, cost, normal = lm.levenberg_marquardt(
+            self.robot, l, anchors, np.ascontiguousarray(starts.T), lo, hi, self.max_iter
+        )
         verdict, residual = lm.verdicts(self.robot, xs, cost, normal, stationary, lo, hi, math.inf, bounded=True)
         poses = xs.T.copy()
         statistic, covariance = assess(self.robot, poses, lengths, configs, self.noise, spread)
@@ -247,8 +277,12 @@ class RefinementPolicy:
                     out.verdict[row] = Verdict.NOT_CONVERGED
                     return
                 starts = guess + retry_offsets(radius_m, radius_deg)
-                found = self._solve_many(np.repeat(lengths[None], len(starts), 0), np.repeat(config[None], len(starts), 0),
-                                         starts, None if extra is None else np.repeat(extra[None], len(starts), 0))
+                found = self._solve_many(
+                    np.repeat(lengths[None], len(starts), 0),
+                    np.repeat(config[None], len(starts), 0),
+                    starts,
+                    None if extra is None else np.repeat(extra[None], len(starts), 0),
+                )
                 out.iterations[row] += int(found[3].sum())
                 hits = np.flatnonzero(found[4] == Verdict.CONVERGED)
                 if hits.size:
@@ -269,13 +303,16 @@ class RefinementPolicy:
         spent = 0
         floor = self.noise.length_m**2 * 4.0
         for start in starts:
-            x, residual, iterations, verdict = levenberg_marquardt_one(self.robot, lengths, config, start, math.inf,
-                                                                       SCREEN_ITERATIONS)
+            x, residual, iterations, verdict = levenberg_marquardt_one(
+                self.robot, lengths, config, start, math.inf, SCREEN_ITERATIONS
+            )
             spent += iterations
             if verdict in (Verdict.INVALID_INPUT, Verdict.SINGULAR) or residual**2 * 4.0 > SCREEN_REACH * floor:
                 continue
-            if all(abs(x[0] - y[0]) > SAME_BASIN[0] or abs(x[1] - y[1]) > SAME_BASIN[0] or abs(x[2] - y[2]) > SAME_BASIN[1]
-                   for y in kept):
+            if all(
+                abs(x[0] - y[0]) > SAME_BASIN[0] or abs(x[1] - y[1]) > SAME_BASIN[0] or abs(x[2] - y[2]) > SAME_BASIN[1]
+                for y in kept
+            ):
                 kept.append(x)
         return np.array(kept).reshape(-1, 3), spent
 
@@ -289,8 +326,12 @@ class RefinementPolicy:
         answer, two or more distinct ones make the sample AMBIGUOUS, none leave it failed."""
         starts, spent = self._screened(global_starts(self.robot, lengths, config), lengths, config)
         m = len(starts)
-        found = self._solve_many(np.repeat(lengths[None], m, 0), np.repeat(config[None], m, 0), starts,
-                                 None if extra is None else np.repeat(extra[None], m, 0))
+        found = self._solve_many(
+            np.repeat(lengths[None], m, 0),
+            np.repeat(config[None], m, 0),
+            starts,
+            None if extra is None else np.repeat(extra[None], m, 0),
+        )
         out.iterations[row] += spent + int(found[3].sum())
         poses, covariance = found[0], found[5]
         accepted = [k for k in np.argsort(found[2]) if found[4][k] == Verdict.CONVERGED]
@@ -315,13 +356,13 @@ def global_starts(robot: Robot, lengths: np.ndarray, config: np.ndarray) -> np.n
     """Starts (M, 3) for the global search: the local minima, lowest first, of the four-cable
     residual along each branch of each cable pair's circle intersections over the phi grid."""
     lo_phi, hi_phi = robot.phi_limits
-    phi = np.linspace(lo_phi, hi_phi, int(math.ceil(math.degrees(hi_phi - lo_phi) / GLOBAL_PHI_STEP_DEG)) + 1)
+    phi = np.linspace(lo_phi, hi_phi, math.ceil(math.degrees(hi_phi - lo_phi) / GLOBAL_PHI_STEP_DEG) + 1)
     ax, ay = robot.anchor_xy(config[None])
     anchors = np.stack([ax[:, 0], ay[:, 0]], axis=-1)  # (4, 2)
     c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
     bx, by = robot.attachments[:, 0], robot.attachments[:, 1]
     centres = np.stack([anchors[:, 0] - (c * bx - s * by), anchors[:, 1] - (s * bx + c * by)], axis=-1)  # (F, 4, 2)
-    points = []
+    branches = []
     for i, j in PAIRS:
         d = centres[:, j] - centres[:, i]
         dist = np.linalg.norm(d, axis=1)
@@ -331,8 +372,8 @@ def global_starts(robot: Robot, lengths: np.ndarray, config: np.ndarray) -> np.n
             unit = d / dist[:, None]
         base = centres[:, i] + a[:, None] * unit
         normal = np.stack([-unit[:, 1], unit[:, 0]], axis=-1)
-        points += [base + h[:, None] * normal, base - h[:, None] * normal]
-    points = np.stack(points, axis=1)  # (F, B, 2): B = 12 branches
+        branches += [base + h[:, None] * normal, base - h[:, None] * normal]
+    points = np.stack(branches, axis=1)  # (F, B, 2): B = 12 branches
     distances = np.linalg.norm(centres[:, None, :, :] - points[:, :, None, :], axis=-1)  # (F, B, 4)
     cost = np.sum((distances - lengths) ** 2, axis=-1)
     cost = np.where(np.isfinite(cost), cost, np.inf)

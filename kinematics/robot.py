@@ -235,8 +235,9 @@ def noise_model(config: RobotConfig) -> NoiseModel:
     format's unit), each over sqrt(12)."""
     if config.noise is not None:
         noise = config.noise
-        return NoiseModel(noise.length_mm * 1e-3, noise.anchor_mm * 1e-3, math.radians(noise.inclination_deg),
-                          noise.timing_ms * 1e-3)
+        return NoiseModel(
+            noise.length_mm * 1e-3, noise.anchor_mm * 1e-3, math.radians(noise.inclination_deg), noise.timing_ms * 1e-3
+        )
     length, inclination = resolution_noise(min(map(abs, config.encoders.winch.ticks_per_m)))
     anchor, _ = resolution_noise(min(map(abs, config.encoders.wheel.ticks_per_m)))
     return NoiseModel(length, anchor, inclination)

@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 from mcap_ros2.decoder import DecoderFactory
 
+from cablesquad.errors import UserError
 from recorder.ingest import CLOCK_JUMP_NS
 from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, stamp_ns
 from recorder.salvage import Salvage, salvage
@@ -111,16 +112,30 @@ def raw_frames(path: str | Path) -> list[tuple[int, bytes]]:
 def decode_topics(found: Salvage, topics: tuple[str, ...]) -> dict[str, list]:
     """Decoded ROS 2 messages of the given topics, per topic, in log order."""
     factory = DecoderFactory()
-    decoders: dict[int, Callable[[bytes], Any] | None] = {}
+    decoders: dict[int, Callable[[bytes], Any]] = {}
     out: dict[str, list] = {}
     for message in found.messages:
         channel = found.channels.get(message.channel_id)
         if channel is None or channel.topic not in topics:
             continue
         if channel.id not in decoders:
-            decoders[channel.id] = factory.decoder_for(channel.message_encoding, found.schemas[channel.schema_id])
+            decoders[channel.id] = _decoder(factory, channel, found)
         out.setdefault(channel.topic, []).append(decoders[channel.id](message.data))
     return out
+
+
+def _decoder(factory: DecoderFactory, channel: Any, found: Salvage) -> Callable[[bytes], Any]:
+    """The CDR decoder of one of the project's topics, refused by name when the log holds that
+    topic in another encoding or without its schema (a foreign file)."""
+    schema = found.schemas.get(channel.schema_id)
+    decoder = factory.decoder_for(channel.message_encoding, schema) if schema is not None else None
+    if decoder is None:
+        encoding = schema.encoding if schema is not None else "no schema"
+        raise UserError(
+            f"topic {channel.topic} is {channel.message_encoding} ({encoding}); "
+            "expected cdr with a ros2msg schema, as docs/log-format.md describes"
+        )
+    return decoder
 
 
 def alignment_spread(streams: LogStreams, times_ns: np.ndarray, timing_s: float) -> np.ndarray:

@@ -63,16 +63,32 @@ ACCEPTANCE_OPTIONS = (
     click.option("--length-noise-mm", type=POSITIVE, help="Cable length noise, 1 sigma [the robot file's noise model]."),
     click.option("--anchor-noise-mm", type=POSITIVE, help="Anchor position noise, 1 sigma [the robot file's]."),
     click.option("--inclination-noise-deg", type=POSITIVE, help="Stay cable inclination noise, 1 sigma [the robot file's]."),
-    click.option("--timing-noise-ms", type=click.FloatRange(0.0),
-                 help="How well the log's streams are aligned in time, 1 sigma [the robot file's, else 0.5]."),
-    click.option("--false-alarm", type=click.FloatRange(0.0, 0.5, min_open=True, max_open=True),
-                 help="Probability that the acceptance test refuses a correct pose [1e-4]."),
-    click.option("--residual-tol-mm", type=POSITIVE,
-                 help="Expert override: trust a pose below this RMS length residual instead of the statistical test."),
+    click.option(
+        "--timing-noise-ms",
+        type=click.FloatRange(0.0),
+        help="How well the log's streams are aligned in time, 1 sigma [the robot file's, else 0.5].",
+    ),
+    click.option(
+        "--false-alarm",
+        type=click.FloatRange(0.0, 0.5, min_open=True, max_open=True),
+        help="Probability that the acceptance test refuses a correct pose [1e-4].",
+    ),
+    click.option(
+        "--residual-tol-mm",
+        type=POSITIVE,
+        help="Expert override: trust a pose below this RMS length residual instead of the statistical test.",
+    ),
     click.option("--max-solve-ms", type=POSITIVE, help="Cap on one sample's solve; a sample cut short is not converged."),
 )
-ACCEPTANCE = ("length_noise_mm", "anchor_noise_mm", "inclination_noise_deg", "timing_noise_ms", "false_alarm", "residual_tol_mm",
-              "max_solve_ms")
+ACCEPTANCE = (
+    "length_noise_mm",
+    "anchor_noise_mm",
+    "inclination_noise_deg",
+    "timing_noise_ms",
+    "false_alarm",
+    "residual_tol_mm",
+    "max_solve_ms",
+)
 
 
 def acceptance_options(command):
@@ -98,8 +114,13 @@ def _estimator(robot_path: Path, registry_dir: Path, model: str, acceptance: dic
         timing_s=_scaled(acceptance["timing_noise_ms"], 1e-3),
         false_alarm=acceptance["false_alarm"],
     )
-    return CascadeEstimator(robot, network, noise=noise, residual_tol=_scaled(acceptance["residual_tol_mm"], 1e-3),
-                            max_solve_s=_scaled(acceptance["max_solve_ms"], 1e-3))
+    return CascadeEstimator(
+        robot,
+        network,
+        noise=noise,
+        residual_tol=_scaled(acceptance["residual_tol_mm"], 1e-3),
+        max_solve_s=_scaled(acceptance["max_solve_ms"], 1e-3),
+    )
 
 
 def _scaled(value: float | None, factor: float) -> float | None:

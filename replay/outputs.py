@@ -18,7 +18,6 @@ from recorder.log_format import ESTIMATE_TOPIC_SCHEMAS, TOPIC_ESTIMATED, TOPIC_N
 from recorder.mcap_log import LogWriter
 from replay.results import ReplayResult
 
-
 STAGES = ("first", "near", "wide", "global")  # kinematics.policy FIRST .. GLOBAL
 COVARIANCE_ENTRIES = tuple((a, b) for a, b in itertools.combinations_with_replacement(enumerate(("x", "y", "phi")), 2))
 
@@ -61,8 +60,10 @@ def _std_summary(covariance: np.ndarray) -> dict | None:
     if not len(covariance):
         return None
     std = np.sqrt(np.diagonal(covariance, axis1=1, axis2=2)) * [1e3, 1e3, np.degrees(1.0)]
-    return {axis: {"median": float(np.median(std[:, k])), "worst": float(np.max(std[:, k]))}
-            for k, axis in enumerate(("x_mm", "y_mm", "phi_deg"))}
+    return {
+        axis: {"median": float(np.median(std[:, k])), "worst": float(np.max(std[:, k]))}
+        for k, axis in enumerate(("x_mm", "y_mm", "phi_deg"))
+    }
 
 
 def _percentile(seconds: np.ndarray, q: float) -> float | None:

@@ -129,8 +129,9 @@ def estimate(
     network = estimator.network.predict(q)
     base = None
     if baseline:
-        base = estimator.policy.judged(estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=math.inf),
-                                       q[:, :4], q[:, 4:], spread)
+        base = estimator.policy.judged(
+            estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=math.inf), q[:, :4], q[:, 4:], spread
+        )
     return ReplayResult(
         name,
         np.asarray(times, dtype=np.int64),

@@ -10,7 +10,6 @@ from scipy.optimize import least_squares
 
 from kinematics import Robot, Verdict
 from kinematics.cascade import NETWORK, WARM, CascadeEstimator
-from kinematics.noise import NoiseModel
 from kinematics.network import PoseNetwork
 from kinematics.paper import published_trajectory
 from testkit.quick_model import nominal_samples
