@@ -82,8 +82,13 @@ def installed(tmp_path_factory) -> Path:
     return venv / "bin"
 
 
+def _outside(home: Path) -> dict[str, str]:
+    """This environment without what would point Python at the checkout, with `home` as the data home."""
+    return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")} | {"CABLESQUAD_HOME": str(home)}
+
+
 def _run(bin_dir: Path, cwd: Path, home: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")} | {"CABLESQUAD_HOME": str(home)}
+    env = _outside(home)
     done = subprocess.run([str(bin_dir / args[0]), *args[1:]], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert done.returncode == 0, f"{' '.join(args)}\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
     return done
@@ -153,7 +158,7 @@ def test_a_journey_from_another_folder_keeps_everything_in_the_data_home(install
     assert "paper-table3" in _run(installed, field, home, "kinematics", "check", "paper-table3").stdout
     assert "converged" in _run(installed, field, home, "kinematics", "demo", "--points", "5").stdout
 
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"CABLESQUAD_HOME": str(home)}
+    env = _outside(home)
     recorder = subprocess.Popen(
         [
             str(installed / "recorder"),

@@ -31,7 +31,7 @@ from training.registry import WritableRegistry
 REPORTS = "reports"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RetrainConfig:
     """What the job watches and how it trains and judges (`configs/retrain/*.yaml`; paths
     relative to the file)."""
