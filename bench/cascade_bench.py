@@ -22,6 +22,7 @@ from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.paper import PAPER_ROBOT
 from kinematics.robot import Robot
+from kinematics.workspace import random_poses
 from testkit.quick_model import nominal_samples, train, write_artifact
 
 PUBLISHED = (64, 128, 256, 512)
@@ -127,6 +128,55 @@ def bench_batch(estimators: dict[str, CascadeEstimator], model: TorchPoseNet, q:
     return rows
 
 
+def wide_envelope(robot: Robot, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact samples over configurations no recipe trains on: anchors within 0.6 m of the
+    nominal ones, alpha 20-50 deg, beta 30-60 deg, poses anywhere in the wrench-closure workspace."""
+    rng = np.random.default_rng(seed)
+    configs = np.tile(robot.nominal_configuration(), (n, 1))
+    configs[:, :4] = np.clip(configs[:, :4] + rng.uniform(-0.6, 0.6, (n, 4)), *robot.u_limits)
+    configs[:, 4] = np.radians(rng.uniform(20.0, 50.0, n))
+    configs[:, 5] = np.radians(rng.uniform(30.0, 60.0, n))
+    poses = random_poses(robot, configs, rng)
+    return np.column_stack([robot.inverse(poses, configs), configs]), poses
+
+
+def bench_fallback(estimator: CascadeEstimator, n: int = 300) -> list[Row]:
+    """What a hard sample costs: wide-envelope samples started from the centre of their pose box
+    (a network that knows nothing), so the retries and the global search do the work. Baseline:
+    scipy's LM from the same start, per sample."""
+    robot, policy = estimator.robot, estimator.policy
+    q, poses = wide_envelope(robot, n, seed=11)
+    lo, hi = robot.pose_bounds(q[:, 4:])
+    starts = (lo + hi) / 2
+    spent, right, hard = [], 0, 0
+    for i in range(n):
+        began = time.perf_counter_ns()
+        found = policy.solve_one(q[i, :4], q[i, 4:], starts[i])
+        took = time.perf_counter_ns() - began
+        right += int(found.verdict == 0 and np.abs(found.pose - poses[i]).max() < 1e-6)
+        if found.stage > 0:
+            hard += 1
+            spent.append(took)
+    base, base_right = [], 0
+    for i in range(0, n, 3):
+        began = time.perf_counter_ns()
+        x = scipy_refine(robot, q[i, :4], q[i, 4:], starts[i])
+        base.append(time.perf_counter_ns() - began)
+        base_right += int(np.abs(x - poses[i]).max() < 1e-6)
+    p50, p99, worst = np.percentile(spent, [50, 99, 100]) / 1e6
+    b50 = np.percentile(base, 50) / 1e6
+    return [
+        Row(
+            f"cascade fallback (retries, global search), per hard sample, {hard} of {n}",
+            f"p50 {p50:.1f} / p99 {p99:.1f} / max {worst:.1f} ms; {right / n:.1%} right pose",
+            f"scipy LM from the same start: p50 {b50:.1f} ms, {base_right / len(base):.1%} right pose",
+            (right / n) / max(base_right / len(base), 1e-9),
+            "every sample right; cost reported",
+            right == n,
+        )
+    ]
+
+
 def run() -> list[Row]:
     torch.set_num_threads(1)
     robot = Robot.from_yaml(PAPER_ROBOT)
@@ -139,4 +189,8 @@ def run() -> list[Row]:
         }
     model = TorchPoseNet(state).eval()
     q, poses = nominal_samples(robot, 36_000, seed=7)
-    return [*bench_one_sample(estimators, model, q[:5000], poses[:5000]), *bench_batch(estimators, model, q, poses)]
+    return [
+        *bench_one_sample(estimators, model, q[:5000], poses[:5000]),
+        *bench_batch(estimators, model, q, poses),
+        *bench_fallback(next(iter(estimators.values()))),
+    ]

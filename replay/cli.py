@@ -197,11 +197,17 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, accept
 @click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True)
 @store_option
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Also write samples.parquet, summary.json and errors.png here, as `replay run` does.",
+)
 @acceptance_options
 @robot_option
 @registry_option
 @reported
-def evaluate(model, data, split, store_dir, as_json, acceptance, robot_path, registry_dir) -> None:
+def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_path, registry_dir) -> None:
     """The replay's evaluation on a paper text file or a dataset split, with the same summary."""
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
     path = Path(data)
@@ -211,6 +217,17 @@ def evaluate(model, data, split, store_dir, as_json, acceptance, robot_path, reg
         samples, name = split_for_robot(Store(store_dir), data, split, estimator.network.robot_hash), f"{data[:12]}-{split}"
     result = estimate(name, np.arange(len(samples.q)), samples.q, estimator, samples.poses, warm_start=False, baseline=False)
     report = summary(result) | {"data": data, "model": estimator.network.version}
+    if out_dir is not None:
+        paths = _write_outputs(
+            out_dir,
+            lambda folder: {
+                "samples": write_parquet(folder / "samples.parquet", result),
+                "figure": error_figure(folder / "errors.png", result),
+                "summary": write_summary(folder / "summary.json", report),
+            },
+        )
+        for label, written in paths.items():
+            console.print(f"{label:>10}: {written}")
     if as_json:
         click.echo(json.dumps(report, indent=2, sort_keys=True))
     else:

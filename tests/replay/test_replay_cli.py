@@ -197,9 +197,15 @@ def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
     )
     text = tmp_path / "validation.txt"
     Store(model["store"]).export(model["dataset"], "paper-txt", text, "validation")
-    on_text = replay("evaluate", "--data", text, "--registry", model["registry"])
+    out = tmp_path / "evaluated"
+    on_text = replay("evaluate", "--data", text, "--registry", model["registry"], "--out", out)
     assert on_text.returncode == 0, on_text.stderr
     assert "cascade" in on_text.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["errors.png", "samples.parquet", "summary.json"]
+    written = pq.read_table(out / "samples.parquet").to_pandas()
+    assert len(written) == json.loads((out / "summary.json").read_text())["samples"] == report["samples"]
+    converged = written["verdict"] == "converged"
+    assert converged.all() and np.all(np.isfinite(written.loc[converged, ["cov_xx", "cov_yy", "cov_phiphi"]].to_numpy()))
 
 
 def test_paper_experiment_reports_table_4(model, tmp_path):
