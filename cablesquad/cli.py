@@ -44,3 +44,21 @@ class ConfigFile(click.ParamType):
             return config_path(value, self.kind)
         except UserError as exc:
             raise click.ClickException(str(exc)) from None
+
+
+def home_folder_option(flag: str, dest: str, default: Callable[[], Path], help: str) -> Callable[[F], F]:
+    """An option for a folder whose default lies in the data home (`--registry`, `--store`, ...),
+    shown in `--help` as `$CABLESQUAD_HOME/<name>` and resolved when the command runs."""
+    return click.option(
+        flag,
+        dest,
+        type=click.Path(file_okay=False, path_type=Path),
+        default=default,
+        show_default=f"$CABLESQUAD_HOME/{default().name}",
+        help=help,
+    )
+
+
+def robot_file_option(dest: str, help: str = "Robot config (a file or a packaged name).") -> Callable[[F], F]:
+    """`--robot`: a robot file or the name of a packaged one, the published robot by default."""
+    return click.option("--robot", dest, type=ConfigFile("robot"), default="paper-table3", show_default=True, help=help)

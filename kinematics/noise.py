@@ -100,15 +100,13 @@ def assess(
     with np.errstate(invalid="ignore", divide="ignore"):
         variance = np.sum(n * n * diagonal, axis=0) + sum(np.sum(n * g, axis=0) ** 2 for g in stays)
         statistic = np.sum(n * residual, axis=0) ** 2 / variance
-    rows = np.stack([jx, jy, jp])  # (3, 4, N): J^T
-    normal = np.einsum("ain,bin->nab", rows, rows)
-    cross = np.einsum("ain,in,bin->nab", rows, diagonal, rows)
+    normal = _symmetric(jx, jy, jp, 1.0)  # J^T J
+    middle = _symmetric(jx, jy, jp, diagonal)  # J^T diag(S) J
     for g in stays:
-        jg = np.einsum("ain,in->na", rows, g)
-        cross += jg[:, :, None] * jg[:, None, :]
+        jg = (np.sum(jx * g, axis=0), np.sum(jy * g, axis=0), np.sum(jp * g, axis=0))
+        middle += np.stack([jg[a] * jg[b] for a, b in UPPER])
     with np.errstate(invalid="ignore", divide="ignore"):
-        inverse = _inverse3(normal)
-        covariance = inverse @ cross @ inverse
+        covariance = _full(_sandwich(_inverse_upper(normal), middle))
     return np.where(np.isfinite(statistic), statistic, np.inf), covariance
 
 
@@ -128,14 +126,42 @@ def _null_vectors(jx: np.ndarray, jy: np.ndarray, jp: np.ndarray) -> np.ndarray:
         return n / np.sqrt(np.sum(n * n, axis=0))
 
 
-def _inverse3(m: np.ndarray) -> np.ndarray:
-    """Inverses of symmetric 3 x 3 matrices (N, 3, 3) by cofactors (NaN or inf where singular)."""
-    a, b, c, d, e, f = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2], m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a, b, c, d, e, f of a symmetric 3 x 3 matrix
+
+
+def _symmetric(jx: np.ndarray, jy: np.ndarray, jp: np.ndarray, weight: np.ndarray | float) -> np.ndarray:
+    """The upper triangle (6, N) of J^T W J for per-cable weights W (4, N) or a scalar."""
+    rows = (jx, jy, jp)
+    return np.stack([np.sum(rows[a] * weight * rows[b], axis=0) for a, b in UPPER])
+
+
+def _inverse_upper(m: np.ndarray) -> np.ndarray:
+    """The upper triangle (6, N) of the inverses of symmetric 3 x 3 matrices given by theirs,
+    by cofactors (NaN or inf where singular)."""
+    a, b, c, d, e, f = m
     ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
     cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
     det = a * ca + b * cb + c * cc
-    out = np.stack([np.stack([ca, cb, cc], -1), np.stack([cb, cd, ce], -1), np.stack([cc, ce, cf], -1)], -2)
-    return out / det[:, None, None]
+    return np.stack([ca, cb, cc, cd, ce, cf]) / det
+
+
+def _sandwich(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """The upper triangle (6, N) of A M A for symmetric A and M given by theirs (6, N), entry by
+    entry (batched 3 x 3 matmul is several times slower at this size)."""
+    full_a, full_m = _entries(a), _entries(m)
+    left = [[sum(full_a[i][k] * full_m[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    return np.stack([sum(left[i][k] * full_a[k][j] for k in range(3)) for i, j in UPPER])
+
+
+def _entries(upper: np.ndarray) -> list[list[np.ndarray]]:
+    a, b, c, d, e, f = upper
+    return [[a, b, c], [b, d, e], [c, e, f]]
+
+
+def _full(upper: np.ndarray) -> np.ndarray:
+    """Symmetric matrices (N, 3, 3) from their upper triangles (6, N)."""
+    a, b, c, d, e, f = upper
+    return np.stack([np.stack([a, b, c], -1), np.stack([b, d, e], -1), np.stack([c, e, f], -1)], -2)
 
 
 def assess_one(
@@ -210,7 +236,7 @@ def _null_vector_one(j: list[tuple[float, float, float]]) -> list[float]:
 
 
 def _inverse3_one(m: tuple[tuple[float, float, float], ...]) -> list[list[float]]:
-    """Scalar twin of `_inverse3`."""
+    """Scalar twin of `_inverse_upper`, for a full 3 x 3 matrix."""
     (a, b, c), (_, d, e), (_, _, f) = m
     ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
     cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b

@@ -40,13 +40,13 @@ FIRST, NEAR, WIDE, GLOBAL = range(4)  # the stage that produced a sample's outco
 NEAR_RADIUS = (0.02, 5.0)  # m, deg
 WIDE_RADIUS = (0.1, 25.0)
 GLOBAL_PHI_STEP_DEG = 1.0
-GLOBAL_STARTS = 16  # local minima of the branch residuals that start LM, lowest first
+GLOBAL_STARTS = 12  # local minima of the branch residuals that start LM, lowest first
 TINY_STATISTIC = NormalDist().inv_cdf(0.995) ** 2  # T below its 99th percentile: no search for a second pose
 WELL_DETERMINED = (1e-3, 1e-3, math.radians(0.1))  # std (m, m, rad) at or below which no search either
 DISTINCT_D2 = 30.0  # two accepted poses farther apart than this (Mahalanobis d^2) are two answers
 WARM_REACH = (0.04, 0.04, math.radians(10.0))  # a warm start's solve is trusted this close to the previous pose
 PAIRS = tuple(itertools.combinations(range(4), 2))
-SCREEN_ITERATIONS = 25  # LM steps each global start takes before the survivors are solved to the end
+SCREEN_ITERATIONS = 12  # LM steps each global start takes before the survivors are solved to the end
 SCREEN_REACH = 1e4  # a screened start survives while its squared residual is within this many length variances
 SAME_BASIN = (1e-3, math.radians(0.1))  # screened end points this close (m, rad) are one start
 SCALAR_BELOW = 64  # starts that run one by one on the scalar path rather than vectorised
@@ -131,10 +131,16 @@ class RefinementPolicy:
         if rows.size:
             starts = np.where(np.isfinite(guesses[rows]), guesses[rows], np.nan)
             self._first(rows, lengths, configs, starts, spread, out)
-        for row in rows:
-            if out.verdict[row] != Verdict.CONVERGED or self._needs_second_look(out, int(row)):
-                self._escalate(row, lengths[row], configs[row], guesses[row], None if spread is None else spread[row], out, None)
+        for row in rows[self._unsettled(out, rows)]:
+            self._escalate(row, lengths[row], configs[row], guesses[row], None if spread is None else spread[row], out, None)
         return out
+
+    def _unsettled(self, out: Solutions, rows: np.ndarray) -> np.ndarray:
+        """Which of `rows` failed their first solve or need a second look (vectorised `_needs_second_look`)."""
+        variances = np.diagonal(out.covariance[rows], axis1=1, axis2=2)
+        well = np.all(variances <= np.square(WELL_DETERMINED), axis=1)
+        tiny = np.full(len(rows), True) if self.residual_tol is not None else out.statistic[rows] <= TINY_STATISTIC
+        return (out.verdict[rows] != Verdict.CONVERGED) | ~(tiny & well)
 
     def solve_one(
         self,
@@ -324,6 +330,7 @@ class RefinementPolicy:
     def _global(self, row, lengths, config, extra, out: Solutions) -> None:
         """The global search: every pose within the limits that passes the test; one is the
         answer, two or more distinct ones make the sample AMBIGUOUS, none leave it failed."""
+        out.stage[row] = GLOBAL
         starts, spent = self._screened(global_starts(self.robot, lengths, config), lengths, config)
         m = len(starts)
         found = self._solve_many(

@@ -14,7 +14,7 @@ from rich.table import Table
 
 from cablesquad import paths
 from cablesquad.atomic import write_file
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported
 from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
 from pipeline.calibrate import NAMES, POORLY_DETERMINED_M, parameters
@@ -26,14 +26,7 @@ from pipeline.store import BuildOptions, Store, diff
 from recorder.reader import BACKWARDS_TOLERANCE_NS
 
 console = Console(stderr=True)
-store_option = click.option(
-    "--store",
-    "store_dir",
-    type=click.Path(path_type=Path),
-    default=paths.datasets_dir,
-    show_default="$CABLESQUAD_HOME/datasets",
-    help="Dataset store folder.",
-)
+store_option = home_folder_option("--store", "store_dir", paths.datasets_dir, "Dataset store folder.")
 
 
 def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cablesquad import paths
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.cli import CONTEXT_SETTINGS, reported, robot_file_option
 from cablesquad.version import software_version
 from kinematics.robot import Robot
 from recorder.calibration import Calibration
@@ -54,14 +54,7 @@ def _key(path: Path | None) -> bytes | None:
         ) from None
 
 
-robot_option = click.option(
-    "--robot",
-    "robot_yaml",
-    type=ConfigFile("robot"),
-    default="paper-table3",
-    show_default=True,
-    help="Robot config (a file or a packaged name).",
-)
+robot_option = robot_file_option("robot_yaml")
 key_option = click.option(
     "--auth-key-file",
     "key_file",

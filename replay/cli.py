@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cablesquad.atomic import replace_folder, staged_folder
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.cli import CONTEXT_SETTINGS, home_folder_option, reported, robot_file_option
 from cablesquad.paths import datasets_dir, models_dir, replays_dir
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS
@@ -34,30 +34,9 @@ console = Console(stderr=True)
 model_option = click.option(
     "--model", "model", default="champion", show_default=True, help="Model version, unique prefix or alias in the registry."
 )
-registry_option = click.option(
-    "--registry",
-    "registry_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=models_dir,
-    show_default="$CABLESQUAD_HOME/models",
-    help="Model registry folder.",
-)
-store_option = click.option(
-    "--store",
-    "store_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=datasets_dir,
-    show_default="$CABLESQUAD_HOME/datasets",
-    help="Dataset store folder.",
-)
-robot_option = click.option(
-    "--robot",
-    "robot_path",
-    type=ConfigFile("robot"),
-    default="paper-table3",
-    show_default=True,
-    help="Robot config (the log's and the model's; a file or a packaged name).",
-)
+registry_option = home_folder_option("--registry", "registry_dir", models_dir, "Model registry folder.")
+store_option = home_folder_option("--store", "store_dir", datasets_dir, "Dataset store folder.")
+robot_option = robot_file_option("robot_path", "Robot config (the log's and the model's; a file or a packaged name).")
 POSITIVE = click.FloatRange(0.0, min_open=True)
 ACCEPTANCE_OPTIONS = (
     click.option("--length-noise-mm", type=POSITIVE, help="Cable length noise, 1 sigma [the robot file's noise model]."),

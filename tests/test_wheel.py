@@ -14,7 +14,9 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
+
+from tests.pipeline.helpers import write_recipe
+from tests.training.helpers import write_train_config
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -111,37 +113,6 @@ def test_the_installed_code_is_the_wheel(installed, tmp_path):
     assert Path(probe[1]).is_file()
 
 
-SMALL_RECIPE = {
-    "name": "wheel",
-    "robot": "paper-table3",
-    "seed": 0,
-    "configurations": {
-        "kind": "random",
-        "count": 20,
-        "u_offset_m": [-0.25, 0.25],
-        "alpha_deg": [28.0, 38.0],
-        "beta_deg": [40.0, 50.0],
-    },
-    "poses": {"kind": "random", "per_configuration": 25, "min_tension_factor": 0.05, "min_cable_m": 0.05},
-    "split": {"fractions": [0.8, 0.1, 0.1], "group": "configuration"},
-}
-SMALL_TRAIN = {
-    "name": "wheel",
-    "seed": 0,
-    "model": {"hidden": [32, 32], "activation": "silu", "normalisation": "standard", "bias_init": 0.1},
-    "optim": {"lr": 5e-3, "weight_decay": 0.0, "batch_size": 256, "loss": "mse", "schedule": "onecycle"},
-    "trainer": {
-        "max_epochs": 3,
-        "max_minutes": 0,
-        "accelerator": "cpu",
-        "devices": 1,
-        "num_nodes": 1,
-        "strategy": "auto",
-        "logger": "csv",
-    },
-}
-
-
 def _wait_ready(path: Path, recorder: subprocess.Popen, timeout: float = 60) -> int:
     """The UDP port from the recorder's ready file."""
     deadline = time.monotonic() + timeout
@@ -187,8 +158,8 @@ def test_a_journey_from_another_folder_keeps_everything_in_the_data_home(install
     assert len(logs) == 1, (out, err)
     _run(installed, field, home, "recorder", "info", str(logs[0]))
 
-    (field / "recipe.yaml").write_text(yaml.safe_dump(SMALL_RECIPE))
-    (field / "train.yaml").write_text(yaml.safe_dump(SMALL_TRAIN))
+    write_recipe(field, "recipe", robot="paper-table3", configurations__count=20)  # the packaged robot, by name
+    write_train_config(field, "train", trainer__max_epochs=3)
     dataset = _run(installed, field, home, "pipeline", "build-dataset", "recipe.yaml", "--log", str(logs[0])).stdout.split()[-1]
     assert (home / "datasets" / dataset / "manifest.json").is_file()
     _run(installed, field, home, "training", "fit", "--dataset", dataset, "--config", "train.yaml", "--promote", "--no-progress")

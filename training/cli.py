@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Column, Table
 
 from cablesquad import paths
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, robot_file_option
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError, card_field
@@ -24,38 +24,12 @@ from training.registry import WritableRegistry
 
 console = Console(stderr=True)
 
-registry_option = click.option(
-    "--registry",
-    "registry_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=paths.models_dir,
-    show_default="$CABLESQUAD_HOME/models",
-    help="Model registry folder.",
+registry_option = home_folder_option("--registry", "registry_dir", paths.models_dir, "Model registry folder.")
+store_option = home_folder_option("--store", "store_dir", paths.datasets_dir, "Dataset store folder.")
+robot_option = robot_file_option(
+    "robot_path", "Robot config the model serves (must be the dataset's; a file or a packaged name)."
 )
-store_option = click.option(
-    "--store",
-    "store_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=paths.datasets_dir,
-    show_default="$CABLESQUAD_HOME/datasets",
-    help="Dataset store folder.",
-)
-robot_option = click.option(
-    "--robot",
-    "robot_path",
-    type=ConfigFile("robot"),
-    default="paper-table3",
-    show_default=True,
-    help="Robot config the model serves (must be the dataset's; a file or a packaged name).",
-)
-logs_option = click.option(
-    "--logs",
-    "log_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=paths.training_logs_dir,
-    show_default="$CABLESQUAD_HOME/training-logs",
-    help="Where the training logger writes.",
-)
+logs_option = home_folder_option("--logs", "log_dir", paths.training_logs_dir, "Where the training logger writes.")
 
 
 @click.group(context_settings=CONTEXT_SETTINGS)
