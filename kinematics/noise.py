@@ -72,8 +72,9 @@ def resolution_noise(ticks_per_m: float, microdegree: float = 1e-6) -> tuple[flo
 
 def assess(
     robot: Robot, poses: np.ndarray, lengths: np.ndarray, configs: np.ndarray, noise: NoiseModel, spread: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """T (N,) and the pose covariance (N, 3, 3) of solved `poses` (N, 3) for measured `lengths`
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """T (N,), the pose covariance (N, 3, 3) and the tension factor (N,; <= 0 outside the
+    wrench-closure workspace, from the same null vector) of solved `poses` (N, 3) for measured `lengths`
     (N, 4) at `configs` (N, 6). `spread` (N, 10) is a further standard deviation of each input
     (l1..l4, u1..u4 in m, alpha, beta in rad) on top of the noise model, e.g. from interpolating
     a reading in time. NaN poses give T = inf and a NaN covariance."""
@@ -107,7 +108,10 @@ def assess(
         middle += np.stack([jg[a] * jg[b] for a, b in UPPER])
     with np.errstate(invalid="ignore", divide="ignore"):
         covariance = _full(_sandwich(_inverse_upper(normal), middle))
-    return np.where(np.isfinite(statistic), statistic, np.inf), covariance
+    with np.errstate(invalid="ignore", divide="ignore"):
+        largest, smallest = np.max(n, axis=0), np.min(n, axis=0)
+        tension = np.where(-smallest > largest, largest / smallest, smallest / largest)
+    return np.where(np.isfinite(statistic), statistic, np.inf), covariance, tension
 
 
 def _null_vectors(jx: np.ndarray, jy: np.ndarray, jp: np.ndarray) -> np.ndarray:
@@ -166,9 +170,9 @@ def _full(upper: np.ndarray) -> np.ndarray:
 
 def assess_one(
     geometry: Geometry, q: list[float], pose: list[float], noise: NoiseModel, spread: list[float] | None = None
-) -> tuple[float, list[list[float]]]:
+) -> tuple[float, list[list[float]], float]:
     """Scalar twin of `assess` for one sample (the control loop's path, where numpy's per-call
-    cost would dominate): T and the 3 x 3 pose covariance, in plain floats."""
+    cost would dominate): T, the 3 x 3 pose covariance and the tension factor, in plain floats."""
     x, y, phi = pose
     cos_p, sin_p = math.cos(phi), math.sin(phi)
     trig = ((math.cos(q[4]), math.sin(q[4])), (math.cos(q[5]), math.sin(q[5])))
@@ -221,7 +225,9 @@ def assess_one(
     covariance = [
         [left[r][0] * inverse[0][k] + left[r][1] * inverse[1][k] + left[r][2] * inverse[2][k] for k in range(3)] for r in range(3)
     ]
-    return statistic if math.isfinite(statistic) else math.inf, covariance
+    largest, smallest = max(n), min(n)
+    tension = (largest / smallest if -smallest > largest else smallest / largest) if largest or smallest else math.nan
+    return statistic if math.isfinite(statistic) else math.inf, covariance, tension
 
 
 def _null_vector_one(j: list[tuple[float, float, float]]) -> list[float]:

@@ -46,6 +46,7 @@ WELL_DETERMINED = (1e-3, 1e-3, math.radians(0.1))  # std (m, m, rad) at or below
 DISTINCT_D2 = 30.0  # two accepted poses farther apart than this (Mahalanobis d^2) are two answers
 WARM_REACH = (0.04, 0.04, math.radians(10.0))  # a warm start's solve is trusted this close to the previous pose
 PAIRS = tuple(itertools.combinations(range(4), 2))
+POLISH_ITERATIONS_FACTOR = 5  # the global search's survivors may take this many times max_iter (LM crawls by short cables)
 SCREEN_ITERATIONS = 12  # LM steps each global start takes before the survivors are solved to the end
 SCREEN_REACH = 1e4  # a screened start survives while its squared residual is within this many length variances
 SAME_BASIN = (1e-3, math.radians(0.1))  # screened end points this close (m, rad) are one start
@@ -66,6 +67,7 @@ class Solutions:
     iterations: np.ndarray
     verdict: np.ndarray
     stage: np.ndarray
+    tension: np.ndarray
 
     @classmethod
     def empty(cls, n: int) -> Solutions:
@@ -79,6 +81,7 @@ class Solutions:
             np.zeros(n, dtype=np.int64),
             np.full(n, Verdict.INVALID_INPUT, dtype=np.int8),
             np.zeros(n, dtype=np.int8),
+            np.full(n, np.nan),
         )
 
 
@@ -140,7 +143,8 @@ class RefinementPolicy:
         variances = np.diagonal(out.covariance[rows], axis1=1, axis2=2)
         well = np.all(variances <= np.square(WELL_DETERMINED), axis=1)
         tiny = np.full(len(rows), True) if self.residual_tol is not None else out.statistic[rows] <= TINY_STATISTIC
-        return (out.verdict[rows] != Verdict.CONVERGED) | ~(tiny & well)
+        held = out.tension[rows] > 0.0
+        return (out.verdict[rows] != Verdict.CONVERGED) | ~(tiny & well & held)
 
     def solve_one(
         self,
@@ -164,7 +168,12 @@ class RefinementPolicy:
                 return self._accepted_one(found, spent, warm=True)
         if callable(guess):
             guess = guess()
-        found = self._scalar(lengths, config, guess, extra)
+        if np.all(np.isfinite(guess)):
+            found = self._scalar(lengths, config, guess, extra)
+        elif self.robot.valid_lengths(lengths[None])[0] and self.robot.valid_configurations(config[None])[0]:
+            found = (np.full(3, np.nan), math.nan, math.inf, 0, Verdict.NOT_CONVERGED, False, None, math.nan)  # global search
+        else:
+            found = (np.full(3, np.nan), math.nan, math.inf, 0, Verdict.INVALID_INPUT, False, None, math.nan)
         spent += found[3]
         if found[4] == Verdict.INVALID_INPUT:
             return Solution(
@@ -173,9 +182,9 @@ class RefinementPolicy:
         if found[5]:
             return self._accepted_one(found, spent, guess=guess)
         out = Solutions.empty(1)
-        pose, residual, statistic, _iterations, verdict, _, covariance = found
+        pose, residual, statistic, _iterations, verdict, _, covariance, tension = found
         out.iterates[0], out.residual[0], out.statistic[0], out.iterations[0] = pose, residual, statistic, spent
-        out.verdict[0] = verdict
+        out.verdict[0], out.tension[0] = verdict, tension
         if verdict == Verdict.CONVERGED:
             out.poses[0], out.covariance[0] = pose, covariance
         deadline = None if self.max_solve_s is None else began + self.max_solve_s
@@ -194,29 +203,32 @@ class RefinementPolicy:
     def judged(self, found: FKResult, lengths: np.ndarray, configs: np.ndarray, spread: np.ndarray | None = None) -> FKResult:
         """Another solver's results (the random-start baseline, solved with no tolerance) under
         this policy's acceptance, so both are compared on equal terms."""
-        statistic, _ = assess(self.robot, found.iterates, lengths, configs, self.noise, spread)
+        statistic = assess(self.robot, found.iterates, lengths, configs, self.noise, spread)[0]
         verdict = found.verdict.copy()
         verdict[(verdict == Verdict.CONVERGED) & ~self._passes(found.residual, statistic)] = Verdict.NOT_CONVERGED
         poses = np.where((verdict == Verdict.CONVERGED)[:, None], found.iterates, np.nan)
         return FKResult(poses, found.iterates, found.residual, found.iterations, verdict)
 
     def _accepted_one(self, found, spent: int, warm: bool = False, guess: np.ndarray | None = None) -> Solution:
-        pose, residual, statistic, _, _, _, covariance = found
+        pose, residual, statistic, _, _, _, covariance, _ = found
         return Solution(np.array(pose), np.array(covariance), residual, statistic, spent, Verdict.CONVERGED, FIRST, warm, guess)
 
-    def _scalar(self, lengths, config, start, extra):
-        """One scalar solve: (pose, residual, T, iterations, verdict, settled, covariance);
-        `settled` means accepted with nothing left to check."""
-        x, residual, iterations, verdict = levenberg_marquardt_one(self.robot, lengths, config, start, math.inf, self.max_iter)
+    def _scalar(self, lengths, config, start, extra, max_iter: int | None = None):
+        """One scalar solve: (pose, residual, T, iterations, verdict, settled, covariance, tension);
+        `settled` means accepted with nothing left to check: a tiny residual, a well-determined
+        pose, and one the cables can hold (tension factor > 0)."""
+        x, residual, iterations, verdict = levenberg_marquardt_one(
+            self.robot, lengths, config, start, math.inf, max_iter or self.max_iter
+        )
         if verdict != Verdict.CONVERGED:
-            return x, residual, math.inf, iterations, verdict, False, None
+            return x, residual, math.inf, iterations, verdict, False, None, math.nan
         geometry = Geometry(self.robot, config.tolist(), lengths.tolist())
-        statistic, covariance = assess_one(geometry, config.tolist(), x, self.noise, extra)
+        statistic, covariance, tension = assess_one(geometry, config.tolist(), x, self.noise, extra)
         if not self._passes(residual, statistic):
             failed = Verdict.LEFT_WORKSPACE if _on_bound(x, geometry.lo, geometry.hi) else Verdict.NOT_CONVERGED
-            return x, residual, statistic, iterations, failed, False, None
-        settled = self._tiny(statistic) and _well_determined(covariance)
-        return x, residual, statistic, iterations, Verdict.CONVERGED, settled, covariance
+            return x, residual, statistic, iterations, failed, False, None, tension
+        settled = self._tiny(statistic) and _well_determined(covariance) and tension > 0.0
+        return x, residual, statistic, iterations, Verdict.CONVERGED, settled, covariance, tension
 
     def _passes(self, residual, statistic):
         return residual <= self.residual_tol if self.residual_tol is not None else statistic <= self._threshold
@@ -231,14 +243,15 @@ class RefinementPolicy:
         found = self._solve_many(lengths[rows], configs[rows], starts, None if spread is None else spread[rows])
         out.iterates[rows], out.residual[rows], out.statistic[rows], out.iterations[rows], out.verdict[rows] = found[:5]
         ok = found[4] == Verdict.CONVERGED
-        out.poses[rows[ok]], out.covariance[rows[ok]] = found[0][ok], found[5][ok]
+        out.poses[rows[ok]], out.covariance[rows[ok]], out.tension[rows] = found[0][ok], found[5][ok], found[6]
 
-    def _solve_many(self, lengths, configs, starts, spread):
+    def _solve_many(self, lengths, configs, starts, spread, max_iter: int | None = None):
         """LM from `starts` (M, 3) and the verdict of each end point under the policy's
-        acceptance: (poses, residual, T, iterations, verdict, covariance). Few starts (retries, the
-        global search) run one by one on the scalar path, where numpy's per-call cost would dominate."""
+        acceptance: (poses, residual, T, iterations, verdict, covariance, tension). Few starts
+        (retries, the global search) run one by one on the scalar path, where numpy's per-call
+        cost would dominate."""
         if len(starts) <= SCALAR_BELOW:
-            return self._solve_each(lengths, configs, starts, spread)
+            return self._solve_each(lengths, configs, starts, spread, max_iter)
         anchors = self.robot.anchor_xy(configs)
         lo, hi = self.robot.bounds_of_anchors(anchors)
         l = np.ascontiguousarray(lengths.T)
@@ -247,27 +260,30 @@ class RefinementPolicy:
         )
         verdict, residual = lm.verdicts(self.robot, xs, cost, normal, stationary, lo, hi, math.inf, bounded=True)
         poses = xs.T.copy()
-        statistic, covariance = assess(self.robot, poses, lengths, configs, self.noise, spread)
+        statistic, covariance, tension = assess(self.robot, poses, lengths, configs, self.noise, spread)
         failed = (verdict == Verdict.CONVERGED) & ~self._passes(residual, statistic)
         on_bound = np.any((xs <= lo) | (xs >= hi), axis=0)
         verdict[failed] = np.where(on_bound[failed], Verdict.LEFT_WORKSPACE, Verdict.NOT_CONVERGED)
-        return poses, residual, statistic, its, verdict, covariance
+        return poses, residual, statistic, its, verdict, covariance, tension
 
-    def _solve_each(self, lengths, configs, starts, spread):
+    def _solve_each(self, lengths, configs, starts, spread, max_iter: int | None = None):
         """`_solve_many` one start at a time with the scalar solver and test."""
         m = len(starts)
         poses, residual, statistic = np.full((m, 3), np.nan), np.full(m, np.nan), np.full(m, np.inf)
         its, verdict, covariance = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int8), np.full((m, 3, 3), np.nan)
+        tension = np.full(m, np.nan)
         for k in range(m):
             extra = None if spread is None else spread[k].tolist()
-            x, residual[k], t, its[k], verdict[k], _, cov = self._scalar(lengths[k], configs[k], starts[k], extra)
+            x, residual[k], t, its[k], verdict[k], _, cov, tension[k] = self._scalar(
+                lengths[k], configs[k], starts[k], extra, max_iter
+            )
             poses[k], statistic[k] = x, t
             if cov is not None:
                 covariance[k] = cov
-        return poses, residual, statistic, its, verdict, covariance
+        return poses, residual, statistic, its, verdict, covariance, tension
 
     def _needs_second_look(self, out: Solutions, row: int) -> bool:
-        return not (self._tiny(out.statistic[row]) and _well_determined(out.covariance[row]))
+        return not (self._tiny(out.statistic[row]) and _well_determined(out.covariance[row]) and out.tension[row] > 0.0)
 
     def _tiny(self, statistic: float) -> bool:
         """Whether the residual is too small to hint at a second pose (always so under a fixed
@@ -282,7 +298,10 @@ class RefinementPolicy:
                 if _past(deadline):
                     out.verdict[row] = Verdict.NOT_CONVERGED
                     return
-                starts = guess + retry_offsets(radius_m, radius_deg)
+                starts, screening = self._screened(guess + retry_offsets(radius_m, radius_deg), lengths, config)
+                out.iterations[row] += screening
+                if not len(starts):
+                    continue
                 found = self._solve_many(
                     np.repeat(lengths[None], len(starts), 0),
                     np.repeat(config[None], len(starts), 0),
@@ -302,9 +321,9 @@ class RefinementPolicy:
         self._global(row, lengths, config, extra, out)
 
     def _screened(self, starts: np.ndarray, lengths: np.ndarray, config: np.ndarray) -> tuple[np.ndarray, int]:
-        """The global search's starts after a few LM steps each, one per basin, keeping those whose
-        residual is within reach of the test (noisy lengths converge slowly: only these few are
-        then solved to the end); returns them and the iterations spent."""
+        """The end points of a few LM steps from each start, in order, one per basin, keeping those
+        whose residual is within reach of the test (noisy lengths converge slowly: only these few
+        are then solved to the end); returns them and the iterations spent."""
         kept: list[list[float]] = []
         spent = 0
         floor = self.noise.length_m**2 * 4.0
@@ -323,7 +342,8 @@ class RefinementPolicy:
         return np.array(kept).reshape(-1, 3), spent
 
     def _take(self, out: Solutions, row: int, found, k: int, stage: int) -> None:
-        poses, residual, statistic, _, verdict, covariance = found
+        poses, residual, statistic, _, verdict, covariance, tension = found
+        out.tension[row] = tension[k]
         out.poses[row], out.covariance[row], out.iterates[row] = poses[k], covariance[k], poses[k]
         out.residual[row], out.statistic[row], out.verdict[row], out.stage[row] = residual[k], statistic[k], verdict[k], stage
 
@@ -338,6 +358,7 @@ class RefinementPolicy:
             np.repeat(config[None], m, 0),
             starts,
             None if extra is None else np.repeat(extra[None], m, 0),
+            POLISH_ITERATIONS_FACTOR * self.max_iter,
         )
         out.iterations[row] += spent + int(found[3].sum())
         poses, covariance = found[0], found[5]

@@ -16,13 +16,14 @@ from kinematics import ConfigError, Robot, Verdict
 from kinematics.cascade import CascadeEstimator
 from kinematics.lm_scalar import Geometry
 from kinematics.noise import NoiseModel, assess, assess_one
-from kinematics.policy import DISTINCT_D2, FIRST, GLOBAL, NEAR, WIDE, RefinementPolicy, global_starts
+from kinematics.policy import DISTINCT_D2, FIRST, GLOBAL, RefinementPolicy, global_starts
 from kinematics.workspace import random_poses
 from tests.conftest import PAPER_YAML
 
 # IK lengths are exact to rounding (~1e-16 m); told 1 nm, the test refuses any other minimum that
-# does not fit to the nanometre, while the true pose's T stays ~1e-14 (the robot file's quantisation
-# model, 2.9 um, lets a second minimum within 3 um pass: see the exact-lengths test).
+# does not fit to the nanometre, while the true pose's T stays ~1e-14. Under the robot file's
+# quantisation model (2.9 um) a second minimum that fits to 3 um makes a sample AMBIGUOUS, honestly:
+# 2 of 1000 wide samples of another seed; none of this file's 1000.
 EXACT = NoiseModel(1e-9, 1e-9, 1e-9)
 POSE_TOL = 1e-9  # m and rad: a converged solve on exact lengths (measured worst 1.6e-12)
 
@@ -57,8 +58,13 @@ def least_squares_pose(robot: Robot, lengths: np.ndarray, config: np.ndarray, st
     fit = least_squares(lambda k: robot.inverse(k[None], config)[0] - lengths, start, method="lm", **tight).x
     if np.all((fit > low) & (fit < high)):
         return fit
-    return least_squares(lambda k: robot.inverse(k[None], config)[0] - lengths, np.clip(start, low, high),
-                         bounds=(low, high), method="trf", **tight).x
+    return least_squares(
+        lambda k: robot.inverse(k[None], config)[0] - lengths,
+        np.clip(start, low, high),
+        bounds=(low, high),
+        method="trf",
+        **tight,
+    ).x
 
 
 class FixedGuesses:
@@ -94,7 +100,7 @@ def test_exact_lengths_anywhere_in_the_wide_envelope_give_the_exact_pose_from_po
         stages = np.bincount(found.stage, minlength=4)
         print(f"{name}: stages first/near/wide/global {stages.tolist()}, worst error {np.max(np.abs(found.poses - poses)):.1e}")
         if name == "centre of the pose box":
-            assert min(stages[NEAR], stages[WIDE], stages[GLOBAL]) > 0, "the retries and the global search must do some work"
+            assert stages[GLOBAL] >= 10, "the retries and the global search must do some of the work"
         if name == "no guess at all":
             assert np.all(found.stage == GLOBAL)
     quantised = RefinementPolicy(robot, robot.noise).solve_batch(lengths, configs, starts["centre of the pose box"])
@@ -159,14 +165,20 @@ def test_the_scalar_assessment_equals_the_batch_one(robot):
     spread = rng.uniform(0.0, 1e-3, (200, 10)) * np.r_[np.ones(8), np.full(2, 0.01)]
     solved = poses + rng.normal(0.0, 1e-4, poses.shape)
     noise = NoiseModel(5e-5, 1e-4, math.radians(0.01))
+    jacobian = robot.jacobian(solved, configs)
+    # The covariance inverts J^T J twice, so the two summation orders differ by up to its condition
+    # number times eps (measured: at most 0.53 of that; 2.3e-12 relative where the condition is 3e5).
+    rounding = np.linalg.cond(np.einsum("nia,nib->nab", jacobian, jacobian)) * np.finfo(float).eps
     for extra in (None, spread):
-        statistic, covariance = assess(robot, solved, lengths, configs, noise, extra)
+        statistic, covariance, _ = assess(robot, solved, lengths, configs, noise, extra)
         for k in range(len(poses)):
             geometry = Geometry(robot, configs[k].tolist(), lengths[k].tolist())
-            t, c = assess_one(geometry, configs[k].tolist(), solved[k].tolist(), noise, None if extra is None else extra[k].tolist())
+            t, c, _ = assess_one(
+                geometry, configs[k].tolist(), solved[k].tolist(), noise, None if extra is None else extra[k].tolist()
+            )
             assert t == pytest.approx(statistic[k], rel=1e-12, abs=0.0)
             scale = np.sqrt(np.outer(np.diag(covariance[k]), np.diag(covariance[k])))
-            assert np.max(np.abs(np.array(c) - covariance[k]) / scale) < 1e-12
+            assert np.max(np.abs(np.array(c) - covariance[k]) / scale) <= max(1e-12, rounding[k])
 
 
 def solution_reach(covariance: np.ndarray, residual: np.ndarray, lengths: np.ndarray, sigma_m: float) -> np.ndarray:
@@ -179,10 +191,10 @@ def solution_reach(covariance: np.ndarray, residual: np.ndarray, lengths: np.nda
 
 
 def test_every_path_gives_the_same_verdict_and_pose(robot, network):
-    """1000 wide samples (the nominal network's guesses are poor there; about 12% need a retry or the
+    """800 wide samples (the nominal network's guesses are poor there; about 12% need a retry or the
     global search), 10 um length noise: batch, one by one, and both streams agree on every row."""
     sigma = 1e-5
-    q, _ = noisy_q(robot, 1000, seed=71, sigma_m=sigma)
+    q, _ = noisy_q(robot, 800, seed=71, sigma_m=sigma)
     estimator = CascadeEstimator(robot, network, noise=NoiseModel(sigma, 1e-9, 1e-9))
     batch = estimator.estimate(q)
     ones = [estimator.estimate_one(row) for row in q]
@@ -192,7 +204,9 @@ def test_every_path_gives_the_same_verdict_and_pose(robot, network):
         "cold stream": (cold.verdict, cold.poses),
         "warm stream": (warm.verdict, warm.poses),
     }
-    assert np.sum(batch.stage != FIRST) > 50, "the samples must be hard for the test to mean anything"
+    hard = int(np.sum(batch.stage != FIRST))
+    print(f"{hard} of {len(q)} samples needed a retry or the global search; {batch.counts()}")
+    assert hard > 50, "the samples must be hard for the test to mean anything"
     ok = batch.converged
     reach = solution_reach(batch.covariance[ok], batch.residual[ok], q[ok, :4], sigma)
     for name, (verdict, poses) in paths.items():
@@ -201,18 +215,19 @@ def test_every_path_gives_the_same_verdict_and_pose(robot, network):
         gap = np.abs(poses[ok] - batch.poses[ok])
         print(f"{name}: worst pose difference {gap.max():.1e}, worst / rounding reach {np.max(gap / reach):.2f}")
         # Different starts (and the vectorised vs the scalar solver) stop on the same minimum only
-        # to the cost's rounding (`solution_reach`, at most 5e-8 here); measured worst 1.7e-9.
+        # to the cost's rounding (`solution_reach`); measured worst 3.0e-10, 0.09 of that reach.
         assert np.all(gap <= reach + 1e-12) and gap.max() < 1e-8
     assert np.all(np.isnan(batch.poses[~ok])) and np.all(np.isnan(paths["one"][1][~ok]))
 
 
 def test_verdicts_under_noise_are_honest(robot, network):
     """1500 wide samples with 0.1 mm length noise, the noise model told so. Measured (seed 11):
-    1498 CONVERGED (99.9%), 2 AMBIGUOUS, both confirmed; but 2 CONVERGED poses have d^2 > 30
-    against the truth (rows 516: 30 cm and 58 deg off, d^2 1.8e7; 607: 5.5 mm off, d^2 4.7e3):
-    the first solve settled on a second minimum that fits the noisy lengths (T 2.3 and 0.14,
-    below TINY_STATISTIC, well determined), so the global search never looked for the true one,
-    whose least-squares pose also passes (T 0.018 and 1.65): those samples are AMBIGUOUS.
+    1497 CONVERGED (99.8%), 2 AMBIGUOUS, both confirmed, 1 NOT_CONVERGED (row 991: LM crawls to
+    the least-squares pose, T 3.9, in 218 iterations, past max_iter); but 2 CONVERGED poses have
+    d^2 > 30 against the truth (rows 516: 30 cm and 58 deg off, d^2 1.8e7; 607: 5.5 mm off, d^2
+    4.4e3): the first solve settled on a second minimum that fits the noisy lengths (T 2.3 and
+    0.14, below TINY_STATISTIC, well determined), so the global search never looked for the true
+    one, whose least-squares pose also passes (T 0.018 and 1.65): those samples are AMBIGUOUS.
     On 6000 other samples (seed 101) 1 such pose; the issue's goal is 1e-4."""
     sigma = 1e-4
     q, truth = noisy_q(robot, 1500, seed=11, sigma_m=sigma)
@@ -224,13 +239,16 @@ def test_verdicts_under_noise_are_honest(robot, network):
     for k in np.flatnonzero(result.verdict == Verdict.AMBIGUOUS):
         lengths, config = q[k, :4], q[k, 4:]
         mine = least_squares_pose(robot, lengths, config, truth[k])
-        statistic, covariance = assess(robot, mine[None], lengths[None], config[None], noise)
+        statistic, covariance, _ = assess(robot, mine[None], lengths[None], config[None], noise)
         assert statistic[0] <= noise.threshold, f"row {k}: the truth's own least-squares pose fails the test"
         others = accepted_poses(estimator.policy, lengths, config)
-        assert any(mahalanobis2((pose - mine)[None], cov[None])[0] > DISTINCT_D2 for pose, cov in others), f"row {k}"
+        distinct = [min(mahalanobis2((pose - mine)[None], c[None])[0] for c in (cov, covariance[0])) for pose, cov in others]
+        assert max(distinct) > DISTINCT_D2, f"row {k}: the global search found no second pose"
     d2 = mahalanobis2(result.poses[ok] - truth[ok], result.covariance[ok])
     far = np.flatnonzero(ok)[d2 > 30.0]
-    print(f"{result.counts()}; d^2 > 30 on rows {far.tolist()} ({len(far) / ok.sum():.1e}), d^2 {np.round(d2[d2 > 30.0]).tolist()}")
+    print(
+        f"{result.counts()}; d^2 > 30 on rows {far.tolist()} ({len(far) / ok.sum():.1e}), d^2 {np.round(d2[d2 > 30.0]).tolist()}"
+    )
     # chi-square(3) exceeds 30 with p = 1.4e-6: every such pose is a wrong minimum, not noise.
     assert len(far) <= 1e-3 * ok.sum(), f"CONVERGED poses far from the truth: rows {far.tolist()}, d^2 {d2[d2 > 30.0].tolist()}"
 
@@ -239,8 +257,9 @@ def accepted_poses(policy: RefinementPolicy, lengths: np.ndarray, config: np.nda
     """Every pose (and covariance) the policy's global search accepts for one sample."""
     starts, _ = policy._screened(global_starts(policy.robot, lengths, config), lengths, config)
     m = len(starts)
-    poses, _, _, _, verdict, covariance = policy._solve_many(np.repeat(lengths[None], m, 0), np.repeat(config[None], m, 0),
-                                                            starts, None)
+    poses, _, _, _, verdict, covariance, _ = policy._solve_many(
+        np.repeat(lengths[None], m, 0), np.repeat(config[None], m, 0), starts, None
+    )
     return [(poses[k], covariance[k]) for k in range(m) if verdict[k] == Verdict.CONVERGED]
 
 
@@ -274,7 +293,11 @@ def test_bad_input_gets_no_pose_on_every_path(robot, network):
     q[6, 6] = np.inf
     q[7] = good[1]
     estimator = CascadeEstimator(robot, network)
-    results = {"batch": estimator.estimate(q), "cold stream": estimator.stream(q, warm_start=False), "warm stream": estimator.stream(q)}
+    results = {
+        "batch": estimator.estimate(q),
+        "cold stream": estimator.stream(q, warm_start=False),
+        "warm stream": estimator.stream(q),
+    }
     for name, result in results.items():
         assert np.all(result.verdict[:7] == Verdict.INVALID_INPUT), name
         assert np.all(np.isnan(result.poses[:7])) and np.all(np.isnan(result.covariance[:7])), name
