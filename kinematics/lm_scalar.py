@@ -24,8 +24,11 @@ from kinematics.lm import (
 from kinematics.robot import Robot
 
 
-def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol: float, max_iter: int):
-    """One sample, arrays (4,), (6,), (3,): returns (final iterate [x, y, phi], RMS residual, iterations, verdict code)."""
+def levenberg_marquardt_one(
+    robot: Robot, lengths, config, initial, residual_tol: float, max_iter: int, geometry: Geometry | None = None
+):
+    """One sample, arrays (4,), (6,), (3,): returns (final iterate [x, y, phi], RMS residual, iterations, verdict code).
+    `geometry` is the sample's `Geometry` where the caller has it already."""
     l, q, x = lengths.tolist(), config.tolist(), initial.tolist()
     lmin, lmax = robot.accepted_lengths
     finite = x[0] - x[0] == 0.0 and x[1] - x[1] == 0.0 and x[2] - x[2] == 0.0  # NaN and inf fail
@@ -33,7 +36,7 @@ def levenberg_marquardt_one(robot: Robot, lengths, config, initial, residual_tol
     in_limits = lmin <= l0 <= lmax and lmin <= l1 <= lmax and lmin <= l2 <= lmax and lmin <= l3 <= lmax
     if not (finite and in_limits and valid_config(robot, q)):
         return [math.nan, math.nan, math.nan], math.nan, 0, INVALID_INPUT
-    geometry = Geometry(robot, q, l)
+    geometry = geometry or Geometry(robot, q, l)
     lo, hi = geometry.lo, geometry.hi
     x = [min(max(v, a), b) for v, a, b in zip(x, lo, hi)]
     cost, normal = geometry.normal_equations(x)

@@ -36,12 +36,15 @@ class PoseNetwork:
     `dtype` the arithmetic runs in.
     """
 
-    def __init__(self, folder: str | Path, *, dtype: type = np.float32) -> None:
+    def __init__(self, folder: str | Path, *, dtype: type = np.float32, card: dict | None = None) -> None:
+        """Load and check the artifact in `folder`; `card` stands in for its card.json while the
+        artifact is being written (training measures it before the card, metrics included, is
+        written once)."""
         folder = Path(folder)
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.float64, np.float32):
             raise ValueError(f"dtype: expected float64 or float32, got {self.dtype}")
-        card = read_card(folder)
+        card = read_card(folder) if card is None else card
         files = verified_files(folder, card)
         version = card_field(card, "version", str, folder)
         digest = hashlib.sha256(files[WEIGHTS]).hexdigest()

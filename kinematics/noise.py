@@ -216,18 +216,23 @@ def assess_one(
         pd, pe, pf = pd + s2 * g1 * g1, pe + s2 * g1 * g2, pf + s2 * g2 * g2
     nr = n[0] * res[0] + n[1] * res[1] + n[2] * res[2] + n[3] * res[3]
     statistic = nr * nr / variance if variance > 0.0 else math.inf
-    inverse = _inverse3_one(((a, b, c), (b, d, e), (c, e, f)))
-    middle = ((pa, pb, pc), (pb, pd, pe), (pc, pe, pf))
-    left = [
-        [inverse[r][0] * middle[0][k] + inverse[r][1] * middle[1][k] + inverse[r][2] * middle[2][k] for k in range(3)]
-        for r in range(3)
-    ]
-    covariance = [
-        [left[r][0] * inverse[0][k] + left[r][1] * inverse[1][k] + left[r][2] * inverse[2][k] for k in range(3)] for r in range(3)
-    ]
+    covariance = _sandwich_one(_inverse3_one(((a, b, c), (b, d, e), (c, e, f))), (pa, pb, pc, pd, pe, pf))
     largest, smallest = max(n), min(n)
     tension = (largest / smallest if -smallest > largest else smallest / largest) if largest or smallest else math.nan
     return statistic if math.isfinite(statistic) else math.inf, covariance, tension
+
+
+def _sandwich_one(inverse: list[list[float]], m: tuple[float, ...]) -> list[list[float]]:
+    """Scalar twin of `_sandwich`: A M A for symmetric A (3 x 3) and M (upper triangle), unrolled."""
+    (a0, a1, a2), (_, a4, a5), (_, _, a8) = inverse
+    m0, m1, m2, m4, m5, m8 = m
+    l00, l01, l02 = a0 * m0 + a1 * m1 + a2 * m2, a0 * m1 + a1 * m4 + a2 * m5, a0 * m2 + a1 * m5 + a2 * m8
+    l10, l11, l12 = a1 * m0 + a4 * m1 + a5 * m2, a1 * m1 + a4 * m4 + a5 * m5, a1 * m2 + a4 * m5 + a5 * m8
+    l20, l21, l22 = a2 * m0 + a5 * m1 + a8 * m2, a2 * m1 + a5 * m4 + a8 * m5, a2 * m2 + a5 * m5 + a8 * m8
+    c00, c01, c02 = l00 * a0 + l01 * a1 + l02 * a2, l00 * a1 + l01 * a4 + l02 * a5, l00 * a2 + l01 * a5 + l02 * a8
+    c11, c12 = l10 * a1 + l11 * a4 + l12 * a5, l10 * a2 + l11 * a5 + l12 * a8
+    c22 = l20 * a2 + l21 * a5 + l22 * a8
+    return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
 
 
 def _null_vector_one(j: list[tuple[float, float, float]]) -> list[float]:

@@ -20,9 +20,10 @@ STATE_DICT = "model.pth"
 
 
 def write_artifact(folder: Path, net: PoseNet, card: dict) -> dict:
-    """Write the three files into `folder` (which must exist); returns the card written, whose version is the first
-    12 hex digits of the weights' sha256. `card` supplies everything but format, version, architecture,
-    normalisation, files and times."""
+    """Write the weights (safetensors and .pth) into `folder` (which must exist) and return the
+    card that describes them, for `write_card` once the metrics are in; its version is the
+    first 12 hex digits of the weights' sha256. `card` supplies everything but format, version,
+    architecture, normalisation, files and times."""
     state = net.export_state()
     save_file(state, folder / WEIGHTS, metadata={"format": FORMAT})
     torch.save(state, folder / STATE_DICT)
@@ -45,7 +46,6 @@ def write_artifact(folder: Path, net: PoseNet, card: dict) -> dict:
         **card,
         "files": hashes,
     }
-    write_card(folder, full)
     return full
 
 

@@ -92,10 +92,10 @@ def train(
 
 
 def export(trained: Trained, folder: Path) -> tuple[str, dict]:
-    """Write the artifact into `folder`, measure it through the numpy runtime on every split, and complete its card
-    with the metrics (the runtime loads an artifact from its folder, card included); returns the version and the metrics."""
+    """Write the weights into `folder`, measure them through the numpy runtime on every split, and write the card
+    once, metrics included; returns the version and the metrics."""
     card = write_artifact(folder, trained.module.net, trained.card)
-    estimator = CascadeEstimator(trained.robot, PoseNetwork(folder))
+    estimator = CascadeEstimator(trained.robot, PoseNetwork(folder, card=card))
     metrics = {
         name: evaluate_estimator(estimator, s.q, s.poses, cascade=name != "train") for name, s in trained.data.splits.items()
     }
