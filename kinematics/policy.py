@@ -218,12 +218,13 @@ class RefinementPolicy:
         `settled` means accepted with nothing left to check: a tiny residual, a well-determined
         pose, and one the cables can hold (tension factor > 0)."""
         q = config.tolist()
-        geometry = Geometry(self.robot, q, lengths.tolist())
+        geometry = Geometry(self.robot, q, lengths.tolist()) if all(map(math.isfinite, q)) else None
         x, residual, iterations, verdict = levenberg_marquardt_one(
             self.robot, lengths, config, start, math.inf, max_iter or self.max_iter, geometry
         )
         if verdict != Verdict.CONVERGED:
             return x, residual, math.inf, iterations, verdict, False, None, math.nan
+        assert geometry is not None  # a converged solve had finite inputs
         statistic, covariance, tension = assess_one(geometry, q, x, self.noise, extra)
         if not self._passes(residual, statistic):
             failed = Verdict.LEFT_WORKSPACE if _on_bound(x, geometry.lo, geometry.hi) else Verdict.NOT_CONVERGED

@@ -210,10 +210,10 @@ def record(
     for address in recorder.addresses:
         click.echo(f"listening on {address}" + (" (authenticated frames only)" if key else ""), err=True)
     click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
-    if ready_file is not None:
-        _write_ready(ready_file, recorder)
     live = status and console.is_terminal
-    recorder.run(duration, _status_line if live else None)
+    recorder.run(
+        duration, _status_line if live else None, None if ready_file is None else lambda: _write_ready(ready_file, recorder)
+    )
     if live:
         console.print()
     summary = recorder.ingest.summary()
@@ -227,11 +227,10 @@ def record(
 
 
 def _write_ready(path: Path, recorder: Recorder) -> None:
-    """The ready file; when it cannot be written, the (still empty) log is closed properly and the run refused."""
+    """The ready file; when it cannot be written, the run is refused (`Recorder.run` closes the still empty log)."""
     try:
         write_ready_file(path, recorder)
     except OSError as exc:
-        recorder.close()
         raise click.ClickException(f"cannot write the ready file {path}: {exc.strerror or exc}") from None
 
 

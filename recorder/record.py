@@ -92,14 +92,23 @@ class Recorder:
         if not self.addresses:
             raise ValueError("nothing to listen on: enable UDP, TCP or both")
 
-    def run(self, duration_s: float | None = None, on_second: Callable[[Recorder], None] | None = None) -> None:
+    def run(
+        self,
+        duration_s: float | None = None,
+        on_second: Callable[[Recorder], None] | None = None,
+        on_ready: Callable[[], None] | None = None,
+    ) -> None:
+        """Record until stopped (a signal, `duration_s`, or a failed write), then close the log.
+        `on_ready` runs once Ctrl-C and SIGTERM stop the run cleanly (a script that waits for it
+        may signal at once)."""
         self.running = True
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         previous[signal.SIGXFSZ] = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a size limit is an error, not death
-        start = time.monotonic()
-        next_flush = start + FLUSH_PERIOD_S
         try:
-            self._loop(start, next_flush, duration_s, on_second)
+            if on_ready is not None:
+                on_ready()
+            start = time.monotonic()
+            self._loop(start, start + FLUSH_PERIOD_S, duration_s, on_second)
         except LogWriteFailed as exc:
             self.failure = f"cannot write the log ({exc}); what was flushed is kept: `recorder recover` it"
         finally:

@@ -69,7 +69,7 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
         champion = registry.aliases().get("champion")
         known = _champion_inputs(registry, store, champion)
         folder = config.logs or logs_dir()
-        if not folder.is_dir():
+        if config.logs is not None and not folder.is_dir():
             raise UserError(f"log folder {folder} does not exist")
         logs = sorted(folder.glob("**/*.mcap"))
         fresh = [p for p in logs if file_sha256(p) not in known]
