@@ -56,10 +56,10 @@ class SoakReport:
         return max(warm) - warm[0]
 
 
-def minute_of_frames(robot: Robot) -> tuple[list[tuple[float, Frame]], dict[int, int]]:
+def minute_of_frames(robot: Robot, scale: float = FIELD_SCALE) -> tuple[list[tuple[float, Frame]], dict[int, int]]:
     """One minute of the published trajectory at twenty times the default rates, no
     imperfections (so every frame must arrive), and the frames per source in it."""
-    rates = {kind: rate * FIELD_SCALE for kind, rate in DEFAULT_RATES.items()}
+    rates = {kind: rate * scale for kind, rate in DEFAULT_RATES.items()}
     frames = schedule(robot, make_truth(robot, "line", MINUTE_S, seed=0), CLEAN, rates, seed=0, epoch_ns=0)
     decoded = [(f.send_s, decode(f.frame)) for f in frames]
     per_source: dict[int, int] = {}
@@ -68,10 +68,10 @@ def minute_of_frames(robot: Robot) -> tuple[list[tuple[float, Frame]], dict[int,
     return decoded, per_source
 
 
-def send_minutes(address: tuple[str, int], minutes: float, robot: Robot, on_tick) -> int:
+def send_minutes(address: tuple[str, int], minutes: float, robot: Robot, on_tick, scale: float = FIELD_SCALE) -> int:
     """The minute repeated (sequence numbers and clocks carried on) for `minutes`, paced at real
     time in 1 ms batches; calls `on_tick(seconds into the run)` every RSS_EVERY_S. Returns frames sent."""
-    base, per_source = minute_of_frames(robot)
+    base, per_source = minute_of_frames(robot, scale)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     epoch = time.time_ns()
     start = time.perf_counter()
@@ -107,13 +107,13 @@ def run_measured(command: list[str]) -> tuple[subprocess.CompletedProcess, float
     return done, usage.ru_maxrss / 1024, time.perf_counter() - start
 
 
-def record(folder: Path, minutes: float, report: SoakReport, robot: Robot) -> list[Path]:
+def record(folder: Path, minutes: float, report: SoakReport, robot: Robot, scale: float = FIELD_SCALE) -> list[Path]:
     recorder = start_recorder("--out", str(folder), "--udp-port", "0", "--no-status", "--split-duration", str(MINUTE_S))
 
     def sample(t: float) -> None:
         report.recorder_rss_mb.append((round(t, 1), round(rss_kb(recorder.process.pid) / 1024, 1)))
 
-    report.sent = send_minutes(recorder.addresses["udp"], minutes, robot, sample)
+    report.sent = send_minutes(recorder.addresses["udp"], minutes, robot, sample, scale)
     sample(minutes * MINUTE_S)
     time.sleep(1.0)
     paths, _ = recorder.stop(timeout_s=300)
@@ -167,12 +167,12 @@ def build(paths: list[Path], store: Path, report: SoakReport) -> None:
     report.build = {"id": dataset, "samples": samples, "peak_rss_mb": round(peak_mb, 1), "seconds": round(seconds, 1)}
 
 
-def soak(minutes: float, folder: Path, registry: Path, model: str = "champion") -> SoakReport:
+def soak(minutes: float, folder: Path, registry: Path, model: str = "champion", scale: float = FIELD_SCALE) -> SoakReport:
     """Record, replay and build; every figure in the report."""
     robot = Robot.from_yaml(PAPER_ROBOT)
-    _, per_source = minute_of_frames(robot)
+    _, per_source = minute_of_frames(robot, scale)
     report = SoakReport(minutes, sum(per_source.values()) / MINUTE_S)
-    paths = record(folder / "logs", minutes, report, robot)
+    paths = record(folder / "logs", minutes, report, robot, scale)
     replay_each(paths, registry, model, folder / "replays", report)
     build(paths, folder / "store", report)
     return report
