@@ -7,6 +7,7 @@ so these fixed encoders do the same job (tests hold them byte-equal to mcap-ros2
 
 from __future__ import annotations
 
+import functools
 import struct
 
 ENCAPSULATION = b"\x00\x01\x00\x00"
@@ -57,22 +58,27 @@ class _Buffer:
         self.align(8)
         self.data += _F64.pack(value)
 
-    def octets(self, value: bytes) -> None:
-        self.u32(len(value))
-        self.data += value
-
     def header(self, value: dict) -> None:
         self.time(value["stamp"])
         self.string(value["frame_id"])
 
 
-def raw_frame(message: dict) -> bytes:
+@functools.cache
+def _raw_frame_middle(transport: str, reason: str) -> bytes:
+    """The bytes between a RawFrame's stamp and its data's length: they depend only on the
+    transport and the reason, so each pair is encoded once (the recorder writes one per datagram)."""
     out = _Buffer()
-    out.time(message["receive_stamp"])
-    out.string(message["transport"])
-    out.string(message["reason"])
-    out.octets(message["data"])
-    return bytes(out.data)
+    out.time({"sec": 0, "nanosec": 0})
+    out.string(transport)
+    out.string(reason)
+    out.align(4)
+    return bytes(out.data[len(ENCAPSULATION) + _TIME.size :])
+
+
+def raw_frame(message: dict) -> bytes:
+    stamp, data = message["receive_stamp"], message["data"]
+    middle = _raw_frame_middle(message["transport"], message["reason"])
+    return b"".join((ENCAPSULATION, _TIME.pack(stamp["sec"], stamp["nanosec"]), middle, _U32.pack(len(data)), data))
 
 
 def joint_state(message: dict) -> bytes:

@@ -20,7 +20,7 @@ from recorder.info import describe
 from recorder.ingest import Ingest
 from recorder.log_format import FORMAT_VERSION
 from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
-from recorder.record import Listen, Recorder, default_stem, write_ready_file
+from recorder.record import UDP_BUFFER_BYTES, Listen, Recorder, default_stem, write_ready_file
 from recorder.salvage import salvage, write_salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
 from recorder.wire import Kind, check_key
@@ -209,6 +209,13 @@ def record(
         raise click.ClickException(f"cannot listen on {bind}: {exc}") from None
     for address in recorder.addresses:
         click.echo(f"listening on {address}" + (" (authenticated frames only)" if key else ""), err=True)
+    if recorder.udp_buffer_bytes and recorder.udp_buffer_bytes < UDP_BUFFER_BYTES:
+        click.echo(
+            f"warning: the kernel granted a {recorder.udp_buffer_bytes / 2**20:.1f} MiB UDP receive buffer of the"
+            f" {UDP_BUFFER_BYTES / 2**20:.0f} MiB asked; a pause of the recorder may lose datagrams at a squad's rate"
+            f" (raise it with `sysctl -w net.core.rmem_max={UDP_BUFFER_BYTES}`, or run as root)",
+            err=True,
+        )
     click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
     live = status and console.is_terminal
     recorder.run(

@@ -21,6 +21,7 @@ from recorder.wire import Reason, Rejection, StreamDecoder
 
 FLUSH_PERIOD_S = 1.0
 UDP_BUFFER_BYTES = 8 * 1024 * 1024
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; Python does not name it
 MAX_TCP_CLIENTS = 16
 READY_FILE_VERSION = 1
 
@@ -57,6 +58,16 @@ class SteadyClock:
         return self.wall_ns + time.monotonic_ns() - self.monotonic_ns
 
 
+def widen_receive_buffer(sock: socket.socket, wanted: int) -> int:
+    """Ask for a `wanted`-byte receive buffer, past `net.core.rmem_max` where the process may
+    (root or CAP_NET_ADMIN); returns what the kernel granted, so a small one can be reported."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, wanted)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, wanted)
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
 class LogWriteFailed(CablesquadError):
     """The log file cannot be written (disk full, file size limit, I/O error); the recorder stops and
     reports it, keeping what was flushed."""
@@ -74,9 +85,10 @@ class Recorder:
         self.addresses: list[Bound] = []
         self.running = False
         self.failure: str | None = None
+        self.udp_buffer_bytes = 0
         if listen.udp_port is not None:
             udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_BUFFER_BYTES)
+            self.udp_buffer_bytes = widen_receive_buffer(udp, UDP_BUFFER_BYTES)
             udp.bind((listen.bind, listen.udp_port))
             udp.setblocking(False)
             self.selector.register(udp, selectors.EVENT_READ, self._read_udp)
