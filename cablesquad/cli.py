@@ -1,5 +1,6 @@
-"""CLI error reporting shared by every console command: a user's mistake is one clear line and
-exit 1, never a traceback. Uses click; the estimator runtime never imports this module."""
+"""What every console command shares: a user's mistake is one clear line and exit 1, never a
+traceback; output that stays whole in logs and cron mails. Uses click and rich; the estimator
+runtime never imports this module."""
 
 from __future__ import annotations
 
@@ -9,12 +10,22 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import click
+from rich.console import Console
 
 from cablesquad.errors import Busy, UserError
 from cablesquad.paths import config_path
 
 F = TypeVar("F", bound=Callable[..., Any])
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
+PIPED_WIDTH = 1000  # columns when the output is not a terminal: rich would cut tables to 80
+
+
+def wide_console(stderr: bool = False) -> Console:
+    """A rich console for stdout (or stderr); piped to a file or a mail, wide enough that no table or line is cut."""
+    out = Console(stderr=stderr)
+    if not out.is_terminal:
+        out.width = PIPED_WIDTH
+    return out
 
 
 def reported(command: F) -> F:

@@ -6,15 +6,14 @@ from pathlib import Path
 
 import click
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, reported, wide_console
 from kinematics.fk import FKResult, Verdict
 from kinematics.paper import perturbed_guesses, published_trajectory
 from kinematics.robot import Robot
 
-console = Console()
+console = wide_console()
 
 
 @click.group(context_settings=CONTEXT_SETTINGS)

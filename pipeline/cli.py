@@ -14,7 +14,7 @@ from rich.table import Table
 
 from cablesquad import paths
 from cablesquad.atomic import write_file
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, wide_console
 from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
 from pipeline.calibrate import NAMES, POORLY_DETERMINED_M, parameters
@@ -25,7 +25,7 @@ from pipeline.sources import field_samples, paper_text_samples
 from pipeline.store import BuildOptions, Store, diff
 from recorder.reader import BACKWARDS_TOLERANCE_NS
 
-console = Console(stderr=True)
+console = wide_console(stderr=True)
 store_option = home_folder_option("--store", "store_dir", paths.datasets_dir, "Dataset store folder.")
 
 
@@ -123,7 +123,7 @@ def list_versions(store_dir) -> None:
     table = Table("id", "recipe", "rows", "sources", "inputs")
     for m in versions:
         table.add_row(m["id"][:16], m["recipe"]["name"], f"{m['rows']:,}", ", ".join(sorted(m["counts"])), str(len(m["inputs"])))
-    Console().print(table)
+    wide_console().print(table)
 
 
 @main.command()
@@ -137,7 +137,7 @@ def show(dataset_id, as_json, store_dir) -> None:
     if as_json:
         click.echo(json.dumps(manifest, indent=2, sort_keys=True))
         return
-    out = Console()
+    out = wide_console()
     out.print(
         f"[bold]{manifest['id']}[/bold]  recipe {manifest['recipe']['name']} ({manifest['recipe']['hash'][:12]}), "
         f"robot {manifest['robot']['name']} ({manifest['robot']['hash'][:12]}), seed {manifest['seed']}, "

@@ -8,11 +8,10 @@ from dataclasses import asdict, fields
 from pathlib import Path
 
 import click
-from rich.console import Console
 from rich.table import Table
 
 from cablesquad import paths
-from cablesquad.cli import CONTEXT_SETTINGS, reported, robot_file_option
+from cablesquad.cli import CONTEXT_SETTINGS, reported, robot_file_option, wide_console
 from cablesquad.version import software_version
 from kinematics.robot import Robot
 from recorder.calibration import Calibration
@@ -25,7 +24,7 @@ from recorder.salvage import salvage, write_salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
 from recorder.wire import Kind, check_key
 
-console = Console(stderr=True)
+console = wide_console(stderr=True)
 
 
 def _imperfection_options(command):
@@ -259,7 +258,7 @@ def info(log: Path, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(described, indent=2, sort_keys=True))
         return
-    out = Console()
+    out = wide_console()
     state = (
         "complete"
         if described["complete"]

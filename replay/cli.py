@@ -9,11 +9,10 @@ from pathlib import Path
 
 import click
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
 from cablesquad.atomic import replace_folder, staged_folder
-from cablesquad.cli import CONTEXT_SETTINGS, home_folder_option, reported, robot_file_option
+from cablesquad.cli import CONTEXT_SETTINGS, home_folder_option, reported, robot_file_option, wide_console
 from cablesquad.paths import datasets_dir, models_dir, replays_dir
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS
@@ -29,7 +28,7 @@ from replay.paper import paper_experiment
 from replay.run import estimate, replay_log
 from replay.view import open_viewer, write_recording
 
-console = Console(stderr=True)
+console = wide_console(stderr=True)
 
 model_option = click.option(
     "--model", "model", default="champion", show_default=True, help="Model version, unique prefix or alias in the registry."
@@ -281,7 +280,7 @@ def _print_summary(report: dict, title: str) -> None:
             *(f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" for a in AXES),
             *(f"{errors[a]['error_max']:.3g}" for a in AXES),
         )
-    out = Console()
+    out = wide_console()
     if report["has_reference"]:
         out.print(table)
     else:

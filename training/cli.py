@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Column, Table
 
 from cablesquad import paths
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, robot_file_option
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, robot_file_option, wide_console
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError, card_field
@@ -22,7 +22,7 @@ from pipeline.store import Store
 from training.config import load_train_config
 from training.registry import WritableRegistry
 
-console = Console(stderr=True)
+console = wide_console(stderr=True)
 
 registry_option = home_folder_option("--registry", "registry_dir", paths.models_dir, "Model registry folder.")
 store_option = home_folder_option("--store", "store_dir", paths.datasets_dir, "Dataset store folder.")
@@ -121,7 +121,7 @@ def list_models(registry_dir) -> None:
     table = Table(Column("version", no_wrap=True, min_width=12), "alias", "created", "dataset", "config", "val R^2", "cascade")
     for card in cards:
         table.add_row(card["version"], aliases.get(card["version"], ""), *_listing_row(card, registry.root / card["version"]))
-    Console().print(table)
+    wide_console().print(table)
 
 
 def _listing_row(card: dict, folder: Path) -> tuple[str, ...]:
@@ -149,13 +149,13 @@ def show(version, as_json, registry_dir) -> None:
         click.echo(json.dumps(card, indent=2, sort_keys=True))
         return
     arch = card["architecture"]
-    Console().print(
+    wide_console().print(
         f"[bold]{card['version']}[/bold]  created {card['created']}, code {card['code_version']}\n"
         f"network 10-{'-'.join(map(str, arch['hidden']))}-3, {arch['activation']}, {arch['normalisation']}; "
         f"robot {card['robot']['name']} ({card['robot']['content_hash'][:12]}); dataset {card['dataset']['id'][:16]} "
         f"({card['dataset']['recipe']}); config {card['config']['name']}"
     )
-    _print_metrics(card["metrics"], "metrics", Console())
+    _print_metrics(card["metrics"], "metrics", wide_console())
 
 
 @main.command()
@@ -198,7 +198,7 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
         click.echo(json.dumps(report, indent=2, sort_keys=True))
         return
     source = paper_txt.name if paper_txt else f"{dataset[:12]} {split}"
-    _print_metrics({source: report}, f"model {network.version}", Console())
+    _print_metrics({source: report}, f"model {network.version}", wide_console())
 
 
 @main.command()
