@@ -5,11 +5,15 @@ the folder) and renamed into place, so a crash or a kill leaves no partial resul
 complete. A staging folder is paired with a lock file held while its writer lives; the kernel
 releases it when the writer is killed, so `remove_abandoned` can tell leftovers from work in
 progress.
+
+`writing_to` turns a full disk or a folder that cannot be written met while writing into a
+`UserError` that names the place; `require_writable` checks that before a long job starts.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 import shutil
@@ -18,7 +22,79 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+from cablesquad.errors import UserError
+
 STAGING = ".staging-"
+WRITE_PROBLEMS = {
+    errno.ENOSPC: "no space left on device: {}",
+    errno.EDQUOT: "disk quota exceeded: {}",
+    errno.EROFS: "cannot write to {}: read-only file system",
+    errno.EACCES: "cannot write to {}: permission denied",
+}
+
+
+@contextlib.contextmanager
+def writing_to(target: Path) -> Iterator[None]:
+    """Report a full disk, a read-only file system or a refused permission met in the block as a `UserError` naming
+    `target` (what the command writes); the libraries' wrappers of those errors (pyarrow, Rerun) count too."""
+    try:
+        yield
+    except (OSError, RuntimeError) as exc:
+        number = write_errno(exc, Path(target))
+        if number is None:
+            raise
+        raise UserError(WRITE_PROBLEMS[number].format(target)) from None
+
+
+def write_errno(exc: BaseException, target: Path) -> int | None:
+    """The errno of WRITE_PROBLEMS that `exc` (or what it was raised from) stands for, else None. An OSError about a file
+    outside the folder that holds `target` (where its staging lies) is not counted: reading an input is not writing."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in WRITE_PROBLEMS:
+            return seen.errno if seen.filename is None or _inside(Path(os.fsdecode(seen.filename)), target.parent) else None
+        text = str(seen)
+        for number in WRITE_PROBLEMS:
+            if os.strerror(number) in text:
+                return number
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
+def _inside(path: Path, target: Path) -> bool:
+    path, target = path.absolute(), target.absolute()
+    return path == target or target in path.parents or path in target.parents
+
+
+def require_writable(folder: Path, free_bytes: int = 0) -> None:
+    """Check that a file can be written in `folder` (or where it would be created: nothing is created) and that
+    `free_bytes` are free there, so a long job is refused before it starts rather than after."""
+    folder = Path(folder).absolute()
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        raise UserError(f"{existing} is not a folder")
+    try:
+        _probe(existing)
+    except OSError as exc:
+        if exc.errno not in WRITE_PROBLEMS:
+            raise
+        raise UserError(WRITE_PROBLEMS[exc.errno].format(folder)) from None
+    free = shutil.disk_usage(existing).free
+    if free < free_bytes:
+        raise UserError(f"no space left on device: {folder} ({free:,} bytes free, about {free_bytes:,} needed)")
+
+
+def _probe(folder: Path) -> None:
+    """Write, flush and remove a small hidden file in `folder`."""
+    probe = folder / f".probe-{uuid.uuid4().hex}"
+    try:
+        with open(probe, "wb") as handle:
+            handle.write(b"\0" * 4096)
+            handle.flush()
+            os.fsync(handle.fileno())
+    finally:
+        if os.path.lexists(probe):  # unlinking even a missing file fails on a read-only file system
+            probe.unlink()
 
 
 def fsync_path(path: Path) -> None:
@@ -48,7 +124,8 @@ def staged_file(path: Path) -> Iterator[Path]:
         fsync_path(staging)
         os.replace(staging, path)
     finally:
-        staging.unlink(missing_ok=True)
+        if os.path.lexists(staging):  # unlinking even a missing file fails on a read-only file system
+            staging.unlink()
     fsync_path(path.parent)
 
 

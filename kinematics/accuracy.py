@@ -39,18 +39,19 @@ def _finite(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, str | float]]:
-    """Per axis: error (prediction - truth) mean, std and max |error|, in mm or degrees."""
+def axis_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, str | float | None]]:
+    """Per axis: error (prediction - truth) mean, std and max |error|, in mm or degrees; None where a
+    prediction is not finite (a diverged network: counted by `nonfinite_predictions`)."""
     predicted, truth = _checked(predicted, truth)
     error = (predicted - truth) * _SCALE
-    out: dict[str, dict[str, str | float]] = {}
+    out: dict[str, dict[str, str | float | None]] = {}
     for k, axis in enumerate(AXES):
         e = error[:, k]
         out[axis] = {
             "unit": UNITS[axis],
-            "error_mean": float(e.mean()),
-            "error_std": float(e.std()),
-            "error_max": float(np.abs(e).max()),
+            "error_mean": _finite(e.mean()),
+            "error_std": _finite(e.std()),
+            "error_max": _finite(np.abs(e).max()),
         }
     return out
 

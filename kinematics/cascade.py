@@ -21,6 +21,7 @@ from kinematics.network import PoseNetwork
 from kinematics.noise import NoiseModel
 from kinematics.policy import RefinementPolicy, Solutions
 from kinematics.robot import Robot
+from kinematics.suspect import PLATFORM_MOTION, Prior
 
 NETWORK, WARM = 0, 1  # which start a sample's solve came from (`start`)
 
@@ -30,7 +31,8 @@ class CascadeResult:
     """Per sample: `poses` (N, 3) and `covariance` (N, 3, 3) NaN wherever `verdict` is not
     CONVERGED; `guesses` the network's output (NaN where a stream did not need it); `statistic`
     the acceptance test's T; `stage` how far the policy went (kinematics.policy FIRST .. GLOBAL);
-    `seconds` the solve time (a batch's time / N); `start` NETWORK or WARM."""
+    `seconds` the solve time (a batch's time / N); `start` NETWORK or WARM; `suspect_cable` 1-4
+    where a sample that failed the test named the cable whose reading explains it, 0 elsewhere."""
 
     poses: np.ndarray
     covariance: np.ndarray
@@ -42,6 +44,7 @@ class CascadeResult:
     stage: np.ndarray
     seconds: np.ndarray
     start: np.ndarray
+    suspect_cable: np.ndarray
 
     @property
     def converged(self) -> np.ndarray:
@@ -55,7 +58,7 @@ class CascadeResult:
 @dataclass(slots=True)
 class CascadeSample:
     """One sample's estimate: `pose` (3,) and `covariance` (3, 3) NaN unless `verdict` is
-    CONVERGED, `guess` (3,) the network's output."""
+    CONVERGED, `guess` (3,) the network's output, `suspect_cable` 1-4 or None (as in `CascadeResult`)."""
 
     pose: np.ndarray
     covariance: np.ndarray
@@ -67,6 +70,7 @@ class CascadeSample:
     stage: int
     seconds: float
     start: int = NETWORK
+    suspect_cable: int | None = None
 
     @property
     def converged(self) -> bool:
@@ -82,7 +86,8 @@ class CascadeEstimator:
 
     `noise` defaults to the robot file's noise model; `residual_tol` (m, RMS) is the expert
     override of the statistical test; `max_solve_s` caps one sample's time in `estimate_one`
-    and `stream` (a sample cut short is NOT_CONVERGED)."""
+    and `stream` (a sample cut short is NOT_CONVERGED); `motion` (m/s, rad/s) is how fast the
+    platform may move, which grows a prior's uncertainty for `suspect_cable` (`kinematics.suspect`)."""
 
     def __init__(
         self,
@@ -93,6 +98,7 @@ class CascadeEstimator:
         residual_tol: float | None = None,
         max_iter: int = 200,
         max_solve_s: float | None = None,
+        motion: tuple[float, float] = PLATFORM_MOTION,
     ) -> None:
         if network.robot_hash != robot.content_hash:
             trained_for = network.card.get("robot", {}).get("name", "?")
@@ -103,33 +109,35 @@ class CascadeEstimator:
         self.robot = robot
         self.network = network
         self.policy = RefinementPolicy(
-            robot, noise or robot.noise, residual_tol=residual_tol, max_iter=max_iter, max_solve_s=max_solve_s
+            robot, noise or robot.noise, residual_tol=residual_tol, max_iter=max_iter, max_solve_s=max_solve_s, motion=motion
         )
 
     @property
     def noise(self) -> NoiseModel:
         return self.policy.noise
 
-    def estimate(self, q: np.ndarray, spread: np.ndarray | None = None) -> CascadeResult:
+    def estimate(self, q: np.ndarray, spread: np.ndarray | None = None, times_s: np.ndarray | None = None) -> CascadeResult:
         """Poses for a batch q (N, 10): the network's guesses, refined together (vectorised).
         `spread` (N, 10) adds a standard deviation to each input beyond the noise model (m, rad),
-        e.g. from aligning the streams in time."""
+        e.g. from aligning the streams in time. With `times_s` (N,), samples in time order, a
+        failed sample's prior for `suspect_cable` is the latest accepted sample before it."""
         q = _as_inputs(q)
         n = len(q)
         began = time.perf_counter()
         guesses = self.network.predict(q)
-        found = self.policy.solve_batch(q[:, :4], q[:, 4:], guesses, spread)
+        found = self.policy.solve_batch(q[:, :4], q[:, 4:], guesses, spread, times_s)
         seconds = np.full(n, (time.perf_counter() - began) / max(n, 1))
         return _result(found, guesses, seconds, np.full(n, NETWORK, np.int8))
 
-    def estimate_one(self, q: np.ndarray, spread: np.ndarray | None = None) -> CascadeSample:
-        """The pose for one q (10,), the control loop's path: scalar refinement, no batch overhead."""
+    def estimate_one(self, q: np.ndarray, spread: np.ndarray | None = None, prior: Prior | None = None) -> CascadeSample:
+        """The pose for one q (10,), the control loop's path: scalar refinement, no batch overhead.
+        With `prior` (the last accepted pose, its covariance and age), a failed sample names its suspect cable."""
         began = time.perf_counter()
         q = np.asarray(q, dtype=float)
         if q.shape != (len(INPUTS),):
             raise ValueError(f"q ({', '.join(INPUTS)}): expected shape (10,), got shape {q.shape}")
         guess = self.network.predict_one(q)
-        found = self.policy.solve_one(q[:4], q[4:], guess, spread=spread)
+        found = self.policy.solve_one(q[:4], q[4:], guess, spread=spread, prior=prior)
         return CascadeSample(
             found.pose,
             found.covariance,
@@ -140,23 +148,30 @@ class CascadeEstimator:
             found.verdict,
             found.stage,
             time.perf_counter() - began,
+            suspect_cable=found.suspect_cable,
         )
 
-    def stream(self, q: np.ndarray, warm_start: bool = True, spread: np.ndarray | None = None) -> CascadeResult:
+    def stream(
+        self, q: np.ndarray, warm_start: bool = True, spread: np.ndarray | None = None, times_s: np.ndarray | None = None
+    ) -> CascadeResult:
         """Samples q (N, 10) one at a time in order, as a control loop sees them. With
         `warm_start`, each solve starts from the previous converged pose, and falls back to the
-        network's guess whenever that does not settle within the policy's WARM_REACH of it."""
+        network's guess whenever that does not settle within the policy's WARM_REACH of it. With
+        `times_s` (N,), a sample that fails the test is judged for `suspect_cable` against the
+        last accepted pose (whether or not warm starts are used)."""
         q = _as_inputs(q)
         n = len(q)
         out = Solutions.empty(n)
         guesses, seconds = np.full((n, 3), np.nan), np.zeros(n)
         start = np.full(n, NETWORK, dtype=np.int8)
         previous = None
+        accepted: tuple[np.ndarray, np.ndarray, float] | None = None  # the last accepted pose, its covariance and time
         for i, row in enumerate(q):
             began = time.perf_counter()
             extra = None if spread is None else spread[i]
             warm = previous if warm_start else None
-            found = self.policy.solve_one(row[:4], row[4:], functools.partial(self.network.predict_one, row), warm, extra)
+            prior = None if accepted is None or times_s is None else Prior(accepted[0], accepted[1], times_s[i] - accepted[2])
+            found = self.policy.solve_one(row[:4], row[4:], functools.partial(self.network.predict_one, row), warm, extra, prior)
             if found.guess is not None:
                 guesses[i] = found.guess
             start[i] = WARM if found.warm else NETWORK
@@ -167,7 +182,10 @@ class CascadeEstimator:
                 found.statistic,
             )
             out.iterations[i], out.verdict[i], out.stage[i] = found.iterations, found.verdict, found.stage
+            out.suspect_cable[i] = found.suspect_cable or 0
             previous = found.pose if found.verdict == Verdict.CONVERGED else None
+            if previous is not None and times_s is not None:
+                accepted = (found.pose, found.covariance, float(times_s[i]))
             seconds[i] = time.perf_counter() - began
         return _result(out, guesses, seconds, start)
 
@@ -184,6 +202,7 @@ def _result(found: Solutions, guesses: np.ndarray, seconds: np.ndarray, start: n
         found.stage,
         seconds,
         start,
+        found.suspect_cable,
     )
 
 

@@ -17,6 +17,10 @@ passes the noise model's chi-square test (`kinematics.noise`). Where the residua
 99th percentile), the pose is poorly determined (WELL_DETERMINED), or a retry was needed, the global search also looks for a second
 pose that passes the test: if there is one, farther than the covariance allows, the sample is
 AMBIGUOUS and carries no pose.
+
+A sample that fails the test, given a prior (the previous accepted pose of its stream), names its
+suspect cable where one reading alone explains the failure (`kinematics.suspect`); it stays
+NOT_CONVERGED.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from kinematics.fk import FKResult, Verdict, retry_offsets
 from kinematics.lm_scalar import Geometry, levenberg_marquardt_one
 from kinematics.noise import NoiseModel, assess, assess_one
 from kinematics.robot import Robot
+from kinematics.suspect import PLATFORM_MOTION, Prior, suspect_cable
 
 FIRST, NEAR, WIDE, GLOBAL = range(4)  # the stage that produced a sample's outcome
 NEAR_RADIUS = (0.02, 5.0)  # m, deg
@@ -57,7 +62,8 @@ SCALAR_BELOW = 64  # starts that run one by one on the scalar path rather than v
 class Solutions:
     """Per sample: `poses` and `covariance` NaN unless `verdict` is CONVERGED; `iterates` the
     last solve's end point; `residual` RMS (m); `statistic` the chi-square test's T; `stage`
-    FIRST, NEAR, WIDE or GLOBAL; `iterations` over every solve."""
+    FIRST, NEAR, WIDE or GLOBAL; `iterations` over every solve; `suspect_cable` 1-4 where a
+    failed sample's inconsistent reading was named (`kinematics.suspect`), 0 where none was."""
 
     poses: np.ndarray
     covariance: np.ndarray
@@ -68,6 +74,7 @@ class Solutions:
     verdict: np.ndarray
     stage: np.ndarray
     tension: np.ndarray
+    suspect_cable: np.ndarray
 
     @classmethod
     def empty(cls, n: int) -> Solutions:
@@ -82,12 +89,13 @@ class Solutions:
             np.full(n, Verdict.INVALID_INPUT, dtype=np.int8),
             np.zeros(n, dtype=np.int8),
             np.full(n, np.nan),
+            np.zeros(n, dtype=np.int8),
         )
 
 
 @dataclass(slots=True)
 class Solution:
-    """One sample's outcome (fields as in `Solutions`, for one row)."""
+    """One sample's outcome (fields as in `Solutions`, for one row; `suspect_cable` None where none was named)."""
 
     pose: np.ndarray
     covariance: np.ndarray
@@ -98,6 +106,7 @@ class Solution:
     stage: int
     warm: bool = False
     guess: np.ndarray | None = None
+    suspect_cable: int | None = None
 
 
 class RefinementPolicy:
@@ -105,7 +114,8 @@ class RefinementPolicy:
 
     `residual_tol` (m, RMS) is the expert override that replaces the chi-square test by a fixed
     tolerance; `max_solve_s` caps one sample's time in `solve_one` (a sample cut short is
-    NOT_CONVERGED, never a guess)."""
+    NOT_CONVERGED, never a guess); `motion` (m/s, rad/s) is the platform's motion per second that
+    grows a prior's covariance for the suspect cable (`kinematics.suspect`)."""
 
     def __init__(
         self,
@@ -115,18 +125,26 @@ class RefinementPolicy:
         residual_tol: float | None = None,
         max_iter: int = 200,
         max_solve_s: float | None = None,
+        motion: tuple[float, float] = PLATFORM_MOTION,
     ) -> None:
         self.robot = robot
         self.noise = noise
         self.residual_tol = residual_tol
         self.max_iter = max_iter
         self.max_solve_s = max_solve_s
+        self.motion = motion
         self._threshold = noise.threshold
 
     def solve_batch(
-        self, lengths: np.ndarray, configs: np.ndarray, guesses: np.ndarray, spread: np.ndarray | None = None
+        self,
+        lengths: np.ndarray,
+        configs: np.ndarray,
+        guesses: np.ndarray,
+        spread: np.ndarray | None = None,
+        times_s: np.ndarray | None = None,
     ) -> Solutions:
-        """Poses for N samples from their guesses (N, 3), the first solve vectorised over all."""
+        """Poses for N samples from their guesses (N, 3), the first solve vectorised over all. With
+        `times_s` (N,, in time order), a failed sample's prior is the latest accepted one before it."""
         n = len(lengths)
         out = Solutions.empty(n)
         valid = self.robot.valid_lengths(lengths) & self.robot.valid_configurations(configs)
@@ -136,7 +154,29 @@ class RefinementPolicy:
             self._first(rows, lengths, configs, starts, spread, out)
         for row in rows[self._unsettled(out, rows)]:
             self._escalate(row, lengths[row], configs[row], guesses[row], None if spread is None else spread[row], out, None)
+        if times_s is not None:
+            self._attribute(out, lengths, configs, spread, np.asarray(times_s, dtype=float))
         return out
+
+    def _attribute(self, out: Solutions, lengths, configs, spread, times_s: np.ndarray) -> None:
+        """`suspect_cable` of every failed sample of a batch in time order, each against the latest
+        accepted sample before it."""
+        accepted = out.verdict == Verdict.CONVERGED
+        latest = np.maximum.accumulate(np.where(accepted, np.arange(len(accepted)), -1))
+        before = np.concatenate([[-1], latest[:-1]])
+        for row in np.flatnonzero(self._attributable(out.verdict, out.statistic) & (before >= 0)):
+            prior = Prior(out.poses[before[row]], out.covariance[before[row]], times_s[row] - times_s[before[row]])
+            extra = None if spread is None else spread[row]
+            out.suspect_cable[row] = self.suspect(lengths[row], configs[row], prior, extra) or 0
+
+    def _attributable(self, verdict, statistic):
+        """Whether a sample failed because its residual failed the test (not invalid input, a solve
+        that did not settle or was cut short, nor under the fixed-tolerance override)."""
+        return (verdict == Verdict.NOT_CONVERGED) & np.isfinite(statistic) & (self.residual_tol is None)
+
+    def suspect(self, lengths: np.ndarray, config: np.ndarray, prior: Prior, spread: np.ndarray | None = None) -> int | None:
+        """The cable (1-4) whose reading alone explains a failed sample, judged against `prior`, or None."""
+        return suspect_cable(self.robot, self.noise, lengths, config, prior, spread, self.motion)
 
     def _unsettled(self, out: Solutions, rows: np.ndarray) -> np.ndarray:
         """Which of `rows` failed their first solve or need a second look (vectorised `_needs_second_look`)."""
@@ -153,11 +193,13 @@ class RefinementPolicy:
         guess: np.ndarray | Callable[[], np.ndarray],
         warm: np.ndarray | None = None,
         spread: np.ndarray | None = None,
+        prior: Prior | None = None,
     ) -> Solution:
         """One sample, the control loop's path: scalar solves first, the batch machinery only
         for the rare sample that needs retries or a second look. With `warm` (the previous pose),
         that start is tried first and trusted only within WARM_REACH of it; `guess` may be a
-        function, called only when the warm start does not settle (a stream's network call)."""
+        function, called only when the warm start does not settle (a stream's network call).
+        With `prior` (the stream's last accepted pose), a sample that fails the test names its suspect cable."""
         began = time.perf_counter()
         spent = 0
         extra = None if spread is None else spread.tolist()
@@ -189,6 +231,9 @@ class RefinementPolicy:
             out.poses[0], out.covariance[0] = pose, covariance
         deadline = None if self.max_solve_s is None else began + self.max_solve_s
         self._escalate(0, lengths, config, guess, spread, out, deadline)
+        suspect = None
+        if prior is not None and self._attributable(out.verdict[0], out.statistic[0]) and not _past(deadline):
+            suspect = self.suspect(lengths, config, prior, spread)
         return Solution(
             out.poses[0],
             out.covariance[0],
@@ -198,6 +243,7 @@ class RefinementPolicy:
             Verdict(int(out.verdict[0])),
             int(out.stage[0]),
             guess=guess,
+            suspect_cable=suspect,
         )
 
     def judged(self, found: FKResult, lengths: np.ndarray, configs: np.ndarray, spread: np.ndarray | None = None) -> FKResult:

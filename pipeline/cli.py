@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
 import click
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -42,6 +44,16 @@ def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:
     return tuple(out)
 
 
+def _in_folders(paths: tuple[Path, ...]) -> frozenset[Path]:
+    """The logs `_logs` found in the folders among `paths`: a batch, where one that cannot be used is skipped."""
+    return frozenset(log for path in paths if path.is_dir() for log in path.glob("*.mcap"))
+
+
+def _warn(text: str) -> None:
+    """One warning line on stderr, never wrapped, `text` shown as it is (no markup)."""
+    console.print(f"[yellow]warning[/yellow]: {escape(text)}", soft_wrap=True)
+
+
 @click.group(context_settings=CONTEXT_SETTINGS)
 def main() -> None:
     """Versioned datasets from field logs and inverse-kinematics simulation, and geometry calibration."""
@@ -61,9 +73,13 @@ def main() -> None:
 )
 @click.option("--no-synthetic", is_flag=True, help="Only field and paper samples, none simulated from the recipe.")
 @click.option("--max-field", default=0, show_default=True, help="At most this many field samples (seeded draw; 0: all).")
-@click.option("--field-weight", default=1.0, show_default=True, help="Training weight of each field sample.")
+@click.option("--field-weight", default=1.0, show_default=True, help="Training weight of each field sample (finite, > 0).")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a field sample may be interpolated across.")
-@click.option("--strict", is_flag=True, help="Refuse damaged logs instead of reading what is intact.")
+@click.option(
+    "--strict",
+    is_flag=True,
+    help="Refuse damaged logs instead of reading what is intact, and a log of a --log folder that cannot be used instead of skipping it.",
+)
 @click.option(
     "--recalibrate",
     is_flag=True,
@@ -77,24 +93,40 @@ def build_dataset(
 ) -> None:
     """Build an immutable dataset version from RECIPE (a file or a packaged name; default: paper,
     the published data set), field logs and paper text files, and print its id."""
+    if not (math.isfinite(field_weight) and field_weight > 0):
+        raise click.ClickException(f"--field-weight must be a finite number above 0, got {field_weight}")
     parsed = load_recipe(recipe)
     store = Store(store_dir)
-    options = BuildOptions(_logs(logs), papers, not no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers)
+    options = BuildOptions(
+        logs=_logs(logs),
+        found_logs=_in_folders(logs),
+        paper_files=papers,
+        synthetic=not no_synthetic,
+        max_field=max_field,
+        field_weight=field_weight,
+        max_gap_s=max_gap,
+        strict=strict,
+        recalibrate=recalibrate,
+        workers=workers,
+    )
     started = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=True) as progress:
+    with Progress(*columns, console=console, transient=True, disable=not console.is_terminal) as progress:
         task = progress.add_task(f"building {parsed.name}", total=None)
         manifest, new = store.build(parsed, options, lambda n: progress.advance(task, n))
+    skipped = [entry for entry in manifest["inputs"] if entry.get("skipped")]
     for entry in manifest["inputs"]:
         if entry.get("skipped"):
-            console.print(f"skipped {entry['path']}: {entry['skipped']}")
+            _warn(f"skipped {entry['path']}: {entry['skipped']}")
         elif entry.get("damaged"):
-            console.print(f"[yellow]warning[/yellow]: {entry['path']} was not closed properly; its intact part was used")
+            _warn(f"{entry['damaged']}; its intact part was used")
         if entry.get("backwards"):
             console.print(
                 f"[yellow]warning[/yellow]: {entry['path']}: time goes backwards; {entry['backwards']} measurements "
                 f"stamped more than {BACKWARDS_TOLERANCE_NS / 1e9:g} s before ones already logged were left out"
             )
+    if skipped:
+        _warn(f"{len(skipped)} of {len(options.logs)} logs skipped; the manifest's inputs list them with the reason")
     _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
     console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")

@@ -1,8 +1,9 @@
 """Samples from outside the simulator: field logs with reference poses, and the paper's
-13-column text format (cm and degrees)."""
+13-column text format (cm and degrees) or the CSV that `pipeline export --format csv` writes."""
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,11 +11,20 @@ from pathlib import Path
 import numpy as np
 
 from cablesquad.errors import UserError
+from kinematics.names import INPUTS, POSE
 from kinematics.robot import Robot
 from pipeline.table import file_sha256
 from recorder.reader import read_log_noting_damage, synchronise
 
 PAPER_COLUMNS = 13
+NAMES = INPUTS + POSE  # l1..l4, u1..u4, alpha, beta, x, y, phi: the paper's columns, and the dataset's
+PAPER_UNITS = ("cm",) * 8 + ("deg",) * 2 + ("cm", "cm", "deg")
+SI_UNITS = ("m",) * 8 + ("rad",) * 2 + ("m", "m", "rad")
+PER_SI_UNIT = {"cm": 100.0, "deg": 180.0 / np.pi, "m": 1.0, "rad": 1.0}
+# A stated plausibility bound in SI units, far wider than any robot file's limits: cable lengths 0..100 m,
+# anchor travel and platform position within 100 m, angles within one turn either way.
+LENGTH, REACH, TURN = (0.0, 100.0), (-100.0, 100.0), (-2.0 * np.pi, 2.0 * np.pi)
+PLAUSIBLE = np.array([LENGTH] * 4 + [REACH] * 4 + [TURN] * 2 + [REACH] * 2 + [TURN])
 
 
 class SourceError(UserError):
@@ -41,11 +51,18 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
     with `robot`'s (the case of a robot calibrated after the run)."""
     try:
         streams, damage = read_log_noting_damage(path)
+    except UserError as exc:
+        raise SourceError(str(exc)) from None
     except (OSError, ValueError) as exc:
         raise SourceError(f"{path}: cannot read the log ({exc})") from None
+    if "robot_config_hash" not in streams.run:
+        raise SourceError(
+            f"{path}: not a log of `recorder record`: no run metadata (not an MCAP file, an MCAP file written by another "
+            "tool, or a log cut short before its first flush)"
+        )
     damaged = bool(damage)
     if damaged and strict:
-        raise SourceError(f"{path}: log not closed properly (refused with --strict; `recorder recover` it first)")
+        raise SourceError(f"{'; '.join(damage)} (refused with --strict; `recorder recover` it first)")
     logged_hash = streams.run.get("robot_config_hash")
     converted = logged_hash != robot.content_hash
     if converted and not recalibrate:
@@ -57,7 +74,7 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
         "kind": "log",
         "path": str(path),
         "sha256": file_sha256(path),
-        "damaged": damaged,
+        "damaged": "; ".join(damage) or False,
         "recalibrated_from": logged_hash if converted else None,
         "backwards": sum(count for count, _ in streams.backwards.values()),
     }
@@ -70,6 +87,26 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
         q10 = _recalibrated(q10, _recorded_calibration(streams.run, path), robot.config.encoders)
     lineage.update(samples=int(finite.sum()), dropped=int((~finite).sum()))
     return Samples(q10[:, 4:], q10[:, :4], poses, times, lineage)
+
+
+def found_log_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, recalibrate: bool = False) -> Samples:
+    """`field_samples` of a log a batch job found in a folder: one that cannot be used is skipped, its
+    lineage saying why, so that the job goes on; `strict` refuses it instead."""
+    try:
+        return field_samples(path, robot, max_gap_s, strict, recalibrate)
+    except UserError as exc:
+        if strict:
+            raise
+        reason = str(exc).removeprefix(f"{path}: ")
+        return Samples(*_empty(), {"kind": "log", "path": str(path), "sha256": readable_sha256(path), "skipped": reason})
+
+
+def readable_sha256(path: Path) -> str:
+    """The file's sha256, empty when it cannot be read (a folder named like a log, no permission)."""
+    try:
+        return file_sha256(path)
+    except OSError:
+        return ""
 
 
 def _recorded_calibration(run: dict, path: Path) -> dict:
@@ -92,28 +129,113 @@ def _recalibrated(q10: np.ndarray, recorded: dict, encoders) -> np.ndarray:
 
 
 def paper_text_samples(path: Path) -> Samples:
-    """Rows of l1..l4, u1..u4, alpha, beta, x, y, phi in cm and degrees (whitespace or commas)."""
-    try:
-        table = np.loadtxt(path, delimiter=None if "," not in path.read_text()[:1000] else ",", ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise SourceError(f"{path}: not a 13-column paper text file ({exc})") from None
-    if table.shape[1] != PAPER_COLUMNS:
-        raise SourceError(
-            f"{path}: expected {PAPER_COLUMNS} columns (l1..l4, u1..u4, alpha, beta, x, y, phi), got {table.shape[1]}"
-        )
-    bad = ~np.all(np.isfinite(table), axis=1)
-    if bad.any():
-        raise SourceError(f"{path}: row {int(np.flatnonzero(bad)[0]) + 1} holds a non-finite value")
-    lengths, u = table[:, 0:4] / 100.0, table[:, 4:8] / 100.0
-    q = np.column_stack([u, np.radians(table[:, 8:10])])
-    poses = np.column_stack([table[:, 10:12] / 100.0, np.radians(table[:, 12])])
+    """Rows of l1..l4, u1..u4, alpha, beta, x, y, phi in cm and degrees (whitespace or commas), or, after a
+    header row naming those columns, the CSV `pipeline export --format csv` writes (SI units, other columns
+    ignored). A value that is not a finite number within PLAUSIBLE is refused with its line and column."""
+    lines = _data_lines(path)
+    header = _header(path, *lines[0])
+    if header is None:
+        rows, columns, units = lines, list(range(PAPER_COLUMNS)), PAPER_UNITS
+        table = _paper_rows(path, rows)
+        si = _paper_si(table)
+    else:
+        rows, columns, units = lines[1:], [header.index(name) for name in NAMES], SI_UNITS
+        if not rows:
+            raise SourceError(f"{path}: no rows after the header row")
+        table = si = _csv_rows(path, rows, columns, len(header))
+    _check_plausible(path, table, si, [n for n, _ in rows], columns, units)
     return Samples(
-        q,
-        lengths,
-        poses,
+        si[:, 4:10],
+        si[:, 0:4],
+        si[:, 10:13],
         np.zeros(len(table), dtype=np.int64),
-        {"kind": "paper-txt", "path": str(path), "sha256": file_sha256(path), "samples": len(table)},
+        {"kind": "paper-txt" if header is None else "csv", "path": str(path), "sha256": file_sha256(path), "samples": len(table)},
     )
+
+
+def _data_lines(path: Path) -> list[tuple[int, str]]:
+    """(line number, text) of every line that is neither blank nor a `#` comment; refuses an empty file."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SourceError(f"{path}: cannot read it as text ({exc})") from None
+    lines = [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip() and not line.lstrip().startswith("#")]
+    if not lines:
+        raise SourceError(f"{path}: empty: no rows of the {PAPER_COLUMNS} paper columns ({', '.join(NAMES)})")
+    return lines
+
+
+def _header(path: Path, number: int, text: str) -> list[str] | None:
+    """The column names of a header row, None when the first line holds data; a header without every paper
+    column is refused."""
+    names = [name.strip() for name in next(csv.reader([text]))] if "," in text else text.split()
+    if not set(names) & set(NAMES):
+        return None
+    missing = [name for name in NAMES if name not in names]
+    if missing:
+        raise SourceError(f"{path}: line {number}: the header row lacks the columns {', '.join(missing)}")
+    return names
+
+
+def _paper_rows(path: Path, rows: list[tuple[int, str]]) -> np.ndarray:
+    """The 13 numbers of every row, read by numpy; the first bad row is refused by line (and column)."""
+    try:
+        table = np.loadtxt([text for _, text in rows], delimiter="," if "," in rows[0][1] else None, ndmin=2)
+        if table.shape[1] == PAPER_COLUMNS:
+            return table
+    except ValueError:
+        pass
+    fields = [text.split("#", 1)[0] for _, text in rows]
+    _refuse_first_bad(path, [n for n, _ in rows], [f.split(",") if "," in f else f.split() for f in fields], PAPER_COLUMNS)
+    raise SourceError(f"{path}: not a {PAPER_COLUMNS}-column paper text file")
+
+
+def _csv_rows(path: Path, rows: list[tuple[int, str]], columns: list[int], width: int) -> np.ndarray:
+    """The numbers of `columns` in every CSV row; a row of another width or a field that is not a number is refused."""
+    fields = list(csv.reader(text for _, text in rows))
+    numbers = [n for n, _ in rows]
+    if any(len(f) != width for f in fields):
+        _refuse_first_bad(path, numbers, fields, width, columns)
+    try:
+        return np.array([[f[c] for c in columns] for f in fields], dtype=float).reshape(-1, len(columns))
+    except ValueError:
+        _refuse_first_bad(path, numbers, fields, width, columns)
+        raise SourceError(f"{path}: not a CSV of the dataset's columns") from None
+
+
+def _refuse_first_bad(
+    path: Path, numbers: list[int], fields: list[list[str]], width: int, columns: list[int] | None = None
+) -> None:
+    """Raise for the first row of another width than `width` or with a field of `columns` that is not a number."""
+    for number, row in zip(numbers, fields):
+        if len(row) != width:
+            raise SourceError(f"{path}: line {number}: expected {width} columns, got {len(row)}")
+        for column in range(width) if columns is None else columns:
+            try:
+                float(row[column])
+            except ValueError:
+                raise SourceError(
+                    f"{path}: line {number}, column {column + 1}: {row[column].strip()!r} is not a number"
+                ) from None
+
+
+def _paper_si(table: np.ndarray) -> np.ndarray:
+    """Paper columns (cm, degrees) in SI units, column for column."""
+    return np.column_stack([table[:, 0:8] / 100.0, np.radians(table[:, 8:10]), table[:, 10:12] / 100.0, np.radians(table[:, 12])])
+
+
+def _check_plausible(path: Path, table: np.ndarray, si: np.ndarray, lines: list[int], columns: list[int], units) -> None:
+    """Refuse the first value (in file order) that is not finite or lies outside PLAUSIBLE, naming its line and column."""
+    finite = np.isfinite(table)
+    bad = ~finite | (si < PLAUSIBLE[:, 0]) | (si > PLAUSIBLE[:, 1])
+    if not bad.any():
+        return
+    row, k = divmod(int(np.flatnonzero(bad)[0]), PAPER_COLUMNS)
+    where = f"{path}: line {lines[row]}, column {columns[k] + 1} ({NAMES[k]})"
+    if not finite[row, k]:
+        raise SourceError(f"{where}: {table[row, k]} is not a finite number")
+    low, high = PLAUSIBLE[k] * PER_SI_UNIT[units[k]]
+    raise SourceError(f"{where}: {table[row, k]:g} {units[k]} is outside the plausible range {low:g} to {high:g} {units[k]}")
 
 
 def to_paper_text(q: np.ndarray, lengths: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -123,5 +245,5 @@ def to_paper_text(q: np.ndarray, lengths: np.ndarray, poses: np.ndarray) -> np.n
     )
 
 
-def _empty():
+def _empty() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return np.empty((0, 6)), np.empty((0, 4)), np.empty((0, 3)), np.empty(0, dtype=np.int64)

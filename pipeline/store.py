@@ -21,14 +21,15 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from cablesquad.atomic import publish, remove_abandoned, staged_file, staged_folder
+from cablesquad.atomic import publish, remove_abandoned, require_writable, staged_file, staged_folder, writing_to
 from cablesquad.errors import UserError
+from cablesquad.jsonfile import to_json
 from cablesquad.splits import LEGACY, SPLITS, split_name
 from cablesquad.version import software_version
 from kinematics.names import CONFIGURATION, LENGTHS, POSE
 from kinematics.records import typed_field
 from pipeline.recipe import Recipe, Stream
-from pipeline.sources import Samples, field_samples, paper_text_samples, to_paper_text
+from pipeline.sources import Samples, field_samples, found_log_samples, paper_text_samples, to_paper_text
 from pipeline.synthetic import assign_splits, generate
 from pipeline.table import merge_statistics, rows, write_shard
 
@@ -44,6 +45,7 @@ class StoreError(UserError):
 @dataclass(frozen=True)
 class BuildOptions:
     logs: tuple[Path, ...] = ()
+    found_logs: frozenset[Path] = frozenset()  # those of `logs` found in a folder: skipped when unusable, unless strict
     paper_files: tuple[Path, ...] = ()
     synthetic: bool = True
     max_field: int = 0  # 0: all
@@ -64,19 +66,29 @@ class Store:
                 raise StoreError(f"{self.root} is not a dataset store (no {MARKER}); choose an empty folder or a store")
 
     def _ensure(self) -> None:
+        require_writable(self.root)
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / MARKER).touch()
 
     def build(self, recipe: Recipe, options: BuildOptions, progress: Callable[[int], None] | None = None) -> tuple[dict, bool]:
         """Build a version; returns its manifest and whether it is new (False: the same inputs
-        were built before and the existing version stands)."""
+        were built before and the existing version stands). A store that cannot be written is refused before the build."""
+        with writing_to(self.root):
+            return self._build(recipe, options, progress)
+
+    def _build(self, recipe: Recipe, options: BuildOptions, progress: Callable[[int], None] | None) -> tuple[dict, bool]:
         self._ensure()
         remove_abandoned(self.root)
         robot = recipe.robot()
         with staged_folder(self.root) as staging:
             shards = generate(recipe, staging, options.workers, progress) if options.synthetic else []
             inputs = []
-            field = [field_samples(p, robot, options.max_gap_s, options.strict, options.recalibrate) for p in options.logs]
+            field = [
+                (found_log_samples if p in options.found_logs else field_samples)(
+                    p, robot, options.max_gap_s, options.strict, options.recalibrate
+                )
+                for p in options.logs
+            ]
             inputs += [s.lineage for s in field]
             usable = [s for s in field if len(s.poses)]
             shards += self._field_shards(recipe, usable, options, staging)
@@ -90,7 +102,7 @@ class Store:
             if not shards or not sum(s["rows"] for s in shards):
                 raise StoreError("nothing to build: no synthetic samples and no usable field or paper samples")
             manifest = _manifest(recipe, options, inputs, shards)
-            (staging / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+            (staging / MANIFEST).write_text(to_json(manifest))
             if not publish(staging, self.root / manifest["id"]):
                 return self.manifest(manifest["id"]), False
             return manifest, True
@@ -181,7 +193,9 @@ class Store:
             raise StoreError(f"{out} exists; choose another path")
         if fmt not in ("paper-txt", "csv", "parquet"):
             raise StoreError(f"unknown export format {fmt!r}; expected paper-txt, csv or parquet")
-        with staged_file(out) as staging:
+        if not out.parent.is_dir():
+            raise StoreError(f"{out.parent}: no such folder")
+        with writing_to(out), staged_file(out) as staging:
             if fmt == "paper-txt":
                 columns = {name: table.column(name).to_numpy() for name in table.column_names}
                 q = np.column_stack([columns[c] for c in CONFIGURATION])

@@ -63,13 +63,15 @@ class _Buffer:
         self.string(value["frame_id"])
 
 
-@functools.cache
-def _raw_frame_middle(transport: str, reason: str) -> bytes:
+@functools.lru_cache(maxsize=1024)
+def _raw_frame_middle(transport: str, sender: str, reason: str) -> bytes:
     """The bytes between a RawFrame's stamp and its data's length: they depend only on the
-    transport and the reason, so each pair is encoded once (the recorder writes one per datagram)."""
+    transport, the sender and the reason, so a squad's few are encoded once each (the recorder
+    writes one per datagram); bounded, since anyone on the network can send from a new address."""
     out = _Buffer()
     out.time({"sec": 0, "nanosec": 0})
     out.string(transport)
+    out.string(sender)
     out.string(reason)
     out.align(4)
     return bytes(out.data[len(ENCAPSULATION) + _TIME.size :])
@@ -77,7 +79,7 @@ def _raw_frame_middle(transport: str, reason: str) -> bytes:
 
 def raw_frame(message: dict) -> bytes:
     stamp, data = message["receive_stamp"], message["data"]
-    middle = _raw_frame_middle(message["transport"], message["reason"])
+    middle = _raw_frame_middle(message["transport"], message["sender"], message["reason"])
     return b"".join((ENCAPSULATION, _TIME.pack(stamp["sec"], stamp["nanosec"]), middle, _U32.pack(len(data)), data))
 
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import time
 from dataclasses import asdict, fields
 from pathlib import Path
 
 import click
+from rich.markup import escape
 from rich.table import Table
 
 from cablesquad import paths
@@ -15,12 +17,12 @@ from cablesquad.cli import CONTEXT_SETTINGS, reported, robot_file_option, wide_c
 from cablesquad.version import software_version
 from kinematics.robot import Robot
 from recorder.calibration import Calibration
-from recorder.info import describe
+from recorder.info import describe, state
 from recorder.ingest import Ingest
 from recorder.log_format import FORMAT_VERSION
 from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
-from recorder.record import UDP_BUFFER_BYTES, Listen, Recorder, default_stem, write_ready_file
-from recorder.salvage import salvage, write_salvage
+from recorder.record import TCP_IDLE_TIMEOUT_S, UDP_BUFFER_BYTES, Listen, Recorder, default_stem, write_ready_file
+from recorder.salvage import Salvage, salvage, write_salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
 from recorder.wire import Kind, check_key
 
@@ -143,8 +145,34 @@ def simulate(
 )
 @robot_option
 @click.option("--bind", default="127.0.0.1", show_default=True, help="Interface to listen on (another one only when asked).")
-@click.option("--udp-port", type=int, default=7400, show_default=True, help="UDP port; -1 disables, 0 picks a free one.")
-@click.option("--tcp-port", type=int, default=-1, show_default=True, help="TCP port; -1 disables, 0 picks a free one.")
+@click.option(
+    "--udp-port",
+    type=click.IntRange(-1, 65535),
+    default=7400,
+    show_default=True,
+    help="UDP port; -1 disables, 0 picks a free one.",
+)
+@click.option(
+    "--tcp-port",
+    type=click.IntRange(-1, 65535),
+    default=-1,
+    show_default=True,
+    help="TCP port; -1 disables, 0 picks a free one.",
+)
+@click.option(
+    "--allow",
+    multiple=True,
+    metavar="HOST",
+    help="A robot's IPv4 address (repeatable): frames and TCP connections from any other are refused and counted"
+    " (not_allowed). Default: every sender.",
+)
+@click.option(
+    "--tcp-idle-timeout",
+    type=click.FloatRange(min=0, min_open=True),
+    default=TCP_IDLE_TIMEOUT_S,
+    show_default=True,
+    help="Close a TCP connection after this many seconds without a valid frame.",
+)
 @click.option("--bridge", default="", help="Bridge id, kept in the log's metadata.")
 @click.option("--cables", default="", help="Stay cable ids, e.g. 'C12,C13'.")
 @click.option("--note", default="", help="Operator note.")
@@ -167,6 +195,8 @@ def record(
     bind,
     udp_port,
     tcp_port,
+    allow,
+    tcp_idle_timeout,
     bridge,
     cables,
     note,
@@ -193,19 +223,17 @@ def record(
         start_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)),
         start_time_ns=str(time.time_ns()),
     )
-    listen = Listen(bind, None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port)
+    ports = None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port
+    listen = Listen(bind, *ports, allow=_allowed(allow), tcp_idle_timeout_s=tcp_idle_timeout)
+    ingest = Ingest(Calibration(robot.config), key, warn=lambda line: click.echo(f"warning: {line}", err=True))
     try:
         series = LogSeries(
             out, default_stem(start), Path(robot_yaml).read_bytes(), run, SplitPolicy(int(split_size_mb * 1e6), split_duration)
         )
+        recorder = Recorder(listen, ingest, series)  # bound before the first file exists: a busy port leaves no log
         series.writer(time.time_ns())
     except OSError as exc:
         raise click.ClickException(f"cannot write logs to {out}: {exc.strerror or exc}") from None
-    try:
-        recorder = Recorder(listen, Ingest(Calibration(robot.config), key), series)
-    except (OSError, ValueError) as exc:
-        series.close(run_metadata(end_time_ns=str(time.time_ns()), summary={"error": str(exc)}))
-        raise click.ClickException(f"cannot listen on {bind}: {exc}") from None
     for address in recorder.addresses:
         click.echo(f"listening on {address}" + (" (authenticated frames only)" if key else ""), err=True)
     if recorder.udp_buffer_bytes and recorder.udp_buffer_bytes < UDP_BUFFER_BYTES:
@@ -226,10 +254,24 @@ def record(
     for name, counts in summary["sources"].items():
         click.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)
     click.echo(f"rejected: {summary['rejected'] or 'none'}", err=True)
+    for name, senders in summary["conflicting_senders"].items():
+        click.echo(
+            f"warning: {name} came from {len(senders)} senders at once ({', '.join(senders)}); their frames are mixed"
+            " in the log, each with its sender in /squad/raw",
+            err=True,
+        )
     for path in series.paths:
         click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
     if recorder.failure:
         raise click.ClickException(f"stopped recording: {recorder.failure}")
+
+
+def _allowed(hosts: tuple[str, ...]) -> frozenset[str]:
+    """The `--allow` addresses as the recorder compares them (IPv4, canonical form); refused by value when not one."""
+    try:
+        return frozenset(str(ipaddress.IPv4Address(host)) for host in hosts)
+    except ValueError as exc:
+        raise click.BadParameter(f"{exc}; expected a robot's IPv4 address, e.g. 192.168.1.31", param_hint="'--allow'") from None
 
 
 def _write_ready(path: Path, recorder: Recorder) -> None:
@@ -259,12 +301,8 @@ def info(log: Path, as_json: bool) -> None:
         click.echo(json.dumps(described, indent=2, sort_keys=True))
         return
     out = wide_console()
-    state = (
-        "complete"
-        if described["complete"]
-        else f"DAMAGED ({described['unreadable_bytes']} bytes unreadable; run `recorder recover`)"
-    )
-    out.print(f"[bold]{log}[/bold]: {state}, {described['duration_s']} s")
+    hint = "" if described["intact"] else " (`recorder recover` writes what is intact as a valid MCAP)"
+    out.print(f"[bold]{escape(str(log))}[/bold]: {described['duration_s']} s, {escape(described['state'])}{hint}")
     table = Table("topic", "type", "messages", "rate Hz")
     for topic, t in sorted(described["topics"].items()):
         table.add_row(topic, t["type"], str(t["messages"]), str(t["rate_hz"] or "-"))
@@ -280,21 +318,31 @@ def info(log: Path, as_json: bool) -> None:
 
 @main.command()
 @click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--out", type=click.Path(path_type=Path), help="Where to write (default: LOG with .recovered.mcap).")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    help="File or folder to write to, e.g. on another disk (default: LOG with .recovered.mcap).",
+)
 @reported
 def recover(log: Path, out: Path | None) -> None:
     """Salvage a damaged or truncated log into a valid indexed MCAP, keeping every intact message."""
-    out = out or log.with_suffix(".recovered.mcap")
+    out = out / log.with_suffix(".recovered.mcap").name if out and out.is_dir() else out or log.with_suffix(".recovered.mcap")
     if out.exists():
         raise click.ClickException(f"{out} exists; choose another --out")
     found = salvage(log)
     if not (found.schemas or found.metadata or found.attachments):
-        raise click.ClickException(f"{log}: no readable MCAP records (not an MCAP log, or damaged from the start)")
-    write_salvage(found, out)
-    click.echo(
-        f"{log}: {'complete' if found.complete else 'not closed properly'}; "
-        f"{len(found.messages)} messages kept ({found.partial_chunk_messages} from a chunk cut short), "
-        f"{found.unreadable_bytes} bytes at the end unreadable",
-        err=True,
-    )
+        raise click.ClickException(f"{log}: nothing to recover (no intact record after its header)")
+    try:
+        written = write_salvage(found, out)
+    except OSError as exc:
+        raise click.ClickException(f"cannot write {out}: {exc.strerror or exc}; nothing was written") from None
+    click.echo(f"{log}: {state(found)}; {written} messages kept, {_lost(found)}", err=True)
     click.echo(f"wrote {out}")
+
+
+def _lost(found: Salvage) -> str:
+    """How many messages `recover` could not keep; those after the cut of a log not closed are not in the file to count."""
+    lost = found.lost_messages
+    known = "an unknown number" if lost is None else f"{lost + found.orphans}"
+    counted = "none" if not (found.lost_chunks or found.orphans) else known
+    return f"{counted} lost" + ("" if found.complete else " before the cut (what was written after it is not in the file)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from recorder.calibration import Calibration
@@ -27,6 +28,7 @@ SILENCE_INTERVALS = 10  # ... or, for a slow source, for this many of its usual 
 RHYTHM_FRAMES = 5  # frames of a source before its usual interval is known and a silence can be told
 CLOCK_JUMP_NS = 1_000_000_000  # a source clock off the running estimate by more than this has jumped
 REJECTED_KEEP_BYTES = 256  # of a refused datagram, enough to see what it was; a flood of huge ones cannot fill the disk
+MAX_CLAIMANTS = 16  # senders told apart per source when several claim it; more are still kept in /squad/raw, not listed
 
 
 @dataclass
@@ -51,6 +53,8 @@ class SourceStats:
     silences: int = 0
     silent_ns: int = 0
     clock_jumps: int = 0
+    sender: str | None = None  # "host:port" its last frame came from
+    claimants: dict[str, None] = field(default_factory=dict)  # "transport://host:port" of each sender claiming it, first first
 
     @property
     def lost(self) -> int:
@@ -145,39 +149,96 @@ class SourceStats:
 
 
 class Ingest:
-    """Turns received bytes into (topic, message, log_time, publish_time) records."""
+    """Turns received bytes into (topic, message, log_time, publish_time) records. `warn` gets a
+    line for the operator when something needs their attention now (two senders claiming one source)."""
 
-    def __init__(self, calibration: Calibration, key: bytes | None = None) -> None:
+    def __init__(self, calibration: Calibration, key: bytes | None = None, warn: Callable[[str], None] | None = None) -> None:
         self.calibration = calibration
         self.key = key
+        self.warn = warn
         self.stats = {source.id: SourceStats() for source in SOURCES.values()}
         self.rejected: Counter = Counter()
+        self.conflicts: dict[str, list[str]] = {}  # source name: the senders that claimed it at once, first the one it had
+        self.warned: set[str] = set()
 
-    def datagram(self, data: bytes, receive_ns: int, transport: str) -> list[tuple]:
-        return self.decoded(data, decode(data, self.key), receive_ns, transport)
+    def datagram(self, data: bytes, receive_ns: int, transport: str, sender: str = "") -> list[tuple]:
+        return self.decoded(data, decode(data, self.key), receive_ns, transport, sender)
 
-    def decoded(self, data: bytes, frame: Frame | Rejection, receive_ns: int, transport: str) -> list[tuple]:
-        """Records for one decoded (or rejected) frame."""
+    def decoded(self, data: bytes, frame: Frame | Rejection, receive_ns: int, transport: str, sender: str = "") -> list[tuple]:
+        """Records for one decoded (or rejected) frame from `sender` ("host:port")."""
         if isinstance(frame, Rejection):
-            self.rejected[frame.reason.value] += 1
-            raw = {
-                "receive_stamp": stamp(receive_ns),
-                "transport": transport,
-                "reason": frame.reason.value,
-                "data": data[:REJECTED_KEEP_BYTES],
-            }
-            return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
+            return [self.refused(data, frame.reason.value, receive_ns, transport, sender)]
         stats = self.stats[frame.source.id]
         silent = stats.silence_before(receive_ns)
+        claimed = self._claim(stats, frame, receive_ns, transport, sender, silent) if sender != stats.sender else []
         if not stats.accept(frame.sequence, after_silence=silent is not None):
             self.rejected["duplicate"] += 1
-            raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": "duplicate", "data": data}
-            return [(TOPIC_REJECTED, raw, receive_ns, receive_ns)]
+            raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "sender": sender, "reason": "duplicate"}
+            return [*claimed, (TOPIC_REJECTED, {**raw, "data": data}, receive_ns, receive_ns)]
         jump = stats.observe_clock(receive_ns, frame.source_time_ns)
         events = self._events(frame, receive_ns, silent, jump)
         published = frame.source_time_ns + int(stats.offset_ns())
-        raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "reason": "", "data": data}
-        return [*events, (TOPIC_RAW, raw, receive_ns, frame.source_time_ns), self._measurement(frame, receive_ns, published)]
+        raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "sender": sender, "reason": "", "data": data}
+        return [
+            *claimed,
+            *events,
+            (TOPIC_RAW, raw, receive_ns, frame.source_time_ns),
+            self._measurement(frame, receive_ns, published),
+        ]
+
+    def refused(self, data: bytes, reason: str, receive_ns: int, transport: str, sender: str) -> tuple:
+        """Count a refused datagram or byte run and keep its first bytes on /squad/rejected."""
+        self.rejected[reason] += 1
+        raw = {
+            "receive_stamp": stamp(receive_ns),
+            "transport": transport,
+            "sender": sender,
+            "reason": reason,
+            "data": data[:REJECTED_KEEP_BYTES],
+        }
+        return TOPIC_REJECTED, raw, receive_ns, receive_ns
+
+    def sender_left(self, transport: str, sender: str) -> None:
+        """A sender is gone (its TCP connection closed): it no longer claims its sources, so whoever sends them
+        next, alone, takes over without a conflict."""
+        for stats in self.stats.values():
+            stats.claimants.pop(f"{transport}://{sender}", None)
+
+    def _claim(
+        self, stats: SourceStats, frame: Frame, receive_ns: int, transport: str, sender: str, silent: int | None
+    ) -> list[tuple]:
+        """A frame of a source from another sender than its last one. The first, one after a silence, or
+        one after every claimant left is the robot (back from a new address); one beside a claimant is a
+        second sender: an event per source and sender, a warning per sender, listed in the summary."""
+        origin = f"{transport}://{sender}"
+        stats.sender = sender
+        if silent is not None or not stats.claimants:
+            stats.claimants = {origin: None}
+            return []
+        if origin in stats.claimants or len(stats.claimants) >= MAX_CLAIMANTS:
+            return []
+        previous = next(iter(stats.claimants))
+        stats.claimants[origin] = None
+        name = frame.source.name
+        listed = self.conflicts.setdefault(name, [])
+        listed += [who for who in (previous, origin) if who not in listed][: MAX_CLAIMANTS - len(listed)]
+        if self.warn is not None and origin not in self.warned and len(self.warned) < MAX_CLAIMANTS:
+            self.warned.add(origin)
+            self.warn(
+                f"{origin} sends {name} too, which {previous} sends: two senders claim one source and their frames mix "
+                "in this log (each frame's sender is kept in /squad/raw; `--allow HOST` admits only the robots)"
+            )
+        return [
+            event(
+                receive_ns,
+                name,
+                "second_sender",
+                f"{origin} sends {name} too, beside {previous}",
+                sender=origin,
+                first_sender=previous,
+                sequence=str(frame.sequence),
+            )
+        ]
 
     def _events(self, frame: Frame, receive_ns: int, silent: int | None, jump: int | None) -> list[tuple]:
         """/squad/events records for a source that came back after a silence or whose clock jumped."""
@@ -278,6 +339,7 @@ class Ingest:
                 if s.received or s.duplicates
             },
             "rejected": dict(self.rejected),
+            "conflicting_senders": {name: list(senders) for name, senders in self.conflicts.items()},
         }
 
 

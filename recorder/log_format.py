@@ -10,7 +10,7 @@ import math
 
 from kinematics.names import INPUTS
 
-FORMAT_VERSION = "1"  # run metadata `log_format` of every log written (docs/log-format.md)
+FORMAT_VERSION = "2"  # run metadata `log_format` of every log written (docs/log-format.md); 2: RawFrame.sender
 
 TOPIC_RAW = "/squad/raw"
 TOPIC_REJECTED = "/squad/rejected"
@@ -38,9 +38,10 @@ def _definition(body: str, *dependencies: tuple[str, str]) -> str:
 
 SCHEMAS = {
     "cablesquad_msgs/msg/RawFrame": _definition(
-        "# One datagram or stream slice exactly as received, with the recorder's receive time.\n"
+        "# One datagram or stream slice exactly as received, with the recorder's receive time and its sender (host:port).\n"
         "builtin_interfaces/Time receive_stamp\n"
         "string transport\n"
+        "string sender\n"
         "string reason\n"
         "uint8[] data\n",
         ("builtin_interfaces/Time", _TIME),

@@ -28,7 +28,7 @@ class LogWriter:
     ) -> None:
         self.path = path
         self.file = open(path, "xb")  # noqa: SIM115 (the writer owns its file; close() closes it)
-        self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+        self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self.mcap.start(profile="ros2", library=f"cablesquad recorder, mcap {mcap.__version__}")
         schema_ids = {name: self.mcap.register_schema(name, SchemaEncoding.ROS2, text.encode()) for name, text in SCHEMAS.items()}
         self.channels = {
@@ -73,7 +73,6 @@ class LogSeries:
     """The files of one run: `<stem>_<n>.mcap` in `folder`, split by `policy`."""
 
     def __init__(self, folder: Path, stem: str, robot_yaml: bytes, run: dict[str, str], policy: SplitPolicy) -> None:
-        folder.mkdir(parents=True, exist_ok=True)
         self.folder, self.stem, self.robot_yaml, self.run, self.policy = folder, stem, robot_yaml, run, policy
         self.paths: list[Path] = []
         self.current: LogWriter | None = None
@@ -85,6 +84,7 @@ class LogSeries:
             self.current.close({"end_time_ns": str(now_ns), "continued_in": f"{self.stem}_{len(self.paths)}.mcap"})
             self.current = None
         if self.current is None:
+            self.folder.mkdir(parents=True, exist_ok=True)  # with the first file, so a run refused before it leaves nothing
             path = self.folder / f"{self.stem}_{len(self.paths)}.mcap"
             run = {**self.run, "split_index": str(len(self.paths))}
             self.current = LogWriter(path, self.robot_yaml, run, now_ns)

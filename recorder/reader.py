@@ -22,7 +22,7 @@ BACKWARDS_TOLERANCE_NS = CLOCK_JUMP_NS  # a step back in time smaller than a clo
 
 
 class DamagedLogWarning(UserWarning):
-    """The log was not closed properly; what could be read was read."""
+    """The log is damaged (not closed properly, a chunk unreadable); what is intact was read."""
 
 
 @dataclass(frozen=True)
@@ -48,12 +48,14 @@ def read_log(path: str | Path) -> LogStreams:
     """Open a log; a damaged one is read as far as it is intact, with a DamagedLogWarning."""
     path = Path(path)
     found = salvage(path)
-    if not found.complete:
-        warnings.warn(
-            f"{path}: log not closed properly; {found.unreadable_bytes} bytes at the end unreadable, "
-            f"{len(found.messages)} messages read",
-            DamagedLogWarning,
-            stacklevel=2,
+    damage = found.damage()
+    if damage:
+        warnings.warn(f"{path}: {'; '.join(damage)}; {len(found.messages)} messages read", DamagedLogWarning, stacklevel=2)
+    run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), None)
+    if not run or "robot_config_hash" not in run:
+        raise UserError(
+            f"{path}: no run metadata naming its robot config (not a log written by `recorder record`, or damaged "
+            "before its metadata; docs/log-format.md)"
         )
     decoded = decode_topics(found, (TOPIC_JOINTS, TOPIC_REFERENCE))
     joints: dict[str, tuple[list[int], list[float]]] = {name: ([], []) for name in JOINT_NAMES}
@@ -68,7 +70,6 @@ def read_log(path: str | Path) -> LogStreams:
     ref_pose = np.array(
         [[m.pose.position.x, m.pose.position.y, 2.0 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)] for m in reference]
     ).reshape(-1, 3)
-    run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), {})
     robot_yaml = next((a.data for a in found.attachments if a.name == ATTACHMENT_ROBOT), b"")
     backwards: dict[str, tuple[int, float]] = {}
     streams: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -80,7 +81,7 @@ def read_log(path: str | Path) -> LogStreams:
             backwards[name] = (int((~keep).sum()), step)
         streams[name] = _sorted(t[keep], np.asarray(values, dtype=float)[keep])
     ref_t, ref_pose = streams.pop("reference")
-    return LogStreams(path, dict(run), robot_yaml, streams, ref_t, ref_pose.reshape(-1, 3), not found.complete, backwards)
+    return LogStreams(path, dict(run), robot_yaml, streams, ref_t, ref_pose.reshape(-1, 3), bool(damage), backwards)
 
 
 def forward_in_time(t_ns: np.ndarray, tolerance_ns: int = BACKWARDS_TOLERANCE_NS) -> tuple[np.ndarray, float]:
@@ -132,7 +133,7 @@ def _decoder(factory: DecoderFactory, channel: Any, found: Salvage) -> Callable[
     if decoder is None:
         encoding = schema.encoding if schema is not None else "no schema"
         raise UserError(
-            f"topic {channel.topic} is {channel.message_encoding} ({encoding}); "
+            f"{found.path}: topic {channel.topic} is {channel.message_encoding} ({encoding}); "
             "expected cdr with a ros2msg schema, as docs/log-format.md describes"
         )
     return decoder

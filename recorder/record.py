@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import selectors
 import signal
@@ -14,25 +13,39 @@ from pathlib import Path
 from typing import cast
 
 from cablesquad.atomic import write_file
-from cablesquad.errors import CablesquadError
+from cablesquad.errors import CablesquadError, UserError
+from cablesquad.jsonfile import to_json
 from recorder.ingest import Ingest
 from recorder.mcap_log import LogSeries, run_metadata
-from recorder.wire import Reason, Rejection, StreamDecoder
+from recorder.wire import Frame, Reason, Rejection, StreamDecoder
 
 FLUSH_PERIOD_S = 1.0
+SWEEP_PERIOD_S = 0.1  # how often idle TCP connections are looked for
+UDP_BATCH = 256  # datagrams read per wake-up, so TCP and the flush get their turn under a flood
+DRAIN_S = 2.0  # at most this long reading the UDP backlog when stopping
+UDP_SENDERS_KEPT = 1024  # UDP senders' names remembered
 UDP_BUFFER_BYTES = 8 * 1024 * 1024
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; Python does not name it
-MAX_TCP_CLIENTS = 16
+MAX_TCP_CLIENTS = 64  # a squad has a handful of senders; more is a fault or a flood
+MAX_TCP_PER_ADDRESS = 8  # one address's share of them (a robot may open one per source), so no address holds them all
+TCP_BACKLOG = 1024  # connections the kernel queues until they are taken (or refused) here; a full queue drops newcomers unseen
+TCP_IDLE_TIMEOUT_S = 5.0  # a robot streams at hundreds of Hz: a connection without a valid frame for this long is closed
+TCP_PROVEN_S = 1.0  # a connection with a valid frame this recent is streaming: it is not closed to make room
+ACCEPT_BATCH = 16  # connections taken per wake-up: a flood cannot starve the UDP socket, nor fill every slot with newcomers
 READY_FILE_VERSION = 1
 
 
 @dataclass(frozen=True)
 class Listen:
-    """Where to listen; a port of None disables that transport, 0 picks a free one."""
+    """Where to listen and whom to hear: a port of None disables that transport, 0 picks a free one;
+    a non-empty `allow` (IPv4 addresses) admits only those senders; a TCP connection without a valid
+    frame for `tcp_idle_timeout_s` is closed."""
 
     bind: str = "127.0.0.1"
     udp_port: int | None = 7400
     tcp_port: int | None = None
+    allow: frozenset[str] = frozenset()
+    tcp_idle_timeout_s: float = TCP_IDLE_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -45,6 +58,24 @@ class Bound:
 
     def __str__(self) -> str:
         return f"{self.transport}://{self.host}:{self.port}"
+
+
+@dataclass(eq=False)
+class Connection:
+    """One accepted TCP sender: its stream decoder, its address, the receive loop's wake-up it was
+    accepted in, and when (monotonic seconds) it last delivered a valid frame, or was accepted while it has not."""
+
+    decoder: StreamDecoder
+    host: str
+    sender: str
+    wakeup: int
+    active_s: float
+    proven: bool = False
+
+    def kept(self, now_s: float, wakeup: int) -> bool:
+        """Not to be closed for a newcomer: streaming (a valid frame within TCP_PROVEN_S), or so new that
+        the loop has not yet had a whole wake-up to read its first frame (the one it was accepted in may be past its turn)."""
+        return now_s - self.active_s < TCP_PROVEN_S if self.proven else wakeup - self.wakeup < 2
 
 
 class SteadyClock:
@@ -80,29 +111,40 @@ class Recorder:
     def __init__(self, listen: Listen, ingest: Ingest, series: LogSeries) -> None:
         self.ingest, self.series = ingest, series
         self.clock = SteadyClock()
+        self.listen = listen
         self.selector = selectors.DefaultSelector()
-        self.streams: dict[socket.socket, StreamDecoder] = {}
+        self.connections: dict[socket.socket, Connection] = {}
+        self.udp_senders: dict[tuple[str, int], tuple[str, bool]] = {}
         self.addresses: list[Bound] = []
         self.running = False
+        self.wakeups = 0
         self.failure: str | None = None
         self.udp_buffer_bytes = 0
+        if listen.udp_port is None and listen.tcp_port is None:
+            raise UserError("nothing to listen on: enable UDP (--udp-port), TCP (--tcp-port) or both")
         if listen.udp_port is not None:
             udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.udp_buffer_bytes = widen_receive_buffer(udp, UDP_BUFFER_BYTES)
-            udp.bind((listen.bind, listen.udp_port))
-            udp.setblocking(False)
-            self.selector.register(udp, selectors.EVENT_READ, self._read_udp)
-            self.addresses.append(Bound("udp", listen.bind, udp.getsockname()[1]))
+            self._bind(udp, Bound("udp", listen.bind, listen.udp_port), self._read_udp)
         if listen.tcp_port is not None:
             server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            server.bind((listen.bind, listen.tcp_port))
-            server.listen(MAX_TCP_CLIENTS)
-            server.setblocking(False)
-            self.selector.register(server, selectors.EVENT_READ, self._accept)
-            self.addresses.append(Bound("tcp", listen.bind, server.getsockname()[1]))
-        if not self.addresses:
-            raise ValueError("nothing to listen on: enable UDP, TCP or both")
+            self._bind(server, Bound("tcp", listen.bind, listen.tcp_port), self._accept)
+            server.listen(TCP_BACKLOG)
+
+    def _bind(self, sock: socket.socket, asked: Bound, handler: Callable[[socket.socket], object]) -> None:
+        """Bind `sock` where `asked` says and watch it; a port in use (or any other refusal) is a UserError
+        naming transport, host and port, with every socket bound so far closed again."""
+        try:
+            sock.bind((asked.host, asked.port))
+        except OSError as exc:
+            sock.close()
+            self._close_sockets()
+            reason = exc.strerror or str(exc)
+            raise UserError(f"cannot listen on {asked}: {reason[:1].lower()}{reason[1:]}") from None
+        sock.setblocking(False)
+        self.selector.register(sock, selectors.EVENT_READ, handler)
+        self.addresses.append(Bound(asked.transport, asked.host, sock.getsockname()[1]))
 
     def run(
         self,
@@ -129,13 +171,19 @@ class Recorder:
             self.close()
 
     def _loop(self, start: float, next_flush: float, duration_s: float | None, on_second) -> None:
+        next_sweep = start + SWEEP_PERIOD_S
         while self.running:
             now = time.monotonic()
             if duration_s is not None and now - start >= duration_s:
                 break
+            self.wakeups += 1
             for key, _ in self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1))):
                 key.data(key.fileobj)
-            if time.monotonic() >= next_flush:
+            now = time.monotonic()
+            if now >= next_sweep:
+                self._close_idle(now)
+                next_sweep = now + SWEEP_PERIOD_S
+            if now >= next_flush:
                 if on_second:
                     on_second(self)
                 self._write(self.ingest.diagnostics(self.clock.now_ns()))
@@ -152,9 +200,12 @@ class Recorder:
         except OSError as exc:
             self.failure = f"cannot finish the log ({exc.strerror or exc}); `recorder recover` it"
         finally:
-            for key in list(self.selector.get_map().values()):
-                cast(socket.socket, key.fileobj).close()
-            self.selector.close()
+            self._close_sockets()
+
+    def _close_sockets(self) -> None:
+        for key in list(self.selector.get_map().values()):
+            cast(socket.socket, key.fileobj).close()
+        self.selector.close()
 
     def stop(self) -> None:
         self.running = False
@@ -175,27 +226,66 @@ class Recorder:
         except OSError as exc:
             raise LogWriteFailed(exc.strerror or str(exc)) from exc
 
-    def _read_udp(self, sock: socket.socket) -> None:
-        for _ in range(256):
+    def _read_udp(self, sock: socket.socket) -> bool:
+        """Read a batch of datagrams; True when it was full (more may be waiting)."""
+        ingest, known = self.ingest, self.udp_senders
+        for _ in range(UDP_BATCH):
             try:
-                data = sock.recv(65536)
+                data, address = sock.recvfrom(65536)
             except BlockingIOError:
-                return
-            for record in self.ingest.datagram(data, self.clock.now_ns(), "udp"):
+                return False
+            sender, admitted = known.get(address) or self._udp_sender(address)
+            now = self.clock.now_ns()
+            if not admitted:
+                self._write(ingest.refused(data, "not_allowed", now, "udp", sender))
+                continue
+            for record in ingest.datagram(data, now, "udp", sender):
                 self._write(record)
+        return True
+
+    def _udp_sender(self, address: tuple[str, int]) -> tuple[str, bool]:
+        """A UDP sender's name ("host:port") and whether `--allow` admits it, remembered for the next datagram
+        (a squad has a few senders; a flood from many addresses only refills the memo)."""
+        if len(self.udp_senders) >= UDP_SENDERS_KEPT:
+            self.udp_senders.clear()
+        host, port = address
+        entry = self.udp_senders[address] = f"{host}:{port}", not self.listen.allow or host in self.listen.allow
+        return entry
 
     def _accept(self, server: socket.socket) -> None:
-        conn, _ = server.accept()
-        if len(self.streams) >= MAX_TCP_CLIENTS:
-            conn.close()  # a squad has a handful of senders; more is a fault or a flood
-            self.ingest.rejected["tcp_connection_refused"] += 1
+        for _ in range(ACCEPT_BATCH):
+            try:
+                conn, (host, port) = server.accept()
+            except OSError:
+                return  # none left, one its peer aborted, or no descriptor free: the next wake-up tries again
+            self._admit(conn, host, f"{host}:{port}")
+
+    def _admit(self, conn: socket.socket, host: str, sender: str) -> None:
+        """Take a connection from an allowed address. When its address holds its share, or every slot is
+        taken, the longest idle connection (of that address, or of any) makes room, unless it is streaming
+        or brand new; when all are, the newcomer is refused. So silent connections cannot lock a robot out."""
+        if self.listen.allow and host not in self.listen.allow:
+            conn.close()
+            self.ingest.rejected["not_allowed"] += 1
             return
+        now_s = time.monotonic()
+        same = [item for item in self.connections.items() if item[1].host == host]
+        if len(same) >= MAX_TCP_PER_ADDRESS or len(self.connections) >= MAX_TCP_CLIENTS:
+            pool = same if len(same) >= MAX_TCP_PER_ADDRESS else self.connections.items()
+            idle = [item for item in pool if not item[1].kept(now_s, self.wakeups)]
+            if not idle:
+                conn.close()
+                self.ingest.rejected["tcp_connection_refused"] += 1
+                return
+            self._drop(min(idle, key=lambda item: item[1].active_s)[0], "tcp_connection_evicted")
         conn.setblocking(False)
-        self.streams[conn] = StreamDecoder(self.ingest.key)
+        self.connections[conn] = Connection(StreamDecoder(self.ingest.key), host, sender, self.wakeups, now_s)
         self.selector.register(conn, selectors.EVENT_READ, self._read_tcp)
 
     def _read_tcp(self, conn: socket.socket) -> None:
-        decoder = self.streams[conn]
+        connection = self.connections.get(conn)
+        if connection is None:
+            return  # closed to make room earlier in this wake-up
         try:
             chunk = conn.recv(65536)
         except (BlockingIOError, InterruptedError):
@@ -203,24 +293,43 @@ class Recorder:
         except ConnectionError:
             chunk = b""
         if not chunk:
-            self.selector.unregister(conn)
-            conn.close()
-            del self.streams[conn]
-            if decoder.pending():
-                cut = Rejection(Reason.TRUNCATED, "connection closed inside a frame")
-                for record in self.ingest.decoded(bytes(decoder.buffer), cut, self.clock.now_ns(), "tcp"):
-                    self._write(record)
+            self._drop(conn)
             return
-        now = self.clock.now_ns()
-        for raw, decoded in decoder.feed(chunk):
-            for record in self.ingest.decoded(raw, decoded, now, "tcp"):
+        now, valid = self.clock.now_ns(), False
+        for raw, decoded in connection.decoder.feed(chunk):
+            valid = valid or isinstance(decoded, Frame)
+            for record in self.ingest.decoded(raw, decoded, now, "tcp", connection.sender):
+                self._write(record)
+        if valid:
+            connection.active_s, connection.proven = time.monotonic(), True
+
+    def _close_idle(self, now_s: float) -> None:
+        timeout = self.listen.tcp_idle_timeout_s
+        for conn in [conn for conn, connection in self.connections.items() if now_s - connection.active_s > timeout]:
+            self._drop(conn, "tcp_connection_idle")
+
+    def _drop(self, conn: socket.socket, reason: str | None = None) -> None:
+        """Close a TCP connection (`reason`: why the recorder closed it, counted); bytes it left inside a
+        frame are kept as truncated, and the sources it sent may come from another sender without a conflict."""
+        connection = self.connections.pop(conn)
+        self.selector.unregister(conn)
+        conn.close()
+        if reason is not None:
+            self.ingest.rejected[reason] += 1
+        self.ingest.sender_left("tcp", connection.sender)
+        if connection.decoder.pending():
+            cut, left = Rejection(Reason.TRUNCATED, "connection closed inside a frame"), bytes(connection.decoder.buffer)
+            for record in self.ingest.decoded(left, cut, self.clock.now_ns(), "tcp", connection.sender):
                 self._write(record)
 
     def _drain(self) -> None:
-        """Read what the kernel still holds for UDP before closing."""
+        """Read what the kernel still holds for UDP before closing: all of it, a busy machine's backlog
+        included, or for DRAIN_S while senders go on."""
+        deadline = time.monotonic() + DRAIN_S
         for key in list(self.selector.get_map().values()):
             if key.data == self._read_udp:
-                self._read_udp(cast(socket.socket, key.fileobj))
+                while self._read_udp(cast(socket.socket, key.fileobj)) and time.monotonic() < deadline:
+                    pass
 
 
 def write_ready_file(path: Path, recorder: Recorder) -> None:
@@ -233,7 +342,7 @@ def write_ready_file(path: Path, recorder: Recorder) -> None:
         "out": str(recorder.series.folder.absolute()),
         "log": str(recorder.series.paths[0].absolute()),
     }
-    write_file(path, json.dumps(document, indent=2) + "\n")
+    write_file(path, to_json(document, sort_keys=False) + "\n")
 
 
 def default_stem(now: float | None = None) -> str:

@@ -11,7 +11,7 @@ import click
 import numpy as np
 from rich.table import Table
 
-from cablesquad.atomic import replace_folder, staged_folder
+from cablesquad.atomic import replace_folder, require_writable, staged_folder, writing_to
 from cablesquad.cli import CONTEXT_SETTINGS, home_folder_option, reported, robot_file_option, wide_console
 from cablesquad.paths import datasets_dir, models_dir, replays_dir
 from cablesquad.splits import SPLITS
@@ -136,6 +136,7 @@ def main() -> None:
 def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, acceptance, robot_path, registry_dir) -> None:
     """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure."""
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
+    out_dir = _writable_out(out_dir or replays_dir() / log.stem)
     started = time.perf_counter()
     with console.status(f"replaying {log.name}"):
         replayed = replay_log(log, estimator.robot, estimator, warm_start=warm_start, baseline=baseline, max_gap_s=max_gap)
@@ -143,7 +144,6 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, accept
         console.print(f"[yellow]warning[/yellow]: {note}")
     result = replayed.result
     report = summary(result) | {"log": str(log), "model": estimator.network.version}
-    out_dir = out_dir or replays_dir() / log.stem
     with console.status("writing outputs"):
         paths = _write_outputs(
             out_dir,
@@ -188,6 +188,8 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, accept
 def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_path, registry_dir) -> None:
     """The replay's evaluation on a paper text file or a dataset split, with the same summary."""
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
+    if out_dir is not None:
+        _writable_out(out_dir)
     path = Path(data)
     if path.is_file():
         samples, name = text_arrays(path), path.name
@@ -240,10 +242,17 @@ def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_pat
     click.echo(paths["report"])
 
 
+def _writable_out(out_dir: Path) -> Path:
+    """`out_dir`, refused before the replay when its folder cannot be written (read-only, or full)."""
+    require_writable(out_dir.resolve().parent)
+    return out_dir
+
+
 def _write_outputs(out_dir: Path, write) -> dict[str, Path]:
-    """Write into a hidden sibling folder and swap it into place, so a folder that exists is complete."""
+    """Write into a hidden sibling folder and swap it into place, so a folder that exists is complete; a full disk or
+    a read-only folder is one line naming `out_dir`, with the staging removed and what was there before kept."""
     out_dir = out_dir.resolve()
-    with staged_folder(out_dir.parent) as staging:
+    with writing_to(out_dir), staged_folder(out_dir.parent) as staging:
         written = write(staging)
         replace_folder(staging, out_dir)
     return {label: out_dir / path.name for label, path in written.items()}
@@ -293,3 +302,5 @@ def _print_summary(report: dict, title: str) -> None:
         f"cascade solve time per sample: p50 {latency['p50']:.0f} us, p99 {latency['p99']:.0f} us; "
         f"verdicts: {', '.join(f'{k} {v}' for k, v in report['verdicts'].items() if v)}"
     )
+    suspects = ", ".join(f"cable {cable}: {count}" for cable, count in report["suspect_cables"].items() if count)
+    out.print(f"suspect cables (failed samples whose one inconsistent reading was named): {suspects or 'none'}")

@@ -4,13 +4,13 @@ overlay in Foxglove), a Parquet row per sample, and the summary a crew reads fir
 from __future__ import annotations
 
 import itertools
-import json
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cablesquad.jsonfile import to_json
 from kinematics.accuracy import AXES, axis_errors
 from kinematics.fk import Verdict
 from kinematics.names import INPUTS
@@ -23,8 +23,8 @@ COVARIANCE_ENTRIES = tuple((a, b) for a, b in itertools.combinations_with_replac
 
 
 def summary(result: ReplayResult) -> dict:
-    """Convergence, verdict counts, latency, and with a reference the per-axis errors of the
-    network alone and of the cascade (over the samples it converged on)."""
+    """Convergence, verdict counts, suspect cables, latency, and with a reference the per-axis
+    errors of the network alone and of the cascade (over the samples it converged on)."""
     converged = result.verdict == Verdict.CONVERGED
     out: dict = {
         "name": result.name,
@@ -34,6 +34,7 @@ def summary(result: ReplayResult) -> dict:
         "verdicts": {v.name.lower(): int(np.sum(result.verdict == v)) for v in Verdict},
         "warm_starts": int(np.sum(result.start == 1)),
         "stages": {name: int(np.sum(result.stage == k)) for k, name in enumerate(STAGES)},
+        "suspect_cables": {str(cable): int(np.sum(_suspects(result) == cable)) for cable in range(1, 5)},
         "std": _std_summary(result.covariance[converged]),
         "latency_us": {
             "p50": _percentile(result.solve_seconds, 50),
@@ -66,21 +67,26 @@ def _std_summary(covariance: np.ndarray) -> dict | None:
     }
 
 
+def _suspects(result: ReplayResult) -> np.ndarray:
+    """Per sample the suspect cable, 1-4, or 0 (none named, or not judged)."""
+    return np.zeros(len(result), dtype=np.int8) if result.suspect_cable is None else result.suspect_cable
+
+
 def _percentile(seconds: np.ndarray, q: float) -> float | None:
     return float(np.percentile(seconds, q) * 1e6) if len(seconds) else None
 
 
 def write_summary(path: Path, report: dict) -> Path:
-    path.write_text(json.dumps(report, indent=2, sort_keys=True))
+    path.write_text(to_json(report))
     return path
 
 
 def write_parquet(path: Path, result: ReplayResult) -> Path:
     """One row per sample: time, q, network and cascade poses, verdict, residual, iterations,
-    solve time, start used, the acceptance test's T, the policy stage, the pose covariance
-    (`cov_xx` ... `cov_phiphi`, SI units; NaN unless converged), and reference and baseline
-    where present."""
-    columns: dict[str, np.ndarray] = {"time_ns": result.time_ns}
+    solve time, start used, the acceptance test's T, the policy stage, the suspect cable (1-4,
+    null where none was named), the pose covariance (`cov_xx` ... `cov_phiphi`, SI units; NaN
+    unless converged), and reference and baseline where present."""
+    columns: dict[str, np.ndarray | pa.Array] = {"time_ns": result.time_ns}
     columns |= {name: result.q[:, k] for k, name in enumerate(INPUTS)}
     estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference, "baseline": result.baseline}
     for label, poses in estimates.items():
@@ -94,6 +100,7 @@ def write_parquet(path: Path, result: ReplayResult) -> Path:
         "start": np.where(result.start == 1, "warm", "network").astype(object),
         "statistic": result.statistic,
         "stage": np.array([STAGES[s] for s in result.stage], dtype=object),
+        "suspect_cable": pa.array(_suspects(result), type=pa.int8(), mask=_suspects(result) == 0),
     }
     columns |= {f"cov_{a}{b}": result.covariance[:, i, j] for (i, a), (j, b) in COVARIANCE_ENTRIES}
     pq.write_table(pa.table(columns), path, compression="zstd")

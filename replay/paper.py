@@ -5,11 +5,11 @@ validation split — comparing random-start Newton-Raphson, the network alone an
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from cablesquad.jsonfile import to_json
 from kinematics.accuracy import AXES, UNITS, axis_errors
 from kinematics.cascade import CascadeEstimator
 from kinematics.fk import Verdict
@@ -87,7 +87,7 @@ def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arra
     }
     tables = {name: r["methods"] for name, r in results.items()}
     record = {"model": estimator.network.version, "seed": seed, "results": tables}
-    (folder / "results.json").write_text(json.dumps(record, indent=2, sort_keys=True))
+    (folder / "results.json").write_text(to_json(record))
     (folder / "report.md").write_text(_report(estimator, tables))
     return {"report": folder / "report.md", "results": folder / "results.json", **paths}
 

@@ -16,7 +16,8 @@ class ReplayResult:
     untrusted pose is never replaced. `statistic` is the acceptance test's T, `stage` how far the
     refinement policy went (kinematics.policy FIRST .. GLOBAL).
     `reference` is None for a log without a reference tracker. `baseline` (random-start
-    Newton-Raphson) is None unless it was asked for.
+    Newton-Raphson) is None unless it was asked for. `suspect_cable` is 1-4 where a sample that
+    failed the test named the cable whose reading explains it, 0 elsewhere (None: not judged).
     """
 
     name: str
@@ -35,6 +36,7 @@ class ReplayResult:
     reference: np.ndarray | None = None
     baseline: np.ndarray | None = None
     baseline_verdict: np.ndarray | None = None
+    suspect_cable: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.time_ns)

@@ -33,6 +33,8 @@ def open_log(path: Path, robot: Robot) -> tuple[LogStreams, list[str]]:
     """Read a log (a damaged one as far as it is intact, with a warning) recorded with `robot`."""
     try:
         streams, notes = read_log_noting_damage(path)
+    except UserError as exc:
+        raise ReplayError(str(exc)) from None
     except (OSError, ValueError) as exc:
         raise ReplayError(f"{path}: cannot read the log ({exc})") from None
     logged = streams.run.get("robot_config_hash")
@@ -104,7 +106,18 @@ def replay_log(
         _, first = np.unique(streams.reference_times, return_index=True)
         reference = streams.reference_poses[first]
     return LogReplay(
-        estimate(path.stem, times, q, estimator, reference, warm_start=warm_start, baseline=baseline, seed=seed, spread=spread),
+        estimate(
+            path.stem,
+            times,
+            q,
+            estimator,
+            reference,
+            warm_start=warm_start,
+            baseline=baseline,
+            seed=seed,
+            spread=spread,
+            time_series=True,
+        ),
         streams,
         notes,
     )
@@ -121,11 +134,15 @@ def estimate(
     baseline: bool,
     seed: int = 0,
     spread: np.ndarray | None = None,
+    time_series: bool = False,
 ) -> ReplayResult:
     """Network alone (every sample, even where the cascade warm-started), streaming cascade and
     optionally the baseline, the latter two judged by the estimator's acceptance, on samples q
-    (N, 10); `spread` (N, 10) is the inputs' uncertainty from time alignment."""
-    cascade = estimator.stream(q, warm_start=warm_start, spread=spread)
+    (N, 10); `spread` (N, 10) is the inputs' uncertainty from time alignment. With `time_series`
+    (`times` in ns, a log's), a sample that fails the test is judged for its suspect cable against
+    the last accepted one; dataset rows are no time series."""
+    times_s = (np.asarray(times, dtype=np.int64) - times[0]) * 1e-9 if time_series and len(times) else None
+    cascade = estimator.stream(q, warm_start=warm_start, spread=spread, times_s=times_s)
     network = estimator.network.predict(q)
     base = None
     if baseline:
@@ -149,4 +166,5 @@ def estimate(
         reference,
         None if base is None else base.poses,
         None if base is None else base.verdict,
+        cascade.suspect_cable,
     )

@@ -28,6 +28,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
 
+from cablesquad.atomic import write_file
 from kinematics.accuracy import AXES, UNITS
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
@@ -49,10 +50,12 @@ _served: list[subprocess.Popen] = []
 
 
 def write_recording(path: Path, robot: Robot, result: ReplayResult, *, application_id: str = "cablesquad-replay") -> Path:
-    """Write `result` as an `.rrd` recording with its blueprint; returns `path`."""
+    """Write `result` as an `.rrd` recording with its blueprint; returns `path`. The recording is made in memory and
+    written atomically by us, so a full disk is an OSError and never a recording cut short (Rerun's file sink writes
+    from a thread of its own)."""
     path = Path(path)
     rec = rr.RecordingStream(application_id)
-    rec.save(path)
+    stream = rr.binary_stream(recording=rec)
     try:
         rec.send_recording_name(result.name)
         rec.send_blueprint(blueprint(result.reference is not None))
@@ -61,10 +64,10 @@ def write_recording(path: Path, robot: Robot, result: ReplayResult, *, applicati
         _log_series(rec, result, indexes)
         if result.reference is None:
             rec.log("note", rr.TextDocument(NO_REFERENCE_NOTE), static=True, strict=True)
-        rec.flush()
+        data = stream.read(flush=True)
     finally:
         rec.disconnect()
-    return path
+    return write_file(path, data or b"")
 
 
 def blueprint(has_reference: bool) -> rrb.Blueprint:

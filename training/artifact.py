@@ -4,12 +4,13 @@ weights, a `.pth` state dict and a model card that records hashes of both."""
 from __future__ import annotations
 
 import datetime
-import json
+import io
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import save
 
+from cablesquad.jsonfile import to_json
 from cablesquad.version import software_version
 from kinematics.artifact import CARD, FORMAT, WEIGHTS
 from kinematics.names import INPUTS, POSE
@@ -25,8 +26,8 @@ def write_artifact(folder: Path, net: PoseNet, card: dict) -> dict:
     first 12 hex digits of the weights' sha256. `card` supplies everything but format, version,
     architecture, normalisation, files and times."""
     state = net.export_state()
-    save_file(state, folder / WEIGHTS, metadata={"format": FORMAT})
-    torch.save(state, folder / STATE_DICT)
+    (folder / WEIGHTS).write_bytes(save(state, metadata={"format": FORMAT}))
+    (folder / STATE_DICT).write_bytes(_state_dict_bytes(state))
     hashes = {name: file_sha256(folder / name) for name in (WEIGHTS, STATE_DICT)}
     version = hashes[WEIGHTS][:12]
     architecture = {
@@ -49,6 +50,14 @@ def write_artifact(folder: Path, net: PoseNet, card: dict) -> dict:
     return full
 
 
+def _state_dict_bytes(state: dict[str, torch.Tensor]) -> bytes:
+    """The `.pth` file's bytes, made in memory so that a full disk is an OSError of our own write (torch's file writer
+    reports it only as an internal assertion)."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return buffer.getvalue()
+
+
 def write_card(folder: Path, card: dict) -> None:
     """Write the model card of the artifact being staged in `folder` (a registry's staging folder)."""
-    (folder / CARD).write_text(json.dumps(card, indent=2, sort_keys=True))
+    (folder / CARD).write_text(to_json(card))

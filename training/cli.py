@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -10,19 +11,23 @@ from rich.console import Console
 from rich.table import Column, Table
 
 from cablesquad import paths
+from cablesquad.atomic import require_writable, writing_to
 from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, robot_file_option, wide_console
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, UNITS, evaluate_estimator
 from kinematics.artifact import ArtifactError, card_field
 from kinematics.cascade import CascadeEstimator
+from kinematics.names import INPUTS, POSE
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from pipeline.arrays import split_for_robot, text_arrays
 from pipeline.store import Store
-from training.config import load_train_config
+from training.config import TrainConfig, load_train_config
 from training.registry import WritableRegistry
 
 console = wide_console(stderr=True)
+PROMOTE_WAIT_S = 10.0  # a promotion waits this long for a fit or another promotion to finish; a retraining takes longer
+ARTIFACT_OVERHEAD_BYTES = 256 * 1024  # card, file headers, the staging folder
 
 registry_option = home_folder_option("--registry", "registry_dir", paths.models_dir, "Model registry folder.")
 store_option = home_folder_option("--store", "store_dir", paths.datasets_dir, "Dataset store folder.")
@@ -79,23 +84,25 @@ def fit(
     registry_dir,
 ) -> None:
     """Train the pose network on DATASET, export the artifact, register it and print its version."""
-    from training.fit import fit as run_fit  # torch and Lightning load for the commands that train only
-
     config = load_train_config(config_path).with_trainer(
         max_epochs=max_epochs, max_minutes=max_minutes, devices=devices, num_nodes=num_nodes, strategy=strategy, logger=logger
     )
     registry = WritableRegistry(registry_dir)
     start = registry.resolve(fine_tune) if fine_tune else None
-    result = run_fit(
-        config,
-        Robot.from_yaml(robot_path),
-        store_dir,
-        dataset,
-        registry,
-        log_dir=log_dir,
-        progress=not no_progress,
-        init_from=start,
-    )
+    _require_writable(config, registry.root, log_dir)
+    from training.fit import fit as run_fit  # torch and Lightning load for the commands that train only, once the config is read
+
+    with writing_to(log_dir):
+        result = run_fit(
+            config,
+            Robot.from_yaml(robot_path),
+            store_dir,
+            dataset,
+            registry,
+            log_dir=log_dir,
+            progress=not no_progress,
+            init_from=start,
+        )
     if result is None:
         return
     if promote:
@@ -105,6 +112,15 @@ def fit(
     state = "registered" if result.new else "already registered (identical weights)"
     console.print(f"{state}: {result.folder}" + (" [bold](champion)[/bold]" if promote else ""))
     click.echo(result.version)
+
+
+def _require_writable(config: TrainConfig, registry: Path, log_dir: Path) -> None:
+    """Refuse before training a registry (or a log folder) that cannot take the artifact: read-only, or too full."""
+    widths = [len(INPUTS), *config.model.hidden, len(POSE)]
+    parameters = sum((a + 1) * b for a, b in itertools.pairwise(widths)) + 2 * (len(INPUTS) + len(POSE))
+    require_writable(registry, 2 * 4 * parameters + ARTIFACT_OVERHEAD_BYTES)  # float32 in safetensors and in .pth, a card
+    if config.trainer.logger != "none":
+        require_writable(log_dir)
 
 
 @main.command("list")
@@ -163,12 +179,14 @@ def show(version, as_json, registry_dir) -> None:
 @registry_option
 @reported
 def promote(version, registry_dir) -> None:
-    """Make VERSION the champion (the alias moves atomically)."""
+    """Make VERSION the champion (the alias moves atomically). Refused, with nothing changed, when the champion moved
+    between this command reading it and taking the registry's lock (another promotion won), or when the registry is busy."""
     registry = WritableRegistry(registry_dir)
     PoseNetwork(registry.resolve(version))
-    with registry.locked(wait=False):
-        chosen = registry.set_alias("champion", version)
-    console.print(f"champion is now {chosen}")
+    before = registry.aliases().get("champion")
+    with registry.locked(timeout_s=PROMOTE_WAIT_S):
+        chosen = registry.move_alias("champion", version, expected=before)
+    console.print(f"champion is now {chosen} (was {before or 'unset'})")
 
 
 @main.command()
@@ -212,18 +230,24 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
 )
 @logs_option
 @click.option("--progress/--no-progress", default=False, show_default=True, help="Progress bar (off for schedulers).")
+@click.option("--strict", is_flag=True, help="Refuse a new log that cannot be used, or a damaged one, instead of skipping it.")
 @store_option
 @registry_option
 @reported
-def retrain(config_path, log_dir, progress, store_dir, registry_dir) -> None:
+def retrain(config_path, log_dir, progress, strict, store_dir, registry_dir) -> None:
     """The scheduled job: new field logs -> new dataset -> challenger -> gates -> promotion.
 
     Exits 0 with one line when there is nothing new, 0 after a run (promoted or not; the
-    report says which), 1 on an error or while another run holds the registry."""
+    report says which), 1 on an error or while another run holds the registry. A new log
+    that cannot be used is skipped with a warning line (named in the report), or with
+    --strict refused (exit 1, nothing built)."""
     from training.retrain import load_retrain_config  # torch and Lightning, as in `fit`
     from training.retrain import retrain as run_retrain
 
-    outcome = run_retrain(load_retrain_config(config_path), store_dir, registry_dir, progress=progress, log_dir=log_dir)
+    config = load_retrain_config(config_path)
+    outcome = run_retrain(config, store_dir, registry_dir, progress=progress, log_dir=log_dir, strict=strict)
+    for path, reason in outcome.skipped.items():
+        click.echo(f"warning: skipped {path}: {reason}", err=True)
     click.echo(outcome.message)
     for path in outcome.paths:
         click.echo(f"report: {path}")
@@ -239,9 +263,8 @@ def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
     )
     order = {name: k for k, name in enumerate(SPLITS)}
     for split, m in sorted(metrics.items(), key=lambda item: order.get(item[0], 3)):
-        axes = [
-            f"{m['axes'][a]['error_mean']:+.3g} / {m['axes'][a]['error_std']:.3g} / {m['axes'][a]['error_max']:.3g}" for a in AXES
-        ]
+        specs = (("error_mean", "+.3g"), ("error_std", ".3g"), ("error_max", ".3g"))
+        axes = [" / ".join(_number(m["axes"][a][k], spec) for k, spec in specs) for a in AXES]
         cascade = "-" if m.get("cascade_convergence") is None else f"{m['cascade_convergence']:.2%}"
         scores = (_number(m["smae"], ".4f"), _number(m["smse"], ".5f"), _number(m["r2"], ".6f"))
         table.add_row(split, f"{m['samples']:,}", *scores, *axes, cascade)

@@ -5,14 +5,14 @@ report either way. The registry lock is held throughout; the champion alias move
 from __future__ import annotations
 
 import datetime
-import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow.compute as pc
 
 from cablesquad.atomic import write_file
 from cablesquad.errors import UserError
+from cablesquad.jsonfile import to_json
 from cablesquad.paths import logs_dir
 from kinematics import yamlconfig as cfg
 from kinematics.accuracy import evaluate_estimator
@@ -22,6 +22,7 @@ from kinematics.robot import Robot
 from kinematics.yamlconfig import load_yaml
 from pipeline.arrays import Arrays, load_split, table_arrays
 from pipeline.recipe import load_recipe
+from pipeline.sources import found_log_samples, readable_sha256
 from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
 from training.config import load_train_config
@@ -60,10 +61,14 @@ class Outcome:
     message: str
     report: dict | None = None
     paths: tuple[Path, ...] = ()
+    skipped: dict[str, str] = field(default_factory=dict)  # new log: why it cannot be used
 
 
-def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progress: bool = True, log_dir: Path) -> Outcome:
-    """One scheduled run; refuses at once (RegistryBusy) while another run holds the registry."""
+def retrain(
+    config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progress: bool = True, log_dir: Path, strict: bool = False
+) -> Outcome:
+    """One scheduled run; refuses at once (RegistryBusy) while another run holds the registry. A new log that
+    cannot be used is skipped and named in the outcome and the report, or with `strict` refused before anything is built."""
     registry, store = WritableRegistry(registry_dir), Store(store_dir)
     with registry.locked(wait=False):
         champion = registry.aliases().get("champion")
@@ -72,11 +77,16 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
         if config.logs is not None and not folder.is_dir():
             raise UserError(f"log folder {folder} does not exist")
         logs = sorted(folder.glob("**/*.mcap"))
-        fresh = [p for p in logs if file_sha256(p) not in known]
+        fresh = [p for p in logs if readable_sha256(p) not in known]
         if not fresh:
             return Outcome(f"nothing new: {len(logs)} logs in {folder}, all in the champion's dataset")
+        recipe = load_recipe(config.recipe)
+        skipped = _unusable(fresh, recipe.robot(), strict)
+        fresh = [p for p in fresh if str(p) not in skipped]
+        if not fresh:
+            return Outcome(f"nothing new usable: {len(skipped)} new logs in {folder}, all skipped", skipped=skipped)
         robot = Robot.from_yaml(config.robot)
-        dataset, _ = store.build(load_recipe(config.recipe), BuildOptions(logs=tuple(logs)))
+        dataset, _ = store.build(recipe, BuildOptions(logs=tuple(logs), found_logs=frozenset(logs), strict=strict))
         benchmark, _ = store.build(load_recipe(config.benchmark_recipe), BuildOptions())
         start = registry.resolve(champion) if champion and config.start == "fine-tune" else None
         trained = train(
@@ -103,6 +113,7 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
                 "dataset": dataset["id"],
                 "benchmark": {"dataset": benchmark["id"], "split": config.benchmark_split},
                 "new_logs": [str(p) for p in fresh],
+                "skipped_logs": skipped,
                 "start": config.start if start else "scratch",
             }
         )
@@ -110,7 +121,15 @@ def retrain(config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progr
             registry.set_alias("champion", report["challenger"])
         paths = _write_report(registry.root / REPORTS, report)
     verdict = "promoted" if report["promoted"] else "not promoted"
-    return Outcome(f"challenger {report['challenger']} {verdict} ({len(fresh)} new logs)", report, paths)
+    also = f", {len(skipped)} skipped" if skipped else ""
+    return Outcome(f"challenger {report['challenger']} {verdict} ({len(fresh)} new logs{also})", report, paths, skipped)
+
+
+def _unusable(fresh: list[Path], robot: Robot, strict: bool) -> dict[str, str]:
+    """Why each new log that gives no sample cannot be used (not a log, foreign, of another robot, no reference pose),
+    found before anything is built; `strict` refuses the first one (and a damaged log) instead."""
+    lineage = [found_log_samples(p, robot, BuildOptions.max_gap_s, strict).lineage for p in fresh]
+    return {entry["path"]: entry["skipped"] for entry in lineage if "skipped" in entry}
 
 
 def _champion_inputs(registry: WritableRegistry, store: Store, champion: str | None) -> set[str]:
@@ -162,6 +181,10 @@ def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path
     return {"evaluation": results, "gates": gates, "promoted": all(g["passed"] for g in gates.values())}
 
 
+def _number(value: float | None, spec: str) -> str:
+    return "undefined" if value is None else format(value, spec)
+
+
 def _now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
@@ -169,7 +192,7 @@ def _now() -> str:
 def _write_report(folder: Path, report: dict) -> tuple[Path, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"retrain-{report['created'].replace(':', '')}-{report['challenger']}"
-    write_file(stem.with_suffix(".json"), json.dumps(report, indent=2, sort_keys=True))
+    write_file(stem.with_suffix(".json"), to_json(report))
     write_file(stem.with_suffix(".md"), _markdown(report))
     return stem.with_suffix(".md"), stem.with_suffix(".json")
 
@@ -185,6 +208,15 @@ def _markdown(report: dict) -> str:
         f"New logs ({len(report['new_logs'])}):",
         *[f"- `{p}`" for p in report["new_logs"]],
         "",
+        *(
+            [
+                f"New logs skipped ({len(report['skipped_logs'])}):",
+                *[f"- `{p}`: {why}" for p, why in report["skipped_logs"].items()],
+                "",
+            ]
+            if report["skipped_logs"]
+            else []
+        ),
         "Network alone: R^2 and max |error| per axis; cascade: convergence rate. R^2 is undefined where a pose "
         "axis does not vary (a field run at constant phi); the errors are what count there.",
         "",
@@ -194,8 +226,8 @@ def _markdown(report: dict) -> str:
     for name, models in report["evaluation"].items():
         for model, m in models.items():
             if m is not None:
-                axes = " | ".join(f"{m['axes'][a]['error_max']:.3g}" for a in ("x", "y", "phi"))
-                r2 = "undefined" if m["r2"] is None else f"{m['r2']:.6f}"
+                axes = " | ".join(_number(m["axes"][a]["error_max"], ".3g") for a in ("x", "y", "phi"))
+                r2 = _number(m["r2"], ".6f")
                 lines.append(f"| {name} | {model} | {m['samples']:,} | {r2} | {axes} | {m['cascade_convergence']:.2%} |")
     lines += ["", "| gate | passed | value |", "| --- | --- | --- |"]
     lines += [f"| {name} | {'yes' if g['passed'] else 'NO'} | {g['value']} |" for name, g in report["gates"].items()]

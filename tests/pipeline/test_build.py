@@ -118,7 +118,7 @@ def test_bad_inputs_are_refused_and_leave_no_partial_version(tmp_path, field_log
     recipe = load_recipe(write_recipe(tmp_path))
     nan_rows = tmp_path / "nan.txt"
     nan_rows.write_text("1 2 3 4 5 6 7 8 9 10 11 12 13\n1 2 3 nan 5 6 7 8 9 10 11 12 13\n")
-    with pytest.raises(SourceError, match="row 2 holds a non-finite value"):
+    with pytest.raises(SourceError, match=r"line 2, column 4 \(l4\): nan is not a finite number"):
         store.build(recipe, BuildOptions(paper_files=(nan_rows,)))
     assert [p.name for p in (tmp_path / "s").iterdir()] == [".cablesquad-store"]
     other = tmp_path / "other-robot.yaml"

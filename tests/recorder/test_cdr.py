@@ -18,7 +18,7 @@ header = st.fixed_dictionaries({"stamp": stamp, "frame_id": text})
 number = st.floats(allow_nan=False)
 MESSAGES = {
     "cablesquad_msgs/msg/RawFrame": st.fixed_dictionaries(
-        {"receive_stamp": stamp, "transport": text, "reason": text, "data": st.binary(max_size=80)}
+        {"receive_stamp": stamp, "transport": text, "sender": text, "reason": text, "data": st.binary(max_size=80)}
     ),
     "sensor_msgs/msg/JointState": st.fixed_dictionaries(
         {

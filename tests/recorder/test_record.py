@@ -177,7 +177,7 @@ def test_a_damaged_log_is_read_with_a_warning(tmp_path, robot):
     bad = subprocess.run(
         [str(BIN / "recorder"), "recover", str(PAPER_YAML), "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True
     )
-    assert bad.returncode == 1 and "no readable MCAP records" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 1 and "is not an MCAP log" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_user_mistakes_get_clear_errors(tmp_path):

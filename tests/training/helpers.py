@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -40,3 +41,18 @@ def write_train_config(folder: Path, name: str = "small", **changes) -> Path:
 def training(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     """The `training` console command in a subprocess."""
     return subprocess.run([str(BIN / "training"), *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+def add_quick_version(registry: Path, seed: int) -> str:
+    """A real network trained in a second (testkit.quick_model) written into `registry` under its version, without
+    the training package: for tests that need versions to move aliases between."""
+    from kinematics.robot import Robot
+    from testkit import quick_model
+    from tests.conftest import PAPER_YAML
+
+    robot = Robot.from_yaml(PAPER_YAML)
+    state = quick_model.train(robot, hidden=(16,), samples=2000, steps=200, batch=256, seed=seed)
+    folder = quick_model.write_artifact(registry / f"new-{seed}", state, "tanh", robot)
+    version = json.loads((folder / "card.json").read_text())["version"]
+    folder.rename(registry / version)
+    return version

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
+import subprocess
+import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -15,7 +20,8 @@ from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import as_format_1, write_recipe
-from tests.training.helpers import training, write_train_config
+from tests.training.helpers import BIN, add_quick_version, training, write_train_config
+from training.registry import LOCK, WritableRegistry
 
 
 def _registry_copy(trained, tmp_path):
@@ -36,6 +42,50 @@ def test_list_show_and_promote(trained, tmp_path):
     assert json.loads(shown.stdout)["version"] == version
     assert "champion" in training("list", "--registry", registry).stdout
     assert not list(registry.glob(".aliases.json.*"))
+
+
+def test_two_promotions_at_once_claim_only_what_happened(tmp_path):
+    """Five rounds of two real `training promote` of different versions, both past reading the champion before either
+    may take the lock: one succeeds naming the champion it replaced, the other is refused, and the registry agrees."""
+    registry = WritableRegistry(tmp_path / "models")
+    versions = [add_quick_version(registry.root, seed) for seed in (0, 1, 2)]
+    (registry.root / "aliases.json").write_text(json.dumps({"champion": versions[0]}))
+    champion = versions[0]
+    for _ in range(5):
+        with registry.locked():
+            started = [_promote(v, registry.root) for v in versions if v != champion]
+            _wait_until_waiting_for_the_lock(started, registry.root / LOCK)
+        claims, refusals = [], []
+        for process in started:
+            err = process.communicate(timeout=120)[1]
+            assert "Traceback" not in err
+            claim = re.search(r"champion is now (\w+) \(was (\w+)\)", err)
+            (claims if process.returncode == 0 and claim else refusals).append((claim[2], claim[1]) if claim else err)
+        assert len(claims) == 1 and claims[0][0] == champion, claims
+        assert len(refusals) == 1 and "champion changed meanwhile" in refusals[0], refusals
+        champion = claims[0][1]
+        assert json.loads((registry.root / "aliases.json").read_text()) == {"champion": champion}
+
+
+def _promote(version: str, registry: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [str(BIN / "training"), "promote", version, "--registry", str(registry)], stderr=subprocess.PIPE, text=True
+    )
+
+
+def _wait_until_waiting_for_the_lock(processes: list[subprocess.Popen], lock: Path) -> None:
+    """Until each process holds `lock` open (it opens it after reading the champion) or has exited."""
+    deadline = time.monotonic() + 120
+    while not all(process.poll() is not None or _has_open(process.pid, lock) for process in processes):
+        assert time.monotonic() < deadline, "the promotions never reached the registry's lock"
+        time.sleep(0.02)
+
+
+def _has_open(pid: int, path: Path) -> bool:
+    try:
+        return any(os.readlink(fd) == str(path) for fd in Path(f"/proc/{pid}/fd").iterdir())
+    except FileNotFoundError:  # the process (or one of its descriptors) went away meanwhile
+        return False
 
 
 def test_unknown_version_is_refused_with_what_exists(trained):

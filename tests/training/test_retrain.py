@@ -13,6 +13,7 @@ import yaml
 
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import record_run, write_recipe
+from tests.pipeline.test_sources_hostile import foreign_mcap
 from tests.training.helpers import BIN, training, write_train_config
 from training.registry import WritableRegistry
 
@@ -81,10 +82,14 @@ def test_retraining_lifecycle(job):
     assert again.returncode == 0 and again.stdout.startswith("nothing new: 1 logs")
 
     record_run(job / "field" / "day2", "zigzag", 2.0, 12)
+    foreign = foreign_mcap(job / "field" / "day2" / "foreign.mcap")
     second = _retrain(job)
     assert second.returncode == 0, second.stderr
+    assert f"warning: skipped {foreign}: " in second.stderr and "1 skipped)" in second.stdout
     reports = sorted((job / "models" / "reports").glob("*.json"))
     report = json.loads(reports[-1].read_text())
+    assert list(report["skipped_logs"]) == [str(foreign)] and "no run metadata" in report["skipped_logs"][str(foreign)]
+    assert len(report["new_logs"]) == 1 and f"`{foreign}`: " in reports[-1].with_suffix(".md").read_text()
     assert report["start"] == "fine-tune" and report["champion_before"] == aliases["champion"]
     assert report["evaluation"]["benchmark"]["champion"]["samples"] == report["evaluation"]["benchmark"]["challenger"]["samples"]
     assert set(report["gates"]) == {"no_nans", "cascade_convergence_100", "r2_not_worse"}
@@ -92,6 +97,24 @@ def test_retraining_lifecycle(job):
     versions, after = _state(job)
     assert len(versions) == 2
     assert after["champion"] == (report["challenger"] if report["promoted"] else aliases["champion"])
+
+
+def test_a_folder_of_unusable_logs_is_skipped_with_a_warning_each_or_refused_when_strict(job, tmp_path):
+    config = yaml.safe_load((job / "nightly.yaml").read_text())
+    config.update(logs=str(tmp_path / "bad"), recipe=str(job / config["recipe"]), train=str(job / config["train"]))
+    config["benchmark"]["recipe"] = str(job / config["benchmark"]["recipe"])
+    (tmp_path / "nightly.yaml").write_text(yaml.safe_dump(config))
+    (tmp_path / "bad").mkdir()
+    bad = [foreign_mcap(tmp_path / "bad" / "a-foreign.mcap"), tmp_path / "bad" / "b-short.mcap"]
+    bad[1].write_bytes(b"\x89MCAP0\r\n")
+    command = ["retrain", "--config", tmp_path / "nightly.yaml", "--store", tmp_path / "store", "--registry", tmp_path / "models"]
+    skipped = training(*command, "--logs", tmp_path / "lightning")
+    assert skipped.returncode == 0, skipped.stderr
+    assert skipped.stdout.strip() == f"nothing new usable: 2 new logs in {tmp_path / 'bad'}, all skipped"
+    assert [": ".join(line.split(": ")[:2]) for line in skipped.stderr.splitlines()] == [f"warning: skipped {p}" for p in bad]
+    refused = training(*command, "--logs", tmp_path / "lightning", "--strict")
+    assert refused.returncode == 1 and refused.stderr.startswith(f"Error: {bad[0]}: ") and len(refused.stderr.splitlines()) == 1
+    assert not (tmp_path / "store").exists() and not list((tmp_path / "models").glob("*/card.json"))
 
 
 def test_a_second_run_refuses_while_one_holds_the_registry(job):
