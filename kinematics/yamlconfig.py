@@ -8,6 +8,7 @@ values out of bounds are refused the same way in every config of the project.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping, Sequence, Set
 from dataclasses import MISSING, Field, field, fields
@@ -33,20 +34,122 @@ class ConfigError(UserError):
         super().__init__(f"{source}: {key or '<top level>'}: {message}")
 
 
+# Bounds on what a config file may hold, checked while it is parsed, before any value is built:
+# the largest shipped config is 1.5 kB, and reading 64 KiB of the worst kind (ten thousand list
+# items) takes 0.5 s with libyaml's parser, 3 s with PyYAML's own.
+MAX_FILE_BYTES = 64 * 1024
+MAX_DEPTH = 16  # nested mappings and lists; the deepest config key nests 4
+MAX_SCALAR_CHARS = 4096  # PATH_MAX: the longest value (a path) a config has reason to hold
+MAX_NAME_CHARS = 200  # a `name`: a label in reports and plots
+
+
 def load_yaml(path: str | Path) -> Section:
-    """Read a YAML file whose top level is a mapping."""
+    """Read a YAML file whose top level is a mapping, within the bounds above: no aliases, no
+    duplicate keys, no deep nesting, no huge values."""
     import yaml
 
     path = Path(path)
+    text = _read_text(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        loader = _strict_loader()(text, str(path))
+        try:
+            data = loader.get_single_data()
+        finally:
+            loader.dispose()
+    except yaml.YAMLError as exc:
+        raise ConfigError(str(path), "", _yaml_problem(exc)) from None
+    return Section(data, str(path))
+
+
+def _yaml_problem(exc: Exception) -> str:
+    """PyYAML's error on one line: where, then what (its own text spans several lines)."""
+    mark = getattr(exc, "problem_mark", None)
+    words = [getattr(exc, "context", None), getattr(exc, "problem", None)]
+    what = ", ".join(w for w in words if w) or " ".join(str(exc).split())
+    return f"{f'line {mark.line + 1}, column {mark.column + 1}: ' if mark else ''}not valid YAML: {what}"
+
+
+def _read_text(path: Path) -> str:
+    """The file as UTF-8 text, refused past MAX_FILE_BYTES without reading further."""
+    try:
+        with path.open("rb") as stream:
+            raw = stream.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise ConfigError(str(path), "", f"cannot read file ({exc.strerror})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(str(path), "", f"file larger than {MAX_FILE_BYTES:,} bytes; a config is a few kB")
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(str(path), "", f"not valid YAML: {exc}") from None
-    return Section(data, str(path))
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start:,} is {raw[exc.start]:#04x})") from None
+
+
+@functools.cache
+def _strict_loader() -> type:
+    """A SafeLoader that refuses, while composing, what would make building the values explode
+    or lose data: aliases (an alias bomb composes cheaply but walks exponentially), merge keys,
+    nesting past MAX_DEPTH, scalars past MAX_SCALAR_CHARS and duplicate keys (last would win)."""
+    import yaml
+    from yaml.composer import Composer
+
+    base = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser where installed: 6 times faster
+
+    class StrictLoader(Composer, base):  # type: ignore[misc,valid-type]
+        """Composes in Python (the checks below) from the events of `base`'s parser."""
+
+        def __init__(self, text: str, source: str) -> None:
+            base.__init__(self, text)
+            Composer.__init__(self)
+            self.source = source
+            self.where: list[str] = []
+
+        def refuse(self, mark: Any, message: str, below: str = "") -> ConfigError:
+            """An error at the node being composed (or its key `below`), with the line."""
+            key = "".join([*self.where, below]).lstrip(".")
+            return ConfigError(self.source, key, f"line {mark.line + 1}: {message}")
+
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            self.where.append(_step(index))
+            try:
+                event = self.peek_event()
+                if isinstance(event, yaml.AliasEvent):
+                    raise self.refuse(event.start_mark, f"alias *{event.anchor} refused; write the value out")
+                if len(self.where) > MAX_DEPTH:
+                    raise self.refuse(event.start_mark, f"nested deeper than {MAX_DEPTH} levels")
+                if isinstance(event, yaml.ScalarEvent) and len(event.value) > MAX_SCALAR_CHARS:
+                    raise self.refuse(
+                        event.start_mark, f"a value of {len(event.value):,} characters, at most {MAX_SCALAR_CHARS:,}"
+                    )
+                node = super().compose_node(parent, index)
+                if isinstance(node, yaml.MappingNode):
+                    self.check_keys(node)
+                return node
+            finally:
+                self.where.pop()
+
+        def check_keys(self, node: Any) -> None:
+            """Refuse merge keys, keys that are not plain values, and a key given twice."""
+            first: dict[tuple[str, str], int] = {}
+            for key, _ in node.value:
+                if key.tag == "tag:yaml.org,2002:merge":
+                    raise self.refuse(key.start_mark, "merge key << refused; write the values out")
+                if not isinstance(key, yaml.ScalarNode):
+                    raise self.refuse(key.start_mark, "a key must be a plain value, not a list or mapping")
+                if (key.tag, key.value) in first:
+                    line = first[key.tag, key.value]
+                    raise self.refuse(key.start_mark, f"duplicate key (first given on line {line})", _step(key))
+                first[key.tag, key.value] = key.start_mark.line + 1
+
+    return StrictLoader
+
+
+def _step(index: Any) -> str:
+    """The part of the dotted key that a node adds below its parent, from the composer's `index`:
+    `.key` for a mapping's value (its key node), `[i]` for a list's item, nothing for the root or a key."""
+    if isinstance(index, int):
+        return f"[{index}]"
+    key = getattr(index, "value", None)
+    return f".{key}" if isinstance(key, str) else ""
 
 
 def _describe(value: Any) -> str:
@@ -95,10 +198,13 @@ class Section:
     def section(self, key: str) -> Section:
         return Section(self._value(key), self.source, self._key(key))
 
-    def string(self, key: str) -> str:
+    def string(self, key: str, *, longest: int | None = None) -> str:
+        """A non-empty string, of at most `longest` characters where given."""
         value = self._value(key)
         if not isinstance(value, str) or not value.strip():
             raise self.error(key, f"expected a non-empty string, got {_describe(value)}")
+        if longest is not None and len(value) > longest:
+            raise self.error(key, f"expected at most {longest} characters, got {len(value):,}")
         return value
 
     def choice(self, key: str, allowed: tuple[str, ...]) -> str:
@@ -120,7 +226,7 @@ class Section:
 
     def number(self, key: str, *, positive: bool = False, nonzero: bool = False) -> float:
         value = self._value(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if not _is_number(value) or not math.isfinite(value):
             raise self.error(key, f"expected a finite number, got {_describe(value)}")
         if positive and value <= 0:
             raise self.error(key, f"expected a positive number, got {value}")
@@ -134,9 +240,12 @@ class Section:
         expected = f"{' x '.join(map(str, shape))} finite numbers"
         if not _is_numeric_nest(value):
             raise self.error(key, f"expected {expected}, got {_describe(value)}")
+        found = _regular_shape(value)
+        if found is None:
+            raise self.error(key, f"expected {expected} (shape {shape}), got a ragged list {_describe(value)}")
+        if found != shape:
+            raise self.error(key, f"expected {expected} (shape {shape}), got shape {found}")
         out = np.asarray(value, dtype=float)
-        if out.shape != shape:
-            raise self.error(key, f"expected {expected} (shape {shape}), got shape {out.shape}")
         if not np.all(np.isfinite(out)):
             raise self.error(key, f"expected {expected}, got a non-finite value in {_describe(value)}")
         return out
@@ -157,10 +266,30 @@ class Section:
         return list(value)
 
 
+def _is_number(value: Any) -> bool:
+    """An int or float that a float can hold (an integer of 400 digits cannot)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True
+
+
 def _is_numeric_nest(value: Any) -> bool:
     if isinstance(value, list):
         return all(_is_numeric_nest(v) for v in value)
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return _is_number(value)
+
+
+def _regular_shape(value: Any) -> tuple[int, ...] | None:
+    """The shape of a numeric nest whose lists at each depth have one length; None for a ragged one."""
+    if not isinstance(value, list):
+        return ()
+    shapes = {_regular_shape(v) for v in value} or {()}
+    inner = shapes.pop() if len(shapes) == 1 else None
+    return None if inner is None else (len(value), *inner)
 
 
 T = TypeVar("T", bound="DataclassInstance")
@@ -228,9 +357,9 @@ def _spec(get: Callable[[Section, str], Any], key: str | None, default: Any, che
 # (a function of the value that returns what was expected when the value is refused, else None).
 
 
-def string(*, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
-    """A non-empty string."""
-    return _spec(Section.string, key, default, check)
+def string(*, longest: int = MAX_NAME_CHARS, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:
+    """A non-empty string of at most `longest` characters (a name or label; paths use `path`)."""
+    return _spec(lambda section, k: section.string(k, longest=longest), key, default, check)
 
 
 def choice(*allowed: str, key: str | None = None, default: Any = MISSING, check: Check | None = None) -> Any:

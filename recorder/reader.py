@@ -153,6 +153,7 @@ def alignment_spread(streams: LogStreams, times_ns: np.ndarray, timing_s: float)
         t, v = streams.joints[name]
         if len(t) < 2:
             continue
+        v = np.where(np.isfinite(v), v, np.nan)  # an infinite reading counts as missing, like NaN
         seconds = (t - t[0]) * 1e-9
         slope = np.diff(v) / np.maximum(np.diff(seconds), 1e-9)  # of each bracket
         change = np.abs(np.diff(slope)) / np.maximum((seconds[2:] - seconds[:-2]) / 2, 1e-9)  # at each inner reading

@@ -79,6 +79,18 @@ BAD = [
     ("unknown anchor", "stay_cables.alpha.anchors", [2, 5], "stay_cables.alpha.anchors", "anchor numbers"),
     ("unknown stay cable", "stay_cables.gamma", {"base_m": [0, 0], "anchors": [1]}, "stay_cables.gamma", "unknown key"),
     ("nominal outside limits", "nominal.u_m", [0.0, 0.74, 4.0, 0.883], "nominal.u_m", "within configuration_limits"),
+    (
+        "ragged list",
+        "pose_limits.phi_deg",
+        [[1, 2], [3]],
+        "pose_limits.phi_deg",
+        "expected 2 finite numbers (shape (2,)), got a ragged",
+    ),
+    ("long name", "name", "n" * 201, "name", "expected at most 200 characters, got 201"),
+    ("base point far away", "stay_cables.alpha.base_m", [0.0, 12.0], "stay_cables.alpha.base_m", "is 12 m, more than the 10 m"),
+    ("platform too large", "attachments_m", [[-3, -3], [3, -3], [3, 3], [-3, 3]], "attachments_m", "centimetres or millimetres"),
+    ("cables too long", "cable_length_m", [0.0, 80.0], "cable_length_m", "more than 10 times the longest cable the geometry"),
+    ("cables too short", "cable_length_m", [6.0, 8.0], "cable_length_m", "the shortest cable 6 m is no shorter than the longest"),
 ]
 
 
@@ -114,3 +126,49 @@ def test_check_command_reports_hash_or_a_clear_error(tmp_path):
     assert run.returncode == 1
     assert f"{bad}: platform_mass_kg: expected a positive number" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+def scaled(factor: float) -> dict:
+    """The paper config with every length multiplied by `factor`, as if written in other units."""
+    data = paper_data()
+    for cable in data["stay_cables"].values():
+        cable["base_m"] = [v * factor for v in cable["base_m"]]
+    data["attachments_m"] = [[v * factor for v in point] for point in data["attachments_m"]]
+    data["cable_length_m"] = [v * factor for v in data["cable_length_m"]]
+    data["configuration_limits"]["u_m"] = [v * factor for v in data["configuration_limits"]["u_m"]]
+    data["nominal"]["u_m"] = [v * factor for v in data["nominal"]["u_m"]]
+    return data
+
+
+@pytest.mark.parametrize("factor", [100, 1000], ids=["centimetres", "millimetres"])
+def test_a_file_in_centimetres_or_millimetres_is_refused_naming_the_lengths_that_look_wrong(tmp_path, factor):
+    path = write(tmp_path, scaled(factor))
+    with pytest.raises(ConfigError) as info:
+        load_robot_config(path)
+    message = str(info.value)
+    assert message.startswith(
+        f"{path}: stay_cables.alpha.base_m: the base point's distance from the origin is {23 * factor / 100:g} m"
+    )
+    assert "(also too large: stay_cables.beta.base_m, attachments_m, cable_length_m, configuration_limits.u_m)" in message
+    assert message.endswith("lengths are metres: is the file in centimetres or millimetres?")
+
+
+def test_base_points_too_far_apart_for_the_cables_to_reach_are_refused(tmp_path):
+    data = paper_data()
+    data["stay_cables"]["beta"]["base_m"], data["stay_cables"]["alpha"]["base_m"] = [-6.0, 0.0], [6.0, 0.0]
+    path = write(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_robot_config(path)
+    assert str(info.value).startswith(f"{path}: cable_length_m: cables of at most 3 m cannot hold the platform"), str(info.value)
+    assert "the two stay cables stay at least 8.96 m apart, and two cables and the platform span at most 6.19 m" in str(
+        info.value
+    )
+    data["cable_length_m"] = [0.0, 5.0]  # long enough to span the 9.1 m gap with the platform between them
+    assert load_robot_config(write(tmp_path, data)).cable_length_m == (0.0, 5.0)
+
+
+def test_a_larger_robot_in_metres_is_accepted(tmp_path):
+    """Plausibility bounds leave room for a field robot: base points metres apart, a platform of a metre."""
+    data = scaled(10)
+    data["cable_length_m"] = [0.5, 20.0]
+    assert load_robot_config(write(tmp_path, data)).stay_cables["alpha"].base_m == pytest.approx((2.3, 0.0))

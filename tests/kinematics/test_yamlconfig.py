@@ -140,3 +140,64 @@ def test_paths_are_relative_to_the_file_and_named_sections_are_exactly_those():
         cfg.read(Pair, Section({"data": "x", "motors": {"left": motor, "right": motor, "middle": motor}}, SOURCE))
     with pytest.raises(ConfigError, match=r"motors\.right: missing required key"):
         cfg.read(Pair, Section({"data": "x", "motors": {"left": motor}}, SOURCE))
+
+
+def test_ragged_lists_and_integers_too_large_for_a_float_are_refused():
+    assert refusal(shape=[[1, 2], [3]]) == (
+        f"{SOURCE}: shape: expected 2 x 2 finite numbers (shape (2, 2)), got a ragged list [[1, 2], [3]]"
+    )
+    assert refusal(shape=[1, [2, 3]]).endswith("got a ragged list [1, [2, 3]]")
+    assert refusal(gain=10**400).startswith(f"{SOURCE}: gain: expected a finite number, got 1000")
+    assert "shape: expected 2 x 2 finite numbers" in refusal(shape=[[1, 2], [3, 10**400]])
+
+
+def test_a_name_is_at_most_200_characters():
+    assert machine(name="n" * cfg.MAX_NAME_CHARS).name == "n" * cfg.MAX_NAME_CHARS
+    assert refusal(name="n" * 201) == f"{SOURCE}: name: expected at most 200 characters, got 201"
+
+
+def load_text(tmp_path: Path, text: str | bytes) -> str:
+    """What `load_yaml` says about a file holding `text`."""
+    path = tmp_path / "x.yaml"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ConfigError) as refused:
+        cfg.load_yaml(path)
+    message = str(refused.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message, message
+    return message.removeprefix(f"{path}: ")
+
+
+def test_aliases_and_merge_keys_are_refused_with_the_key_and_line(tmp_path):
+    assert load_text(tmp_path, "a: &x [1, 2]\nb:\n  c: *x\n") == "b.c: line 3: alias *x refused; write the value out"
+    assert load_text(tmp_path, "a: [&x 1, 2]\nb: [3, *x]\n") == "b[1]: line 2: alias *x refused; write the value out"
+    assert load_text(tmp_path, "a:\n  <<: {b: 1}\n") == "a: line 2: merge key << refused; write the values out"
+    assert cfg.load_yaml(_write(tmp_path, "a: &x 1\n")).data == {"a": 1}  # an anchor nothing refers to is harmless
+
+
+def test_duplicate_keys_are_refused_at_any_depth(tmp_path):
+    assert load_text(tmp_path, "a: 1\nb: 2\na: 3\n") == "a: line 3: duplicate key (first given on line 1)"
+    assert (
+        load_text(tmp_path, "m:\n  - k: {x: 1, y: 2,\n      x: 3}\n") == "m[0].k.x: line 3: duplicate key (first given on line 2)"
+    )
+    assert load_text(tmp_path, "'a': 1\na: 2\n") == "a: line 2: duplicate key (first given on line 1)"
+    assert load_text(tmp_path, "p: {a: 1, a: 2}\n") == "p.a: line 1: duplicate key (first given on line 1)"
+
+
+def test_files_too_large_too_deep_or_not_text_are_refused_before_anything_is_built(tmp_path):
+    too_big = "name: " + "x" * cfg.MAX_FILE_BYTES + "\n"
+    assert load_text(tmp_path, too_big) == "<top level>: file larger than 65,536 bytes; a config is a few kB"
+    long_value = "a: [1, " + "x" * (cfg.MAX_SCALAR_CHARS + 1) + "]\n"
+    assert load_text(tmp_path, long_value) == "a[1]: line 1: a value of 4,097 characters, at most 4,096"
+    deep = "".join(" " * i + "k:\n" for i in range(cfg.MAX_DEPTH + 1))
+    assert load_text(tmp_path, deep) == f"{'.'.join(['k'] * (cfg.MAX_DEPTH - 1))}: line 16: nested deeper than 16 levels"
+    assert "line 1" in load_text(tmp_path, "a: " + "[" * 30_000 + "]" * 30_000)  # libyaml refuses past 1000 levels itself
+    assert load_text(tmp_path, b"a: \xff\n") == "<top level>: not UTF-8 text (byte 3 is 0xff)"
+    assert load_text(tmp_path, "a: [1\n").startswith(
+        "<top level>: line 2, column 1: not valid YAML: while parsing a flow sequence"
+    )
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "ok.yaml"
+    path.write_text(text)
+    return path

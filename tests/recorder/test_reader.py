@@ -60,3 +60,21 @@ def test_the_spread_of_accelerating_motion_is_the_true_interpolation_error():
     assert np.allclose(error, a * dt**2 / 8.0, rtol=1e-6)
     assert np.allclose(spread, a * dt**2 / 8.0, rtol=1e-9)  # the change of slope gives a exactly: a is constant
     assert np.max(alignment_spread(streams, t, timing_s=0.0)) < 1e-12
+
+
+def test_an_infinite_reading_counts_as_missing_and_leaves_its_neighbours_finite():
+    """A stuck sensor sending inf must not make the spread of the samples beside it infinite
+    (their covariance would be NaN while their pose is accepted)."""
+    a = 2.0
+    t = 100 * S + np.arange(20, dtype=np.int64) * 100_000_000
+    values = a * ((t - t[0]) * 1e-9) ** 2 / 2.0
+    middle = (t[:-1] + t[1:]) // 2
+    spreads = []
+    for bad in (np.nan, np.inf, -np.inf):
+        faulty = values.copy()
+        faulty[10] = bad
+        spreads.append(alignment_spread(streams_of(t, faulty), middle, timing_s=1e-3))
+    usable = np.ones(len(middle), dtype=bool)
+    usable[[9, 10]] = False  # the two brackets that hold the bad reading are not interpolated at all
+    assert np.all(np.isfinite(spreads[0][usable]))
+    assert np.array_equal(spreads[1][usable], spreads[0][usable]) and np.array_equal(spreads[2][usable], spreads[0][usable])
