@@ -113,7 +113,7 @@ def read_card(folder: Path) -> dict:
         card = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ArtifactError(f"{folder}: no {CARD}, not a model artifact folder") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise ArtifactError(f"{path}: cannot be read as JSON ({exc})") from None
     if not isinstance(card, dict):
         raise ArtifactError(f"{path}: expected a JSON object")

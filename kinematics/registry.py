@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 from cablesquad.errors import UserError
-from kinematics.artifact import CARD, ArtifactError
+from kinematics.artifact import CARD, ArtifactError, read_card
 
 ALIASES = "aliases.json"
 
@@ -33,7 +33,7 @@ class ModelRegistry:
         for folder in folders:
             try:
                 card = json.loads((folder / CARD).read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
                 continue
             if isinstance(card, dict) and card.get("version") == folder.name:
                 cards.append(card)
@@ -46,7 +46,7 @@ class ModelRegistry:
             aliases = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
             return {}
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             raise ArtifactError(f"{path}: cannot be read as JSON ({exc})") from None
         if not (isinstance(aliases, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in aliases.items())):
             raise ArtifactError(f"{path}: expected a JSON object of alias -> version strings")
@@ -60,6 +60,7 @@ class ModelRegistry:
             return self.root / name
         if name in aliases:
             if aliases[name] not in versions:
+                self._refuse_unreadable(aliases[name])
                 raise UnknownVersion(
                     f"{self.root / ALIASES}: alias {name!r} points to version {aliases[name]!r}, "
                     f"which is not in the registry ({_listing(versions, {})})"
@@ -70,7 +71,16 @@ class ModelRegistry:
             return self.root / matches[0]
         if matches:
             raise UnknownVersion(f"{self.root}: {name!r} is a prefix of several versions: {', '.join(matches)}")
+        self._refuse_unreadable(name)
         raise UnknownVersion(f"{self.root}: no version or alias {name!r} ({_listing(versions, aliases)})")
+
+    def _refuse_unreadable(self, name: str) -> None:
+        """Raise what is wrong with the card of version folder `name` when there is one (a damaged card is no version)."""
+        folder = self.root / name
+        in_registry = self.root.is_dir() and name in {p.name for p in self.root.iterdir() if p.is_dir()}
+        if in_registry and ((folder / CARD).exists() or (folder / CARD).is_symlink()):
+            card = read_card(folder)
+            raise ArtifactError(f"{folder / CARD}: version {card.get('version')!r} is not its folder's name {name!r}")
 
 
 def _listing(versions: list[str], aliases: dict[str, str]) -> str:

@@ -127,6 +127,8 @@ def build_dataset(
             )
     if skipped:
         _warn(f"{len(skipped)} of {len(options.logs)} logs skipped; the manifest's inputs list them with the reason")
+    for note in manifest.get("notes", []):
+        console.print(f"[bold]note[/bold]: {escape(note)}")
     _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
     console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")

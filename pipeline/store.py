@@ -232,7 +232,7 @@ def read_manifest(folder: Path) -> dict:
     path = folder / MANIFEST
     try:
         manifest = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise StoreError(f"{path}: not a valid manifest ({exc})") from None
     _check_fields(manifest, MANIFEST_FIELDS, path)
     for entry in manifest["inputs"]:
@@ -327,6 +327,7 @@ def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards:
         "inputs": inputs,
         "rows": sum(s["rows"] for s in shards),
         "counts": counts,
+        "notes": split_notes(counts),
         "statistics": merge_statistics([s["stats"] for s in shards]),
         "shards": [{k: v for k, v in s.items() if k != "stats"} for s in shards],
     }
@@ -334,10 +335,24 @@ def _manifest(recipe: Recipe, options: BuildOptions, inputs: list[dict], shards:
     return manifest
 
 
+def split_notes(counts: dict[str, dict[str, int]]) -> list[str]:
+    """What a user must know about where the field rows went: each log lands whole in one split, so a few logs can
+    leave validation or test without any, and the field error is then measured on synthetic rows only."""
+    field = counts.get("field", {})
+    empty = [split for split in SPLITS if split != "train" and not field.get(split)]
+    if not sum(field.values()) or not empty:
+        return []
+    held = ", ".join(f"{split} ({n:,} rows)" for split, n in field.items() if n)
+    return [
+        f"no field rows in {' and '.join(empty)}: each log lands whole in one split and these logs' field rows went to "
+        f"{held}; add logs (or runs split into more files) for a field error measured on field data"
+    ]
+
+
 def content_id(manifest: dict) -> str:
-    """sha256 of the manifest's canonical JSON, without the id itself and without the code
-    version (a checkout's version names its git commit; what the code made is in the shard hashes)."""
-    body = {k: v for k, v in manifest.items() if k not in ("id", "code_version")}
+    """sha256 of the manifest's canonical JSON, without the id itself, the code version (a checkout's version names its
+    git commit; what the code made is in the shard hashes) and the notes (they follow from the counts)."""
+    body = {k: v for k, v in manifest.items() if k not in ("id", "code_version", "notes")}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 

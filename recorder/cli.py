@@ -14,10 +14,11 @@ from rich.table import Table
 
 from cablesquad import paths
 from cablesquad.cli import CONTEXT_SETTINGS, reported, robot_file_option, wide_console
+from cablesquad.errors import UserError
 from cablesquad.version import software_version
 from kinematics.robot import Robot
 from recorder.calibration import Calibration
-from recorder.info import describe, state
+from recorder.info import describe, log_files, state
 from recorder.ingest import Ingest
 from recorder.log_format import FORMAT_VERSION
 from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
@@ -291,21 +292,40 @@ def _status_line(recorder: Recorder) -> None:
 
 
 @main.command()
-@click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--json", "as_json", is_flag=True, help="Print the description as JSON.")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the description as JSON (a list when several logs are given).")
 @reported
-def info(log: Path, as_json: bool) -> None:
-    """Topics, counts, duration, rates, loss and metadata of a log."""
-    described = describe(log)
-    if as_json:
-        click.echo(json.dumps(described, indent=2, sort_keys=True))
-        return
+def info(logs: tuple[Path, ...], as_json: bool) -> None:
+    """Topics, counts, duration, rates, loss and metadata of each LOG (a folder: its *.mcap in name order); an
+    unreadable log is one line, the others are still described, and the exit status is then 1."""
+    files = log_files(logs)
+    described, failed = [], 0
+    for log in files:
+        try:
+            described.append(describe(log))
+        except UserError as exc:
+            failed += 1
+            click.echo(f"Error: {exc}", err=True)
+            continue
+        if not as_json:
+            _print_info(log, described[-1])
+    if as_json and (described or len(files) > 1):
+        shown = described[0] if len(files) == 1 else described
+        click.echo(json.dumps(shown, indent=2, sort_keys=True))
+    if failed:
+        raise click.exceptions.Exit(1)
+
+
+def _print_info(log: Path, described: dict) -> None:
+    """One log's description as a crew reads it: its state, a row per topic and per source, run metadata, counters."""
     out = wide_console()
     hint = "" if described["intact"] else " (`recorder recover` writes what is intact as a valid MCAP)"
     out.print(f"[bold]{escape(str(log))}[/bold]: {described['duration_s']} s, {escape(described['state'])}{hint}")
     table = Table("topic", "type", "messages", "rate Hz")
     for topic, t in sorted(described["topics"].items()):
-        table.add_row(topic, t["type"], str(t["messages"]), str(t["rate_hz"] or "-"))
+        table.add_row(escape(topic), escape(t["type"]), str(t["messages"]), str(t["rate_hz"] or "-"))
+        for source, s in t["sources"].items():
+            table.add_row(f"  {escape(source)}", "", str(s["messages"]), str(s["rate_hz"] or "-"))
     out.print(table)
     for key, value in described["run"].items():
         out.print(f"  {key}: {value}")

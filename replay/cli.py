@@ -9,23 +9,27 @@ from pathlib import Path
 
 import click
 import numpy as np
+from rich.markup import escape
 from rich.table import Table
 
 from cablesquad.atomic import replace_folder, require_writable, staged_folder, writing_to
 from cablesquad.cli import CONTEXT_SETTINGS, home_folder_option, reported, robot_file_option, wide_console
+from cablesquad.errors import UserError
 from cablesquad.paths import datasets_dir, models_dir, replays_dir
 from cablesquad.splits import SPLITS
-from kinematics.accuracy import AXES, UNITS
+from kinematics.accuracy import AXES, REPORT_COLUMNS, UNITS, evaluation_report, report_rows
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.registry import ModelRegistry
 from kinematics.robot import Robot
 from pipeline.arrays import split_for_robot, text_arrays
 from pipeline.store import Store
+from recorder.info import log_files
 from replay.figure import error_figure
 from replay.outputs import summary, write_mcap, write_parquet, write_summary
 from replay.paper import paper_experiment
-from replay.run import estimate, replay_log
+from replay.results import batch_replay
+from replay.run import LogReplay, ReplayError, replay_log
 from replay.view import open_viewer, write_recording
 
 console = wide_console(stderr=True)
@@ -111,13 +115,14 @@ def main() -> None:
 
 
 @main.command()
-@click.argument("log", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
 @model_option
 @click.option(
     "--out",
     "out_dir",
     type=click.Path(file_okay=False, path_type=Path),
-    help="Output folder [$CABLESQUAD_HOME/replays/<log name>].",
+    help="Output folder [$CABLESQUAD_HOME/replays/<log name>]; with several logs, the folder of one subfolder per log "
+    "[$CABLESQUAD_HOME/replays].",
 )
 @click.option(
     "--warm-start/--no-warm-start",
@@ -127,41 +132,36 @@ def main() -> None:
 )
 @click.option("--baseline", is_flag=True, help="Also run the random-start Newton-Raphson baseline.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest encoder gap (s) interpolated across.")
+@click.option("--strict", is_flag=True, help="With several logs: stop at the first that cannot be replayed, writing none.")
 @click.option("--spawn", is_flag=True, help="Open the Rerun viewer on the recording.")
 @click.option("--serve", is_flag=True, help="Serve the recording in the web viewer on 127.0.0.1 until Ctrl-C.")
 @acceptance_options
 @robot_option
 @registry_option
 @reported
-def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, acceptance, robot_path, registry_dir) -> None:
-    """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure."""
+def run(logs, model, out_dir, warm_start, baseline, max_gap, strict, spawn, serve, acceptance, robot_path, registry_dir) -> None:
+    """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure. Several
+    LOGs (or a FOLDER of them) are replayed one by one into subfolders of --out named by each log, a bad one skipped."""
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
-    out_dir = _writable_out(out_dir or replays_dir() / log.stem)
+    options = {"warm_start": warm_start, "baseline": baseline, "max_gap_s": max_gap}
+    if len(logs) == 1 and not logs[0].is_dir():
+        _run_one(logs[0], out_dir or replays_dir() / logs[0].stem, estimator, options, spawn, serve)
+        return
+    if spawn or serve:
+        raise UserError("--spawn and --serve open one recording: give one log")
+    _run_many(_distinct_stems(log_files(logs)), out_dir or replays_dir(), estimator, options, strict)
+
+
+def _run_one(log: Path, out_dir: Path, estimator: CascadeEstimator, options: dict, spawn: bool, serve: bool) -> None:
+    """One log replayed into `out_dir`, its summary printed, the recording opened when asked."""
+    out_dir = _writable_out(out_dir)
     started = time.perf_counter()
-    with console.status(f"replaying {log.name}"):
-        replayed = replay_log(log, estimator.robot, estimator, warm_start=warm_start, baseline=baseline, max_gap_s=max_gap)
-    for note in replayed.warnings:
-        console.print(f"[yellow]warning[/yellow]: {note}")
-    result = replayed.result
-    report = summary(result) | {"log": str(log), "model": estimator.network.version}
+    replayed, report = _replayed(log, estimator, options)
     with console.status("writing outputs"):
-        paths = _write_outputs(
-            out_dir,
-            lambda folder: {
-                "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
-                "estimates": write_mcap(
-                    folder / "estimates.mcap",
-                    result,
-                    replayed.streams.robot_yaml,
-                    {"log": str(log), "model": estimator.network.version},
-                ),
-                "samples": write_parquet(folder / "samples.parquet", result),
-                "figure": error_figure(folder / "errors.png", result),
-                "summary": write_summary(folder / "summary.json", report | {"warnings": replayed.warnings}),
-            },
-        )
+        paths = _write_outputs(out_dir, lambda folder: _replay_outputs(folder, log, estimator, replayed, report))
     _print_summary(
-        report, f"{log.name}: model {estimator.network.version}, {len(result):,} samples in {time.perf_counter() - started:.1f} s"
+        report,
+        f"{log.name}: model {estimator.network.version}, {len(replayed.result):,} samples in {time.perf_counter() - started:.1f} s",
     )
     for label, path in paths.items():
         console.print(f"{label:>10}: {path}")
@@ -169,24 +169,121 @@ def run(log, model, out_dir, warm_start, baseline, max_gap, spawn, serve, accept
     _view(paths["recording"], spawn, serve)
 
 
+def _replayed(log: Path, estimator: CascadeEstimator, options: dict) -> tuple[LogReplay, dict]:
+    """The replay of one log and its summary, the log's faults printed as warnings."""
+    with console.status(f"replaying {log.name}"):
+        replayed = replay_log(log, estimator.robot, estimator, **options)
+    for note in replayed.warnings:
+        console.print(f"[yellow]warning[/yellow]: {escape(note)}")
+    return replayed, summary(replayed.result) | {"log": str(log), "model": estimator.network.version}
+
+
+def _replay_outputs(folder: Path, log: Path, estimator: CascadeEstimator, replayed: LogReplay, report: dict) -> dict[str, Path]:
+    """Every output of one replay, written into `folder`."""
+    result = replayed.result
+    return {
+        "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
+        "estimates": write_mcap(
+            folder / "estimates.mcap", result, replayed.streams.robot_yaml, {"log": str(log), "model": estimator.network.version}
+        ),
+        "samples": write_parquet(folder / "samples.parquet", result),
+        "figure": error_figure(folder / "errors.png", result),
+        "summary": write_summary(folder / "summary.json", report | {"warnings": replayed.warnings}),
+    }
+
+
+def _distinct_stems(logs: list[Path]) -> list[Path]:
+    """`logs`, refused when two share a name: each is written to the subfolder named by its stem."""
+    seen: dict[str, Path] = {}
+    for log in logs:
+        if log.stem in seen:
+            raise UserError(f"{seen[log.stem]} and {log} would both be written to {log.stem}/: replay them separately")
+        seen[log.stem] = log
+    return logs
+
+
+def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, options: dict, strict: bool) -> None:
+    """Each log replayed into `out_root/<stem>`, a table of all at the end; exit 1 only when none could be replayed.
+    With `strict` every output is staged and moved into place only once all logs are replayed, so a bad log leaves none."""
+    out_root = out_root.resolve()
+    require_writable(out_root)
+    if strict:
+        with writing_to(out_root), staged_folder(out_root.parent) as staging:
+            rows = _replay_each(logs, estimator, options, strict, functools.partial(_write_staged, staging))
+            out_root.mkdir(exist_ok=True)
+            for log in rows:
+                replace_folder(staging / log.stem, out_root / log.stem)
+    else:
+        rows = _replay_each(logs, estimator, options, strict, lambda log, outputs: _write_outputs(out_root / log.stem, outputs))
+    _print_batch(rows, estimator.network.version)
+    if not any(rows.values()):
+        raise UserError(f"none of the {len(logs)} logs could be replayed")
+
+
+def _replay_each(logs: list[Path], estimator: CascadeEstimator, options: dict, strict: bool, write) -> dict[Path, dict | None]:
+    """Per log its summary, written by `write(log, outputs)`, or None for a log skipped with a warning naming it and
+    why; with `strict` such a log stops the run."""
+    rows: dict[Path, dict | None] = {}
+    for log in logs:
+        try:
+            replayed, report = _replayed(log, estimator, options)
+        except ReplayError as exc:
+            if strict:
+                raise UserError(f"{exc} (--strict: no replay written)") from None
+            console.print(f"[yellow]warning[/yellow]: skipped {escape(str(log))}: {escape(str(exc))}")
+            rows[log] = None
+            continue
+        write(log, functools.partial(_replay_outputs, log=log, estimator=estimator, replayed=replayed, report=report))
+        rows[log] = report
+        console.print(f"{escape(log.name)}: {report['samples']:,} samples replayed")
+    return rows
+
+
+def _write_staged(staging: Path, log: Path, outputs) -> None:
+    """One log's outputs into its subfolder of the staging folder."""
+    folder = staging / log.stem
+    folder.mkdir()
+    outputs(folder)
+
+
+def _print_batch(rows: dict[Path, dict | None], model: str) -> None:
+    """One row per log: samples, the cascade's converged share and its worst error per axis, or why it was skipped."""
+    table = Table("log", "samples", "converged", *(f"worst {a} ({UNITS[a]})" for a in AXES), title=f"model {model}")
+    for log, row in rows.items():
+        if row is None:
+            table.add_row(escape(log.name), "skipped", *["-"] * (1 + len(AXES)))
+            continue
+        worst = row.get("cascade") or {}
+        table.add_row(
+            escape(log.name),
+            f"{row['samples']:,}",
+            f"{row['cascade_convergence']:.2%}",
+            *(f"{worst[a]['error_max']:.3g}" if a in worst else "-" for a in AXES),
+        )
+    wide_console().print(table)
+
+
 @main.command()
 @model_option
 @click.option("--data", required=True, help="A paper-format text file, or a dataset id (with --store and --split).")
 @click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True)
 @store_option
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--json", "as_json", is_flag=True, help="Print the evaluation report as JSON.")
 @click.option(
     "--out",
     "out_dir",
     type=click.Path(file_okay=False, path_type=Path),
-    help="Also write samples.parquet, summary.json and errors.png here, as `replay run` does.",
+    help="Also write samples.parquet, summary.json (the report) and errors.png here.",
 )
 @acceptance_options
 @robot_option
 @registry_option
 @reported
 def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_path, registry_dir) -> None:
-    """The replay's evaluation on a paper text file or a dataset split, with the same summary."""
+    """The evaluation report of the cascade on a paper text file or a dataset split, solved as one batch: the same
+    report, for the same model and samples, as `training evaluate` and the model card give."""
+    if acceptance["max_solve_ms"] is not None:
+        raise click.UsageError("--max-solve-ms caps the one-at-a-time solves of `replay run`; `replay evaluate` solves a batch")
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
     if out_dir is not None:
         _writable_out(out_dir)
@@ -195,9 +292,10 @@ def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_
         samples, name = text_arrays(path), path.name
     else:
         samples, name = split_for_robot(Store(store_dir), data, split, estimator.network.robot_hash), f"{data[:12]}-{split}"
-    result = estimate(name, np.arange(len(samples.q)), samples.q, estimator, samples.poses, warm_start=False, baseline=False)
-    report = summary(result) | {"data": data, "model": estimator.network.version}
+    cascade = estimator.estimate(samples.q)
+    report = evaluation_report(samples.poses, cascade.guesses, cascade)
     if out_dir is not None:
+        result = batch_replay(name, np.arange(len(samples.q)), samples.q, cascade, samples.poses)
         paths = _write_outputs(
             out_dir,
             lambda folder: {
@@ -211,7 +309,15 @@ def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_
     if as_json:
         click.echo(json.dumps(report, indent=2, sort_keys=True))
     else:
-        _print_summary(report, f"{result.name}: model {estimator.network.version}, {len(result):,} samples")
+        _print_report(name, report, f"model {estimator.network.version}")
+
+
+def _print_report(name: str, report: dict, title: str) -> None:
+    """The evaluation report in the table `training evaluate` prints too."""
+    table = Table(*REPORT_COLUMNS, title=title)
+    for row in report_rows(escape(name), report):
+        table.add_row(*row)
+    wide_console().print(table)
 
 
 @main.command("paper-experiment")

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cablesquad.jsonfile import to_json
-from kinematics.accuracy import AXES, axis_errors
+from kinematics.accuracy import AXES, axis_errors, std_summary
 from kinematics.fk import Verdict
 from kinematics.names import INPUTS
 from recorder.log_format import ESTIMATE_TOPIC_SCHEMAS, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE, pose_message
@@ -35,7 +35,7 @@ def summary(result: ReplayResult) -> dict:
         "warm_starts": int(np.sum(result.start == 1)),
         "stages": {name: int(np.sum(result.stage == k)) for k, name in enumerate(STAGES)},
         "suspect_cables": {str(cable): int(np.sum(_suspects(result) == cable)) for cable in range(1, 5)},
-        "std": _std_summary(result.covariance[converged]),
+        "std": std_summary(result.covariance[converged]),
         "latency_us": {
             "p50": _percentile(result.solve_seconds, 50),
             "p99": _percentile(result.solve_seconds, 99),
@@ -54,17 +54,6 @@ def summary(result: ReplayResult) -> dict:
             ok &= truth
             out["baseline"] = axis_errors(result.baseline[ok], result.reference[ok]) if ok.any() else None
     return out
-
-
-def _std_summary(covariance: np.ndarray) -> dict | None:
-    """Median and worst standard deviation per axis of the converged poses (mm, mm, deg)."""
-    if not len(covariance):
-        return None
-    std = np.sqrt(np.diagonal(covariance, axis1=1, axis2=2)) * [1e3, 1e3, np.degrees(1.0)]
-    return {
-        axis: {"median": float(np.median(std[:, k])), "worst": float(np.max(std[:, k]))}
-        for k, axis in enumerate(("x_mm", "y_mm", "phi_deg"))
-    }
 
 
 def _suspects(result: ReplayResult) -> np.ndarray:

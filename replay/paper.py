@@ -10,14 +10,15 @@ from pathlib import Path
 import numpy as np
 
 from cablesquad.jsonfile import to_json
-from kinematics.accuracy import AXES, UNITS, axis_errors
-from kinematics.cascade import CascadeEstimator
+from kinematics.accuracy import AXES, REPORT_COLUMNS, UNITS, axis_errors, evaluation_report, report_rows
+from kinematics.cascade import CascadeEstimator, CascadeResult
 from kinematics.fk import Verdict
 from kinematics.paper import published_trajectory
 from pipeline.arrays import Arrays
 from replay.figure import error_figure
-from replay.results import ReplayResult
+from replay.results import ReplayResult, batch_replay
 
+TRAJECTORY = "published trajectory (50 points)"
 RIGHT_ROOT_M = 1e-6  # a converged pose this close to the truth (m, and rad for phi) is the right root
 PUBLISHED = {
     "random-start NR": {"converged": "<= 49 / 50", "axes": None},
@@ -34,62 +35,61 @@ def trajectory_samples(estimator: CascadeEstimator) -> Arrays:
     return Arrays(np.column_stack([robot.inverse(poses, config), np.tile(config, (len(poses), 1))]), poses)
 
 
-def compare(estimator: CascadeEstimator, samples: Arrays, seed: int) -> dict:
-    """Table 4 for one sample set: convergence, right-root rate and accuracy of each method."""
+def compare(estimator: CascadeEstimator, samples: Arrays, seed: int) -> tuple[dict, CascadeResult]:
+    """Table 4 for one sample set: the evaluation report of the network and the cascade (the one every command gives),
+    the random-start baseline's convergence and accuracy, and each method's right-root count; and the cascade's result."""
     truth = samples.poses
     cascade = estimator.estimate(samples.q)
     baseline = estimator.robot.forward_random_start(samples.q[:, :4], samples.q[:, 4:], seed=seed)
-    methods = {
-        "random-start NR": (baseline.poses, baseline.verdict == Verdict.CONVERGED),
-        "network alone": (cascade.guesses, np.ones(len(truth), bool)),
-        "cascade": (cascade.poses, cascade.verdict == Verdict.CONVERGED),
-    }
-    rows = {}
-    for name, (poses, converged) in methods.items():
-        right = converged & np.all(np.abs(poses - truth) <= RIGHT_ROOT_M, axis=1)
-        rows[name] = {
+    converged = baseline.verdict == Verdict.CONVERGED
+    table = {
+        "evaluation": evaluation_report(truth, cascade.guesses, cascade),
+        "baseline": {
             "samples": len(truth),
             "converged": int(converged.sum()),
-            "right_root": None if name == "network alone" else int(right.sum()),
-            "axes": axis_errors(poses[converged], truth[converged]) if converged.any() else None,
-        }
-    return {"methods": rows, "cascade_result": cascade}
+            "axes": axis_errors(baseline.poses[converged], truth[converged]) if converged.any() else None,
+        },
+        "right_root": {
+            "random-start NR": _right_roots(baseline.poses, converged, truth),
+            "cascade": _right_roots(cascade.poses, cascade.converged, truth),
+        },
+    }
+    return table, cascade
+
+
+def _right_roots(poses: np.ndarray, converged: np.ndarray, truth: np.ndarray) -> int:
+    """Converged poses within RIGHT_ROOT_M (and rad) of the truth."""
+    return int(np.sum(converged & np.all(np.abs(poses - truth) <= RIGHT_ROOT_M, axis=1)))
 
 
 def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arrays | None, *, seed: int = 0) -> dict[str, Path]:
     """Run the comparison, write report.md, results.json and the figures into `folder`."""
     trajectory = trajectory_samples(estimator)
-    sets = {"published trajectory (50 points)": trajectory}
+    sets = {TRAJECTORY: trajectory}
     if validation is not None:
         sets[f"validation split ({len(validation.q):,} samples)"] = validation
     results = {name: compare(estimator, samples, seed) for name, samples in sets.items()}
-    traj = results["published trajectory (50 points)"]["cascade_result"]
-    n = len(trajectory.q)
-    replay = ReplayResult(
-        "paper-trajectory",
-        np.arange(n) * 1_000_000_000,
-        trajectory.q,
-        traj.guesses,
-        traj.poses,
-        traj.verdict,
-        traj.residual,
-        traj.iterations,
-        traj.seconds,
-        np.zeros(n, int),
-        traj.covariance,
-        traj.statistic,
-        traj.stage,
-        trajectory.poses,
-    )
+    seconds = np.arange(len(trajectory.q)) * 1_000_000_000
+    replay = batch_replay("paper-trajectory", seconds, trajectory.q, results[TRAJECTORY][1], trajectory.poses)
     paths = {
         "figure": error_figure(folder / "errors.png", replay),
         "trajectory": _trajectory_figure(folder / "trajectory.png", replay),
     }
-    tables = {name: r["methods"] for name, r in results.items()}
+    tables = {name: table for name, (table, _) in results.items()}
     record = {"model": estimator.network.version, "seed": seed, "results": tables}
     (folder / "results.json").write_text(to_json(record))
     (folder / "report.md").write_text(_report(estimator, tables))
     return {"report": folder / "report.md", "results": folder / "results.json", **paths}
+
+
+def _methods(table: dict) -> dict[str, tuple[int, int | None, dict | None]]:
+    """Per method of table 4: converged samples, right roots (None for the network alone) and its per-axis errors."""
+    report, baseline, right = table["evaluation"], table["baseline"], table["right_root"]
+    return {
+        "random-start NR": (baseline["converged"], right["random-start NR"], baseline["axes"]),
+        "network alone": (report["samples"] - report["nonfinite_predictions"], None, report["axes"]),
+        "cascade": (report["cascade_verdicts"]["converged"], right["cascade"], report["cascade_axes"]),
+    }
 
 
 def _report(estimator: CascadeEstimator, tables: dict[str, dict]) -> str:
@@ -102,7 +102,8 @@ def _report(estimator: CascadeEstimator, tables: dict[str, dict]) -> str:
         "mean +- std, over the samples each method converged on.",
         "",
     ]
-    for name, rows in tables.items():
+    for name, table in tables.items():
+        samples = table["evaluation"]["samples"]
         lines += [
             f"## {name}",
             "",
@@ -113,24 +114,29 @@ def _report(estimator: CascadeEstimator, tables: dict[str, dict]) -> str:
             + " |",
             "| --- | --- | --- | " + " | ".join("---" for _ in AXES) + " | --- | --- |",
         ]
-        for method, row in rows.items():
-            errors = row["axes"]
+        for method, (converged, right, errors) in _methods(table).items():
             cells = [f"{errors[a]['error_mean']:+.3g} +- {errors[a]['error_std']:.3g}" if errors else "-" for a in AXES]
             published = PUBLISHED[method]
             pub_axes = " / ".join(f"{m:+g} +- {s:g}" for m, s in published["axes"].values()) if published["axes"] else "-"
-            right = "-" if row["right_root"] is None else f"{row['right_root']} / {row['samples']}"
             lines.append(
-                f"| {method} | {row['converged']} / {row['samples']} | {right} | "
+                f"| {method} | {converged} / {samples} | {'-' if right is None else f'{right} / {samples}'} | "
                 + " | ".join(cells)
                 + f" | {published['converged']} | {pub_axes} |"
             )
-        lines.append("")
+        lines += ["", "The evaluation report, as `training evaluate` and `replay evaluate` print it:", ""]
+        lines += _markdown_report(name, table)
     lines += [
         "Figures: `errors.png` (error distributions on the trajectory, as the paper's figure 9), "
         "`trajectory.png` (reference blue, network black, cascade red).",
         "",
     ]
     return "\n".join(lines)
+
+
+def _markdown_report(name: str, table: dict) -> list[str]:
+    """The shared evaluation report's rows as a Markdown table."""
+    rows = [REPORT_COLUMNS, tuple("---" for _ in REPORT_COLUMNS), *report_rows(name, table["evaluation"])]
+    return [*("| " + " | ".join(row) + " |" for row in rows), ""]
 
 
 def _trajectory_figure(path: Path, result: ReplayResult) -> Path:

@@ -4,8 +4,12 @@ summary, figure) is written from."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from kinematics.cascade import CascadeResult
 
 
 @dataclass(frozen=True)
@@ -45,3 +49,25 @@ class ReplayResult:
     def seconds(self) -> np.ndarray:
         """Time since the first sample, in seconds."""
         return (self.time_ns - self.time_ns[0]) * 1e-9 if len(self) else np.empty(0)
+
+
+def batch_replay(name: str, time_ns: np.ndarray, q: np.ndarray, cascade: CascadeResult, reference: np.ndarray) -> ReplayResult:
+    """The cascade's batch result on samples q with known poses (`CascadeEstimator.estimate`) as a replay, for the
+    outputs written from one; `time_ns` stands in for the times such samples do not have."""
+    return ReplayResult(
+        name,
+        np.asarray(time_ns, dtype=np.int64),
+        q,
+        cascade.guesses,
+        cascade.poses,
+        cascade.verdict,
+        cascade.residual,
+        cascade.iterations,
+        cascade.seconds,
+        cascade.start,
+        cascade.covariance,
+        cascade.statistic,
+        cascade.stage,
+        reference,
+        suspect_cable=cascade.suspect_cable,
+    )

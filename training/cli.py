@@ -14,7 +14,7 @@ from cablesquad import paths
 from cablesquad.atomic import require_writable, writing_to
 from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, robot_file_option, wide_console
 from cablesquad.splits import SPLITS
-from kinematics.accuracy import AXES, UNITS, evaluate_estimator
+from kinematics.accuracy import REPORT_COLUMNS, evaluate_estimator, report_rows
 from kinematics.artifact import ArtifactError, card_field
 from kinematics.cascade import CascadeEstimator
 from kinematics.names import INPUTS, POSE
@@ -205,7 +205,8 @@ def promote(version, registry_dir) -> None:
 @registry_option
 @reported
 def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir, registry_dir) -> None:
-    """Network alone and cascade of VERSION on a dataset split or a paper text file."""
+    """The evaluation report of VERSION, network alone and cascade, on a dataset split or a paper text file (the
+    model card's and `replay evaluate`'s format)."""
     if (dataset is None) == (paper_txt is None):
         raise click.UsageError("give exactly one of --dataset or --paper-txt")
     network = PoseNetwork(WritableRegistry(registry_dir).resolve(version))
@@ -258,14 +259,10 @@ def _number(value: float | None, spec: str) -> str:
 
 
 def _print_metrics(metrics: dict, title: str, out: Console = console) -> None:
-    table = Table(
-        "split", "samples", "SMAE", "SMSE", "R^2", *(f"{a} mean/std/max {UNITS[a]}" for a in AXES), "cascade", title=title
-    )
+    """Reports by split (train, validation, test first), in the table `replay evaluate` prints too."""
+    table = Table(*REPORT_COLUMNS, title=title)
     order = {name: k for k, name in enumerate(SPLITS)}
-    for split, m in sorted(metrics.items(), key=lambda item: order.get(item[0], 3)):
-        specs = (("error_mean", "+.3g"), ("error_std", ".3g"), ("error_max", ".3g"))
-        axes = [" / ".join(_number(m["axes"][a][k], spec) for k, spec in specs) for a in AXES]
-        cascade = "-" if m.get("cascade_convergence") is None else f"{m['cascade_convergence']:.2%}"
-        scores = (_number(m["smae"], ".4f"), _number(m["smse"], ".5f"), _number(m["r2"], ".6f"))
-        table.add_row(split, f"{m['samples']:,}", *scores, *axes, cascade)
+    for split, report in sorted(metrics.items(), key=lambda item: order.get(item[0], len(SPLITS))):
+        for row in report_rows(split, report):
+            table.add_row(*row)
     out.print(table)

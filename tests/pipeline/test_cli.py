@@ -97,3 +97,26 @@ def test_shipped_recipes_load():
     paper, envelope = load_recipe(root / "paper.yaml"), load_recipe(root / "envelope.yaml")
     assert paper.poses.step_m == 0.005 and paper.poses.step_deg == 0.5 and paper.poses.limit == 360_000
     assert envelope.configurations.u_offset_m == (-0.25, 0.25) and envelope.poses.min_cable_m == 0.05
+
+
+def test_a_build_whose_field_logs_all_land_in_train_says_so_and_records_it(tmp_path, field_logs):
+    """Two field runs, each whole in one split, both in train: the build notes that validation and test hold none."""
+    store = tmp_path / "store"
+    built = pipeline(
+        "build-dataset",
+        write_recipe(tmp_path),
+        "--no-synthetic",
+        "--log",
+        field_logs["walk"],
+        "--log",
+        field_logs["zigzag"],
+        "--store",
+        store,
+    )
+    assert built.returncode == 0, built.stderr
+    manifest = json.loads((store / built.stdout.strip() / "manifest.json").read_text())
+    assert manifest["counts"]["field"]["validation"] == manifest["counts"]["field"]["test"] == 0
+    [note] = manifest["notes"]
+    assert note.startswith("no field rows in validation and test: each log lands whole in one split")
+    assert f"train ({manifest['counts']['field']['train']:,} rows)" in note
+    assert f"note: {note}" in " ".join(built.stderr.split())

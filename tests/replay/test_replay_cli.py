@@ -23,6 +23,7 @@ from recorder.log_format import TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import record_run
 from tests.replay.test_view import Recording
+from tests.training.helpers import training
 
 BIN = Path(sys.executable).parent
 
@@ -184,17 +185,26 @@ def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
         "--registry",
         model["registry"],
         "--json",
-        "--residual-tol-mm",
-        "1e-6",
     )
     assert on_split.returncode == 0, on_split.stderr
     report = json.loads(on_split.stdout)
     card = json.loads((model["registry"] / model["version"] / "card.json").read_text())
-    assert report["samples"] == card["metrics"]["validation"]["samples"]
-    assert report["cascade_convergence"] == card["metrics"]["validation"]["cascade_convergence"]
-    np.testing.assert_allclose(
-        report["network"]["x"]["error_max"], card["metrics"]["validation"]["axes"]["x"]["error_max"], rtol=1e-9
+    assert report == card["metrics"]["validation"]  # one evaluation, one report: the card's, to the last bit
+    by_training = training(
+        "evaluate",
+        model["version"],
+        "--dataset",
+        model["dataset"],
+        "--split",
+        "validation",
+        "--json",
+        "--store",
+        model["store"],
+        "--registry",
+        model["registry"],
     )
+    assert by_training.returncode == 0, by_training.stderr
+    assert json.loads(by_training.stdout) == report
     text = tmp_path / "validation.txt"
     Store(model["store"]).export(model["dataset"], "paper-txt", text, "validation")
     out = tmp_path / "evaluated"
@@ -203,7 +213,8 @@ def test_evaluate_on_a_dataset_and_on_paper_text(model, tmp_path):
     assert "cascade" in on_text.stdout
     assert sorted(p.name for p in out.iterdir()) == ["errors.png", "samples.parquet", "summary.json"]
     written = pq.read_table(out / "samples.parquet").to_pandas()
-    assert len(written) == json.loads((out / "summary.json").read_text())["samples"] == report["samples"]
+    assert json.loads((out / "summary.json").read_text())["samples"] == len(written) == report["samples"]
+    assert all(column in on_text.stdout for column in ("SMAE", "verdicts", "suspect cables"))
     converged = written["verdict"] == "converged"
     assert converged.all() and np.all(np.isfinite(written.loc[converged, ["cov_xx", "cov_yy", "cov_phiphi"]].to_numpy()))
 
@@ -223,11 +234,14 @@ def test_paper_experiment_reports_table_4(model, tmp_path):
     assert done.returncode == 0, done.stderr
     results = json.loads((tmp_path / "paper" / "results.json").read_text())["results"]
     trajectory = results["published trajectory (50 points)"]
-    for method in ("random-start NR", "network alone", "cascade"):
-        assert trajectory[method]["samples"] == 50
-    assert trajectory["cascade"]["right_root"] == trajectory["cascade"]["converged"]
+    assert trajectory["evaluation"]["samples"] == trajectory["baseline"]["samples"] == 50
+    assert trajectory["right_root"]["cascade"] == trajectory["evaluation"]["cascade_verdicts"]["converged"]
+    card = json.loads((model["registry"] / model["version"] / "card.json").read_text())
+    (validation,) = (table for name, table in results.items() if name.startswith("validation split"))
+    assert validation["evaluation"] == card["metrics"]["validation"]
     report = (tmp_path / "paper" / "report.md").read_text()
     assert "1.43 +- 1.88" in report.replace("+1.43", "1.43") and "validation split" in report
+    assert "| validation split" in report and "| suspect cables |" in report  # the shared report, in Markdown
     assert (tmp_path / "paper" / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
 
 
