@@ -26,3 +26,22 @@ def _first_nonfinite(value: object, where: str = "") -> str:
         if found:
             return found
     return ""
+
+
+def from_json(text: str) -> object:
+    """Strict JSON, the counterpart of `to_json`: a duplicate key or a NaN / Infinity is refused
+    with a ValueError naming it, so an edited file cannot say two things or smuggle in a non-number."""
+    return json.loads(text, object_pairs_hook=_unique_keys, parse_constant=_no_constant)
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def _no_constant(name: str) -> object:
+    raise ValueError(f"{name} is not a number JSON allows")

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from cablesquad.errors import UserError
+from cablesquad.jsonfile import from_json
 from kinematics.records import typed_field
 
 FORMAT = "cablesquad-model/1"
@@ -110,10 +111,10 @@ def read_card(folder: Path) -> dict:
     """The model card of an artifact folder, with its format checked."""
     path = folder / CARD
     try:
-        card = json.loads(path.read_text(encoding="utf-8"))
+        card = from_json(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ArtifactError(f"{folder}: no {CARD}, not a model artifact folder") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:
         raise ArtifactError(f"{path}: cannot be read as JSON ({exc})") from None
     if not isinstance(card, dict):
         raise ArtifactError(f"{path}: expected a JSON object")

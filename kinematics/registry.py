@@ -7,10 +7,11 @@ folder's name, so a version still being written under a temporary name is not se
 
 from __future__ import annotations
 
-import json
+import os
 from pathlib import Path
 
 from cablesquad.errors import UserError
+from cablesquad.jsonfile import from_json
 from kinematics.artifact import CARD, ArtifactError, read_card
 
 ALIASES = "aliases.json"
@@ -32,8 +33,8 @@ class ModelRegistry:
         folders = sorted(p for p in self.root.iterdir() if p.is_dir()) if self.root.is_dir() else []
         for folder in folders:
             try:
-                card = json.loads((folder / CARD).read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+                card = from_json((folder / CARD).read_text(encoding="utf-8"))
+            except (OSError, ValueError, RecursionError):
                 continue
             if isinstance(card, dict) and card.get("version") == folder.name:
                 cards.append(card)
@@ -43,10 +44,12 @@ class ModelRegistry:
         """Alias -> version, from aliases.json ({} when there is none)."""
         path = self.root / ALIASES
         try:
-            aliases = json.loads(path.read_text(encoding="utf-8"))
+            aliases = from_json(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
+            if path.is_symlink():
+                raise ArtifactError(f"{path}: a link to {os.readlink(path)}, which does not exist") from None
             return {}
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:
             raise ArtifactError(f"{path}: cannot be read as JSON ({exc})") from None
         if not (isinstance(aliases, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in aliases.items())):
             raise ArtifactError(f"{path}: expected a JSON object of alias -> version strings")

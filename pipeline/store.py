@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from cablesquad.atomic import publish, remove_abandoned, require_writable, staged_file, staged_folder, writing_to
 from cablesquad.errors import UserError
-from cablesquad.jsonfile import to_json
+from cablesquad.jsonfile import from_json, to_json
 from cablesquad.splits import LEGACY, SPLITS, split_name
 from cablesquad.version import software_version
 from kinematics.names import CONFIGURATION, LENGTHS, POSE
@@ -158,7 +158,10 @@ class Store:
         """The version folder of an id or a unique id prefix."""
         if not prefix or any(c not in "0123456789abcdef" for c in prefix):
             raise StoreError(f"{prefix!r} is not a dataset id (hexadecimal)")
-        matches = [p for p in self.root.glob(f"{prefix}*") if (p / MANIFEST).is_file()] if self.root.exists() else []
+        folders = [p for p in self.root.glob(f"{prefix}*") if p.is_dir()] if self.root.exists() else []
+        matches = [p for p in folders if (p / MANIFEST).is_file()]
+        if not matches and len(folders) == 1:
+            raise StoreError(f"{folders[0] / MANIFEST}: missing or not a file; the version cannot be read")
         if not matches:
             raise StoreError(f"no dataset {prefix!r} in {self.root}")
         if len(matches) > 1:
@@ -231,8 +234,8 @@ def read_manifest(folder: Path) -> dict:
     and names its own folder."""
     path = folder / MANIFEST
     try:
-        manifest = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        manifest = from_json(path.read_text())
+    except (ValueError, RecursionError) as exc:
         raise StoreError(f"{path}: not a valid manifest ({exc})") from None
     _check_fields(manifest, MANIFEST_FIELDS, path)
     for entry in manifest["inputs"]:

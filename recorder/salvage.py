@@ -94,7 +94,7 @@ class Salvage:
     @property
     def intact(self) -> bool:
         damage = self.lost_chunks or self.damaged_records or self.orphans or self.section_crc_failed or self.summary_crc_failed
-        return self.complete and not damage
+        return self.complete and not damage and not self.unreadable_bytes
 
     def damage(self) -> list[str]:
         """What could not be read, one sentence each, with exact counts; empty for an intact log."""
@@ -112,6 +112,8 @@ class Salvage:
             notes.append("the summary section (the index) fails its CRC and was not used; `recorder recover` rebuilds it")
         if self.orphans:
             notes.append(f"{self.orphans} messages whose channel record was lost cannot be decoded")
+        if self.complete and self.unreadable_bytes:
+            notes.append(f"{self.unreadable_bytes} bytes after the log's end are not part of it (ignored)")
         if not self.complete:
             rescued = self.partial_chunk_messages
             notes.append(

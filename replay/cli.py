@@ -13,8 +13,17 @@ from rich.markup import escape
 from rich.table import Table
 
 from cablesquad.atomic import replace_folder, require_writable, staged_folder, writing_to
-from cablesquad.cli import CONTEXT_SETTINGS, home_folder_option, reported, robot_file_option, wide_console
+from cablesquad.cli import (
+    CONTEXT_SETTINGS,
+    home_folder_option,
+    json_option,
+    print_json,
+    reported,
+    robot_file_option,
+    wide_console,
+)
 from cablesquad.errors import UserError
+from cablesquad.jsonfile import from_json
 from cablesquad.paths import datasets_dir, models_dir, replays_dir
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import AXES, REPORT_COLUMNS, UNITS, evaluation_report, report_rows
@@ -73,16 +82,21 @@ ACCEPTANCE = (
 )
 
 
-def acceptance_options(command):
-    """The noise model, its test and the solve cap, gathered into one `acceptance` argument."""
+def acceptance_options(solve_cap: bool):
+    """The noise model, its test and (for one-at-a-time solves) the solve cap, gathered into one
+    `acceptance` argument."""
+    count = len(ACCEPTANCE) if solve_cap else len(ACCEPTANCE) - 1
 
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        return command(*args, acceptance={k: kwargs.pop(k) for k in ACCEPTANCE}, **kwargs)
+    def decorate(command):
+        @functools.wraps(command)
+        def wrapper(*args, **kwargs):
+            return command(*args, acceptance={k: kwargs.pop(k) for k in ACCEPTANCE[:count]}, **kwargs)
 
-    for option in reversed(ACCEPTANCE_OPTIONS):
-        wrapper = option(wrapper)
-    return wrapper
+        for option in reversed(ACCEPTANCE_OPTIONS[:count]):
+            wrapper = option(wrapper)
+        return wrapper
+
+    return decorate
 
 
 def _estimator(robot_path: Path, registry_dir: Path, model: str, acceptance: dict) -> CascadeEstimator:
@@ -101,7 +115,7 @@ def _estimator(robot_path: Path, registry_dir: Path, model: str, acceptance: dic
         network,
         noise=noise,
         residual_tol=_scaled(acceptance["residual_tol_mm"], 1e-3),
-        max_solve_s=_scaled(acceptance["max_solve_ms"], 1e-3),
+        max_solve_s=_scaled(acceptance.get("max_solve_ms"), 1e-3),
     )
 
 
@@ -135,34 +149,47 @@ def main() -> None:
 @click.option("--strict", is_flag=True, help="With several logs: stop at the first that cannot be replayed, writing none.")
 @click.option("--spawn", is_flag=True, help="Open the Rerun viewer on the recording.")
 @click.option("--serve", is_flag=True, help="Serve the recording in the web viewer on 127.0.0.1 until Ctrl-C.")
-@acceptance_options
+@acceptance_options(solve_cap=True)
 @robot_option
 @registry_option
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print summary.json with the output paths as JSON (for several logs, a list: each summary, or the log and why"
+    " it was skipped); progress and warnings stay on stderr.",
+)
 @reported
-def run(logs, model, out_dir, warm_start, baseline, max_gap, strict, spawn, serve, acceptance, robot_path, registry_dir) -> None:
+def run(
+    logs, model, out_dir, warm_start, baseline, max_gap, strict, spawn, serve, acceptance, robot_path, registry_dir, as_json
+) -> None:
     """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure. Several
     LOGs (or a FOLDER of them) are replayed one by one into subfolders of --out named by each log, a bad one skipped."""
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
     options = {"warm_start": warm_start, "baseline": baseline, "max_gap_s": max_gap}
     if len(logs) == 1 and not logs[0].is_dir():
-        _run_one(logs[0], out_dir or replays_dir() / logs[0].stem, estimator, options, spawn, serve)
+        _run_one(logs[0], out_dir or replays_dir() / logs[0].stem, estimator, options, spawn, serve, as_json)
         return
     if spawn or serve:
         raise UserError("--spawn and --serve open one recording: give one log")
-    _run_many(_distinct_stems(log_files(logs)), out_dir or replays_dir(), estimator, options, strict)
+    _run_many(_distinct_stems(log_files(logs)), out_dir or replays_dir(), estimator, options, strict, as_json)
 
 
-def _run_one(log: Path, out_dir: Path, estimator: CascadeEstimator, options: dict, spawn: bool, serve: bool) -> None:
-    """One log replayed into `out_dir`, its summary printed, the recording opened when asked."""
+def _run_one(
+    log: Path, out_dir: Path, estimator: CascadeEstimator, options: dict, spawn: bool, serve: bool, as_json: bool
+) -> None:
+    """One log replayed into `out_dir`, its summary printed (or its summary.json, with the paths, as JSON), the
+    recording opened when asked."""
     out_dir = _writable_out(out_dir)
     started = time.perf_counter()
     replayed, report = _replayed(log, estimator, options)
     with console.status("writing outputs"):
         paths = _write_outputs(out_dir, lambda folder: _replay_outputs(folder, log, estimator, replayed, report))
-    _print_summary(
-        report,
-        f"{log.name}: model {estimator.network.version}, {len(replayed.result):,} samples in {time.perf_counter() - started:.1f} s",
-    )
+    if as_json:
+        print_json(report | {"paths": {label: str(path) for label, path in paths.items()}})
+    else:
+        took = f"{len(replayed.result):,} samples in {time.perf_counter() - started:.1f} s"
+        _print_summary(report, f"{log.name}: model {estimator.network.version}, {took}")
     for label, path in paths.items():
         console.print(f"{label:>10}: {path}")
     console.print(f"open the recording with: rerun {paths['recording']}")
@@ -170,12 +197,13 @@ def _run_one(log: Path, out_dir: Path, estimator: CascadeEstimator, options: dic
 
 
 def _replayed(log: Path, estimator: CascadeEstimator, options: dict) -> tuple[LogReplay, dict]:
-    """The replay of one log and its summary, the log's faults printed as warnings."""
+    """The replay of one log and its summary (summary.json's content), the log's faults printed as warnings."""
     with console.status(f"replaying {log.name}"):
         replayed = replay_log(log, estimator.robot, estimator, **options)
     for note in replayed.warnings:
         console.print(f"[yellow]warning[/yellow]: {escape(note)}")
-    return replayed, summary(replayed.result) | {"log": str(log), "model": estimator.network.version}
+    run = {"log": str(log), "model": estimator.network.version, "warnings": replayed.warnings}
+    return replayed, summary(replayed.result) | run
 
 
 def _replay_outputs(folder: Path, log: Path, estimator: CascadeEstimator, replayed: LogReplay, report: dict) -> dict[str, Path]:
@@ -188,7 +216,7 @@ def _replay_outputs(folder: Path, log: Path, estimator: CascadeEstimator, replay
         ),
         "samples": write_parquet(folder / "samples.parquet", result),
         "figure": error_figure(folder / "errors.png", result),
-        "summary": write_summary(folder / "summary.json", report | {"warnings": replayed.warnings}),
+        "summary": write_summary(folder / "summary.json", report),
     }
 
 
@@ -202,8 +230,9 @@ def _distinct_stems(logs: list[Path]) -> list[Path]:
     return logs
 
 
-def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, options: dict, strict: bool) -> None:
-    """Each log replayed into `out_root/<stem>`, a table of all at the end; exit 1 only when none could be replayed.
+def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, options: dict, strict: bool, as_json: bool) -> None:
+    """Each log replayed into `out_root/<stem>`, a table of all at the end (or, as JSON, a list of each log's summary or
+    why it was skipped); exit 1 only when none could be replayed.
     With `strict` every output is staged and moved into place only once all logs are replayed, so a bad log leaves none."""
     out_root = out_root.resolve()
     require_writable(out_root)
@@ -215,15 +244,18 @@ def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, opt
                 replace_folder(staging / log.stem, out_root / log.stem)
     else:
         rows = _replay_each(logs, estimator, options, strict, lambda log, outputs: _write_outputs(out_root / log.stem, outputs))
-    _print_batch(rows, estimator.network.version)
-    if not any(rows.values()):
+    if as_json:
+        print_json([{"log": str(log), "skipped": row} if isinstance(row, str) else row for log, row in rows.items()])
+    else:
+        _print_batch(rows, estimator.network.version)
+    if all(isinstance(row, str) for row in rows.values()):
         raise UserError(f"none of the {len(logs)} logs could be replayed")
 
 
-def _replay_each(logs: list[Path], estimator: CascadeEstimator, options: dict, strict: bool, write) -> dict[Path, dict | None]:
-    """Per log its summary, written by `write(log, outputs)`, or None for a log skipped with a warning naming it and
-    why; with `strict` such a log stops the run."""
-    rows: dict[Path, dict | None] = {}
+def _replay_each(logs: list[Path], estimator: CascadeEstimator, options: dict, strict: bool, write) -> dict[Path, dict | str]:
+    """Per log its summary, written by `write(log, outputs)`, or why it was skipped, for a log skipped with a warning
+    naming it and why; with `strict` such a log stops the run."""
+    rows: dict[Path, dict | str] = {}
     for log in logs:
         try:
             replayed, report = _replayed(log, estimator, options)
@@ -231,7 +263,7 @@ def _replay_each(logs: list[Path], estimator: CascadeEstimator, options: dict, s
             if strict:
                 raise UserError(f"{exc} (--strict: no replay written)") from None
             console.print(f"[yellow]warning[/yellow]: skipped {escape(str(log))}: {escape(str(exc))}")
-            rows[log] = None
+            rows[log] = str(exc)
             continue
         write(log, functools.partial(_replay_outputs, log=log, estimator=estimator, replayed=replayed, report=report))
         rows[log] = report
@@ -246,11 +278,11 @@ def _write_staged(staging: Path, log: Path, outputs) -> None:
     outputs(folder)
 
 
-def _print_batch(rows: dict[Path, dict | None], model: str) -> None:
+def _print_batch(rows: dict[Path, dict | str], model: str) -> None:
     """One row per log: samples, the cascade's converged share and its worst error per axis, or why it was skipped."""
     table = Table("log", "samples", "converged", *(f"worst {a} ({UNITS[a]})" for a in AXES), title=f"model {model}")
     for log, row in rows.items():
-        if row is None:
+        if isinstance(row, str):
             table.add_row(escape(log.name), "skipped", *["-"] * (1 + len(AXES)))
             continue
         worst = row.get("cascade") or {}
@@ -275,15 +307,13 @@ def _print_batch(rows: dict[Path, dict | None], model: str) -> None:
     type=click.Path(file_okay=False, path_type=Path),
     help="Also write samples.parquet, summary.json (the report) and errors.png here.",
 )
-@acceptance_options
+@acceptance_options(solve_cap=False)
 @robot_option
 @registry_option
 @reported
 def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_path, registry_dir) -> None:
     """The evaluation report of the cascade on a paper text file or a dataset split, solved as one batch: the same
     report, for the same model and samples, as `training evaluate` and the model card give."""
-    if acceptance["max_solve_ms"] is not None:
-        raise click.UsageError("--max-solve-ms caps the one-at-a-time solves of `replay run`; `replay evaluate` solves a batch")
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
     if out_dir is not None:
         _writable_out(out_dir)
@@ -335,8 +365,9 @@ def _print_report(name: str, report: dict, title: str) -> None:
 @click.option("--seed", default=0, show_default=True, help="Seed of the random starts of the baseline.")
 @robot_option
 @registry_option
+@json_option
 @reported
-def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_path, registry_dir) -> None:
+def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_path, registry_dir, as_json) -> None:
     """The published evaluation with our code: 50-point trajectory (and a validation split),
     random-start Newton-Raphson vs network alone vs cascade, next to the paper's table 4."""
     estimator = _estimator(robot_path, registry_dir, model, dict.fromkeys(ACCEPTANCE))
@@ -345,7 +376,10 @@ def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_pat
         paths = _write_outputs(out_dir, lambda folder: paper_experiment(folder, estimator, validation, seed=seed))
     for label, path in paths.items():
         console.print(f"{label:>10}: {path}")
-    click.echo(paths["report"])
+    if as_json:
+        print_json(from_json(paths["results"].read_text()) | {"paths": {label: str(path) for label, path in paths.items()}})
+    else:
+        click.echo(paths["report"])
 
 
 def _writable_out(out_dir: Path) -> Path:
