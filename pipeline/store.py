@@ -100,7 +100,7 @@ class Store:
                 table = rows(samples.q, samples.lengths, samples.poses, "paper-txt", Path(path).name, 0, 1.0, split)
                 shards.append(write_shard(table, staging / f"paper-{len(inputs):05d}.parquet"))
             if not shards or not sum(s["rows"] for s in shards):
-                raise StoreError("nothing to build: no synthetic samples and no usable field or paper samples")
+                raise StoreError(f"nothing to build: {_why_empty(options, inputs)}")
             manifest = _manifest(recipe, options, inputs, shards)
             (staging / MANIFEST).write_text(to_json(manifest))
             if not publish(staging, self.root / manifest["id"]):
@@ -227,6 +227,15 @@ MANIFEST_FIELDS = (
     ("shards", list),
 )
 INPUT_FIELDS = (("kind", str), ("path", str), ("sha256", str))
+
+
+def _why_empty(options: BuildOptions, inputs: list[dict]) -> str:
+    """Why a build has no rows, input by input, so the one line names the file that gave nothing."""
+    reasons = ["no synthetic samples" + ("" if options.synthetic else " (--no-synthetic)")]
+    reasons += [f"{i['path']}: {i.get('skipped') or 'no usable samples'}" for i in inputs]
+    if not inputs:
+        reasons.append("no field logs or paper files given (a --log folder without *.mcap files gives none)")
+    return "; ".join(reasons)
 
 
 def read_manifest(folder: Path) -> dict:

@@ -427,7 +427,6 @@ MANIFEST_UNCHECKED = (
 )
 KNOWN = {  # failing cells, recorded in docs/reliability.md: strict xfails, so that a fix shows
     ("pipeline build-dataset RECIPE", "offsets-in-cm"): "u offsets of +-25 m accepted and built (no plausibility bound)",
-    ("pipeline build-dataset --log", "truncated-10%"): "no intact message: `nothing to build` without naming the log",
     ("pipeline build-dataset --log", "a-folder"): "a folder is a folder of logs, here none: `nothing to build` without naming it",
     ("pipeline build-dataset --paper-txt", "truncated-10%"): UNDETECTED_CUT,
     ("pipeline build-dataset --paper-txt", "truncated-90%"): UNDETECTED_CUT,
