@@ -140,8 +140,21 @@ def load_recipe(path: str | Path) -> Recipe:
                 "poses",
                 f"configurations.count x poses.per_configuration is {total:,} samples, at most {MAX_SAMPLES:,} fit in one build",
             )
-    recipe.robot()
+    _check_travel(root, recipe)
     return recipe
+
+
+def _check_travel(root: Section, recipe: Recipe) -> None:
+    """An anchor offset range wider than the anchors can travel is a unit mistake (cm for m), not a
+    recipe: building it would pile the configurations up at the limits."""
+    low, high = recipe.robot().u_limits
+    offsets = recipe.configurations.u_offset_m
+    if offsets[1] - offsets[0] > high - low:
+        raise root.error(
+            "configurations",
+            f"u_offset_m {list(offsets)} spans {offsets[1] - offsets[0]:g} m, more than the {high - low:g} m an anchor of "
+            f"this robot can travel ({low:g} to {high:g} m): is it in centimetres?",
+        )
 
 
 __all__ = ["ConfigError", "Recipe", "Stream", "load_recipe"]

@@ -426,7 +426,6 @@ MANIFEST_UNCHECKED = (
     "exit 0 and trained: manifest fields the fit does not read are not checked (the manifest is not compared with its id)"
 )
 KNOWN = {  # failing cells, recorded in docs/reliability.md: strict xfails, so that a fix shows
-    ("pipeline build-dataset RECIPE", "offsets-in-cm"): "u offsets of +-25 m accepted and built (no plausibility bound)",
     ("pipeline build-dataset --log", "a-folder"): "a folder is a folder of logs, here none: `nothing to build` without naming it",
     ("pipeline build-dataset --paper-txt", "truncated-10%"): UNDETECTED_CUT,
     ("pipeline build-dataset --paper-txt", "truncated-90%"): UNDETECTED_CUT,
