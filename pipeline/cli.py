@@ -16,7 +16,7 @@ from rich.table import Table
 
 from cablesquad import paths
 from cablesquad.atomic import write_file
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, wide_console
+from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, json_option, print_json, reported, wide_console
 from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
 from pipeline.calibrate import NAMES, POORLY_DETERMINED_M, parameters
@@ -87,9 +87,10 @@ def main() -> None:
 )
 @click.option("--workers", type=int, help="Processes for synthetic generation [all cores].")
 @store_option
+@json_option
 @reported
 def build_dataset(
-    recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers, store_dir
+    recipe, logs, papers, no_synthetic, max_field, field_weight, max_gap, strict, recalibrate, workers, store_dir, as_json
 ) -> None:
     """Build an immutable dataset version from RECIPE (a file or a packaged name; default: paper,
     the published data set), field logs and paper text files, and print its id."""
@@ -131,8 +132,12 @@ def build_dataset(
         console.print(f"[bold]note[/bold]: {escape(note)}")
     _print_counts(manifest, console)
     state = "built" if new else "already in the store (same inputs, same id)"
-    console.print(f"{state} in {time.perf_counter() - started:.1f} s: {store.resolve(manifest['id'])}")
-    click.echo(manifest["id"])
+    folder = store.resolve(manifest["id"])
+    console.print(f"{state} in {time.perf_counter() - started:.1f} s: {folder}")
+    if as_json:
+        print_json(manifest | {"path": str(folder), "new": new})
+    else:
+        click.echo(manifest["id"])
 
 
 def _print_counts(manifest: dict, out: Console) -> None:
@@ -144,20 +149,35 @@ def _print_counts(manifest: dict, out: Console) -> None:
 
 @main.command("list")
 @store_option
+@json_option
 @reported
-def list_versions(store_dir) -> None:
+def list_versions(store_dir, as_json) -> None:
     """The dataset versions in the store."""
     problems: list[str] = []
     versions = Store(store_dir).versions(problems)
     for problem in problems:
         console.print(f"[yellow]warning[/yellow]: left out {problem}")
+    if as_json:
+        print_json([_listing(m) for m in versions])
+        return
     if not versions:
         console.print(f"no datasets in {store_dir}")
         return
     table = Table("id", "recipe", "rows", "sources", "inputs")
-    for m in versions:
-        table.add_row(m["id"][:16], m["recipe"]["name"], f"{m['rows']:,}", ", ".join(sorted(m["counts"])), str(len(m["inputs"])))
+    for m in map(_listing, versions):
+        table.add_row(m["id"][:16], m["recipe"], f"{m['rows']:,}", ", ".join(m["sources"]), str(m["inputs"]))
     wide_console().print(table)
+
+
+def _listing(manifest: dict) -> dict:
+    """A version's row of `pipeline list`: id, recipe name, rows, sources (sorted) and the number of inputs."""
+    return {
+        "id": manifest["id"],
+        "recipe": manifest["recipe"]["name"],
+        "rows": manifest["rows"],
+        "sources": sorted(manifest["counts"]),
+        "inputs": len(manifest["inputs"]),
+    }
 
 
 @main.command()
@@ -193,11 +213,12 @@ def show(dataset_id, as_json, store_dir) -> None:
 @click.argument("first")
 @click.argument("second")
 @store_option
+@click.option("--json", "as_json", is_flag=True, help="Accepted as by every command: the diff is printed as JSON either way.")
 @reported
-def diff_versions(first, second, store_dir) -> None:
+def diff_versions(first, second, store_dir, as_json) -> None:
     """What changed from version FIRST to SECOND: inputs, recipe, counts, statistics."""
     store = Store(store_dir)
-    click.echo(json.dumps(diff(store.manifest(first), store.manifest(second)), indent=2, sort_keys=True))
+    print_json(diff(store.manifest(first), store.manifest(second)))
 
 
 @main.command()
@@ -206,11 +227,14 @@ def diff_versions(first, second, store_dir) -> None:
 @click.option("--split", type=click.Choice(SPLITS), help="Only this split.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="File to write.")
 @store_option
+@json_option
 @reported
-def export(dataset_id, fmt, split, out, store_dir) -> None:
+def export(dataset_id, fmt, split, out, store_dir, as_json) -> None:
     """Write a version as the paper's 13-column text (cm, degrees), CSV or one Parquet file."""
     written = Store(store_dir).export(dataset_id, fmt, out, split)
     console.print(f"wrote {written:,} rows to {out}")
+    if as_json:
+        print_json({"path": str(out), "rows": written, "format": fmt, "split": split})
 
 
 @main.command()
@@ -227,8 +251,9 @@ def export(dataset_id, fmt, split, out, store_dir) -> None:
 )
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a log sample may be interpolated across.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Calibrated robot file to write.")
+@json_option
 @reported
-def calibrate(robot_yaml, logs, papers, max_gap, out) -> None:
+def calibrate(robot_yaml, logs, papers, max_gap, out, as_json) -> None:
     """Fit the stay cables' base points, the attachment points and the winch length offsets of
     ROBOT_YAML (a file or a packaged name) to samples with reference poses; write the calibrated robot file."""
     if out.exists():
@@ -240,17 +265,41 @@ def calibrate(robot_yaml, logs, papers, max_gap, out) -> None:
         raise click.ClickException("no samples with reference poses: give --log runs with a tracker or --paper-txt files")
     q, lengths, poses = (np.concatenate([getattr(s, k) for s in usable]) for k in ("q", "lengths", "poses"))
     result = fit_geometry(robot.config, q, lengths, poses)
+    fitted = list(zip(NAMES, parameters(robot.config), result.parameters, result.std))
     table = Table("parameter", "before", "after", "std", title=f"calibration of {robot.config.name} on {len(poses):,} samples")
-    for name, before, after, std in zip(NAMES, parameters(robot.config), result.parameters, result.std):
+    for name, before, after, std in fitted:
         flag = " [red](poorly determined)[/red]" if not std <= POORLY_DETERMINED_M else ""
         table.add_row(name, f"{before:+.6f}", f"{after:+.6f}", f"{std:.2e}{flag}")
     console.print(table)
-    for label, residual in (("before", result.residual_before), ("after", result.residual_after)):
-        console.print(f"residual {label}: RMS {np.sqrt(np.mean(residual**2)):.3e} m, max {residual.max():.3e} m per sample")
+    residuals = {label: _residual(r) for label, r in (("before", result.residual_before), ("after", result.residual_after))}
+    for label, residual in residuals.items():
+        console.print(f"residual {label}: RMS {residual['rms_m']:.3e} m, max {residual['max_m']:.3e} m per sample")
     if result.poorly_determined:
         console.print(
             f"[yellow]poorly determined by these samples[/yellow]: {', '.join(result.poorly_determined)}; "
             "add runs with other configurations"
         )
     write_file(out, calibrated_yaml(result.robot))
-    click.echo(f"wrote {out}")
+    if not as_json:
+        click.echo(f"wrote {out}")
+        return
+    print_json(
+        {
+            "robot": robot.config.name,
+            "samples": len(poses),
+            "parameters": {name: {"before": float(b), "after": float(a), "std": _finite(s)} for name, b, a, s in fitted},
+            "poorly_determined": result.poorly_determined,
+            "residual": residuals,
+            "path": str(out),
+        }
+    )
+
+
+def _residual(residual: np.ndarray) -> dict[str, float]:
+    """RMS and maximum of the per-sample residuals (m)."""
+    return {"rms_m": float(np.sqrt(np.mean(residual**2))), "max_m": float(residual.max())}
+
+
+def _finite(value: float) -> float | None:
+    """`value`, or None where it is not finite (a parameter the samples do not determine), for strict JSON."""
+    return float(value) if np.isfinite(value) else None

@@ -153,6 +153,20 @@ def paper_text_samples(path: Path) -> Samples:
     )
 
 
+def within_robot(samples: Samples, robot: Robot) -> Samples:
+    """`samples` of a paper text or CSV file, refused at the first row whose anchor travels, angles or cable lengths
+    this robot cannot have (a file in mm read as cm lands there)."""
+    outside = ~(robot.valid_configurations(samples.q) & robot.valid_lengths(samples.lengths))
+    if outside.any():
+        row = int(np.flatnonzero(outside)[0])
+        values = ", ".join(f"{v:g}" for v in (*samples.lengths[row], *samples.q[row, :4]))
+        raise SourceError(
+            f"{samples.lineage['path']}: data row {row + 1}: lengths and travels {values} m are outside what robot "
+            f"{robot.config.name} can have ({int(outside.sum())} of {len(outside)} rows): is the file in other units?"
+        )
+    return samples
+
+
 def _data_lines(path: Path) -> list[tuple[int, str]]:
     """(line number, text) of every line that is neither blank nor a `#` comment; refuses an empty file."""
     try:

@@ -29,7 +29,7 @@ from cablesquad.version import software_version
 from kinematics.names import CONFIGURATION, LENGTHS, POSE
 from kinematics.records import typed_field
 from pipeline.recipe import Recipe, Stream
-from pipeline.sources import Samples, field_samples, found_log_samples, paper_text_samples, to_paper_text
+from pipeline.sources import Samples, field_samples, found_log_samples, paper_text_samples, to_paper_text, within_robot
 from pipeline.synthetic import assign_splits, generate
 from pipeline.table import merge_statistics, rows, write_shard
 
@@ -93,7 +93,7 @@ class Store:
             usable = [s for s in field if len(s.poses)]
             shards += self._field_shards(recipe, usable, options, staging)
             for path in options.paper_files:
-                samples = paper_text_samples(path)
+                samples = within_robot(paper_text_samples(path), robot)
                 inputs.append(samples.lineage)
                 order = np.random.default_rng([recipe.seed, Stream.PAPER_TEXT]).permutation(len(samples.poses))
                 split = assign_splits(order, len(samples.poses), recipe.split.fractions)

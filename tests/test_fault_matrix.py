@@ -429,7 +429,6 @@ KNOWN = {  # failing cells, recorded in docs/reliability.md: strict xfails, so t
     ("pipeline build-dataset --log", "a-folder"): "a folder is a folder of logs, here none: `nothing to build` without naming it",
     ("pipeline build-dataset --paper-txt", "truncated-10%"): UNDETECTED_CUT,
     ("pipeline build-dataset --paper-txt", "truncated-90%"): UNDETECTED_CUT,
-    ("pipeline build-dataset --paper-txt", "in-mm"): "lengths and travels in mm instead of cm (x10) accepted and built",
     ("training fit (manifest)", "out-of-range"): MANIFEST_UNCHECKED,
     ("recorder info", "truncated-10%"): "exit 0 without a warning that counts what was lost",
     ("training list (aliases)", "list-10^6"): "exit 0: a million aliases to versions not in the registry, without a word",
