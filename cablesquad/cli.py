@@ -13,11 +13,15 @@ import click
 from rich.console import Console
 
 from cablesquad.errors import Busy, UserError
+from cablesquad.jsonfile import to_json
 from cablesquad.paths import config_path
 
 F = TypeVar("F", bound=Callable[..., Any])
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 PIPED_WIDTH = 1000  # columns when the output is not a terminal: rich would cut tables to 80
+json_option = click.option(
+    "--json", "as_json", is_flag=True, help="Print the result as JSON on stdout (progress and warnings stay on stderr)."
+)
 
 
 def wide_console(stderr: bool = False) -> Console:
@@ -26,6 +30,11 @@ def wide_console(stderr: bool = False) -> Console:
     if not out.is_terminal:
         out.width = PIPED_WIDTH
     return out
+
+
+def print_json(value: object) -> None:
+    """`value` on stdout as one strict JSON document (a non-finite number is a bug: ValueError), for `--json`."""
+    click.echo(to_json(value))
 
 
 def reported(command: F) -> F:

@@ -13,7 +13,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from cablesquad import paths
-from cablesquad.cli import CONTEXT_SETTINGS, reported, robot_file_option, wide_console
+from cablesquad.cli import CONTEXT_SETTINGS, json_option, print_json, reported, robot_file_option, wide_console
 from cablesquad.errors import UserError
 from cablesquad.version import software_version
 from kinematics.robot import Robot
@@ -101,6 +101,7 @@ def main() -> None:
 @click.option("--seed", default=0, show_default=True)
 @click.option("--truth", type=click.Path(path_type=Path), help="Write the true poses and configurations (.npz).")
 @key_option
+@json_option
 @reported
 def simulate(
     target,
@@ -116,6 +117,7 @@ def simulate(
     seed,
     truth,
     key_file,
+    as_json,
     **overrides,
 ) -> None:
     """Play the robot side of a field run: every source's frames, with imperfections, sent to a recorder."""
@@ -134,6 +136,8 @@ def simulate(
     except OSError as exc:
         raise click.ClickException(f"cannot send to {transport}://{target}: {exc.strerror or exc}") from None
     console.print(f"sent {sent} frames")
+    if as_json:
+        print_json({"sent": sent, "frames": len(frames), "target": f"{transport}://{target}", "truth": truth and str(truth)})
 
 
 @main.command()
@@ -189,6 +193,7 @@ def simulate(
     help="Once listening, write the bound ports and the log path here as JSON (docs/log-format.md).",
 )
 @key_option
+@json_option
 @reported
 def record(
     out,
@@ -207,6 +212,7 @@ def record(
     status,
     ready_file,
     key_file,
+    as_json,
 ) -> None:
     """Record a field run: listen for frames, write MCAP (flushed every second) until stopped."""
     robot = Robot.from_yaml(robot_yaml)
@@ -261,8 +267,13 @@ def record(
             " in the log, each with its sender in /squad/raw",
             err=True,
         )
-    for path in series.paths:
-        click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    written = {path: path.stat().st_size for path in series.paths}
+    if as_json:
+        files = [{"path": str(path), "bytes": size} for path, size in written.items()]
+        print_json(summary | {"files": files, "failure": recorder.failure})
+    else:
+        for path, size in written.items():
+            click.echo(f"wrote {path} ({size / 1e6:.2f} MB)")
     if recorder.failure:
         raise click.ClickException(f"stopped recording: {recorder.failure}")
 
@@ -343,8 +354,9 @@ def _print_info(log: Path, described: dict) -> None:
     type=click.Path(path_type=Path),
     help="File or folder to write to, e.g. on another disk (default: LOG with .recovered.mcap).",
 )
+@json_option
 @reported
-def recover(log: Path, out: Path | None) -> None:
+def recover(log: Path, out: Path | None, as_json: bool) -> None:
     """Salvage a damaged or truncated log into a valid indexed MCAP, keeping every intact message."""
     out = out / log.with_suffix(".recovered.mcap").name if out and out.is_dir() else out or log.with_suffix(".recovered.mcap")
     if out.exists():
@@ -357,12 +369,26 @@ def recover(log: Path, out: Path | None) -> None:
     except OSError as exc:
         raise click.ClickException(f"cannot write {out}: {exc.strerror or exc}; nothing was written") from None
     click.echo(f"{log}: {state(found)}; {written} messages kept, {_lost(found)}", err=True)
-    click.echo(f"wrote {out}")
+    if as_json:
+        lost = _lost_count(found)
+        print_json(
+            {"log": str(log), "state": state(found), "kept": written, "lost": lost, "complete": found.complete, "path": str(out)}
+        )
+    else:
+        click.echo(f"wrote {out}")
+
+
+def _lost_count(found: Salvage) -> int | None:
+    """How many messages `recover` could not keep (None: unknown); those after the cut of a log not closed are not in
+    the file to count."""
+    if not (found.lost_chunks or found.orphans):
+        return 0
+    return None if found.lost_messages is None else found.lost_messages + found.orphans
 
 
 def _lost(found: Salvage) -> str:
-    """How many messages `recover` could not keep; those after the cut of a log not closed are not in the file to count."""
-    lost = found.lost_messages
-    known = "an unknown number" if lost is None else f"{lost + found.orphans}"
+    """`_lost_count` in words."""
+    lost = _lost_count(found)
+    known = "an unknown number" if lost is None else f"{lost}"
     counted = "none" if not (found.lost_chunks or found.orphans) else known
     return f"{counted} lost" + ("" if found.complete else " before the cut (what was written after it is not in the file)")

@@ -12,7 +12,16 @@ from rich.table import Column, Table
 
 from cablesquad import paths
 from cablesquad.atomic import require_writable, writing_to
-from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, reported, robot_file_option, wide_console
+from cablesquad.cli import (
+    CONTEXT_SETTINGS,
+    ConfigFile,
+    home_folder_option,
+    json_option,
+    print_json,
+    reported,
+    robot_file_option,
+    wide_console,
+)
 from cablesquad.splits import SPLITS
 from kinematics.accuracy import REPORT_COLUMNS, evaluate_estimator, report_rows
 from kinematics.artifact import ArtifactError, card_field
@@ -65,6 +74,7 @@ def main() -> None:
 @robot_option
 @store_option
 @registry_option
+@json_option
 @reported
 def fit(
     dataset,
@@ -82,6 +92,7 @@ def fit(
     robot_path,
     store_dir,
     registry_dir,
+    as_json,
 ) -> None:
     """Train the pose network on DATASET, export the artifact, register it and print its version."""
     config = load_train_config(config_path).with_trainer(
@@ -111,7 +122,20 @@ def fit(
     _print_metrics(result.metrics, f"model {result.version} ({result.epochs} epochs, {result.seconds:.0f} s)")
     state = "registered" if result.new else "already registered (identical weights)"
     console.print(f"{state}: {result.folder}" + (" [bold](champion)[/bold]" if promote else ""))
-    click.echo(result.version)
+    if as_json:
+        print_json(
+            {
+                "version": result.version,
+                "path": str(result.folder),
+                "new": result.new,
+                "champion": promote,
+                "epochs": result.epochs,
+                "seconds": result.seconds,
+                "metrics": result.metrics,
+            }
+        )
+    else:
+        click.echo(result.version)
 
 
 def _require_writable(config: TrainConfig, registry: Path, log_dir: Path) -> None:
@@ -125,32 +149,53 @@ def _require_writable(config: TrainConfig, registry: Path, log_dir: Path) -> Non
 
 @main.command("list")
 @registry_option
+@json_option
 @reported
-def list_models(registry_dir) -> None:
+def list_models(registry_dir, as_json) -> None:
     """The registered model versions, oldest first, with their validation accuracy."""
     registry = WritableRegistry(registry_dir)
     cards = registry.versions()
+    aliases = {v: k for k, v in registry.aliases().items()}
+    listed = [
+        {"version": card["version"], "alias": aliases.get(card["version"])} | _listing(card, registry.root / card["version"])
+        for card in cards
+    ]
+    if as_json:
+        print_json(listed)
+        return
     if not cards:
         console.print(f"no models in {registry_dir}")
         return
-    aliases = {v: k for k, v in registry.aliases().items()}
     table = Table(Column("version", no_wrap=True, min_width=12), "alias", "created", "dataset", "config", "val R^2", "cascade")
-    for card in cards:
-        table.add_row(card["version"], aliases.get(card["version"], ""), *_listing_row(card, registry.root / card["version"]))
+    for entry in listed:
+        table.add_row(entry["version"], entry["alias"] or "", *_listing_row(entry))
     wide_console().print(table)
 
 
-def _listing_row(card: dict, folder: Path) -> tuple[str, ...]:
-    """created, dataset, config, val R^2, cascade of a card; a malformed card says so in its row."""
+def _listing(card: dict, folder: Path) -> dict:
+    """created, dataset id, config name, validation R^2 and cascade convergence of a card, or `malformed`: what is wrong."""
     try:
         created, dataset = card_field(card, "created", str, folder), card_field(card, "dataset.id", str, folder)
         config, validation = card_field(card, "config.name", str, folder), card_field(card, "metrics.validation", dict, folder)
     except ArtifactError as exc:
-        return ("[red]malformed card[/red]", str(exc), "", "", "")
+        return {"malformed": str(exc)}
     r2, convergence = validation.get("r2"), validation.get("cascade_convergence")
     if not (r2 is None or isinstance(r2, (int, float))) or not isinstance(convergence, (int, float)):
-        return ("[red]malformed card[/red]", f"{folder / 'card.json'}: metrics.validation holds {validation!r}", "", "", "")
-    return created[:16], dataset[:8], config, _number(r2, ".6f"), f"{convergence:.2%}"
+        return {"malformed": f"{folder / 'card.json'}: metrics.validation holds {validation!r}"}
+    return {"created": created, "dataset": dataset, "config": config, "val_r2": r2, "cascade_convergence": convergence}
+
+
+def _listing_row(entry: dict) -> tuple[str, ...]:
+    """created, dataset, config, val R^2, cascade of a `_listing`; a malformed card says so in its row."""
+    if "malformed" in entry:
+        return ("[red]malformed card[/red]", entry["malformed"], "", "", "")
+    return (
+        entry["created"][:16],
+        entry["dataset"][:8],
+        entry["config"],
+        _number(entry["val_r2"], ".6f"),
+        f"{entry['cascade_convergence']:.2%}",
+    )
 
 
 @main.command()
@@ -177,8 +222,9 @@ def show(version, as_json, registry_dir) -> None:
 @main.command()
 @click.argument("version")
 @registry_option
+@json_option
 @reported
-def promote(version, registry_dir) -> None:
+def promote(version, registry_dir, as_json) -> None:
     """Make VERSION the champion (the alias moves atomically). Refused, with nothing changed, when the champion moved
     between this command reading it and taking the registry's lock (another promotion won), or when the registry is busy."""
     registry = WritableRegistry(registry_dir)
@@ -187,6 +233,8 @@ def promote(version, registry_dir) -> None:
     with registry.locked(timeout_s=PROMOTE_WAIT_S):
         chosen = registry.move_alias("champion", version, expected=before)
     console.print(f"champion is now {chosen} (was {before or 'unset'})")
+    if as_json:
+        print_json({"champion": chosen, "previous": before})
 
 
 @main.command()
@@ -234,8 +282,9 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
 @click.option("--strict", is_flag=True, help="Refuse a new log that cannot be used, or a damaged one, instead of skipping it.")
 @store_option
 @registry_option
+@json_option
 @reported
-def retrain(config_path, log_dir, progress, strict, store_dir, registry_dir) -> None:
+def retrain(config_path, log_dir, progress, strict, store_dir, registry_dir, as_json) -> None:
     """The scheduled job: new field logs -> new dataset -> challenger -> gates -> promotion.
 
     Exits 0 with one line when there is nothing new, 0 after a run (promoted or not; the
@@ -249,6 +298,10 @@ def retrain(config_path, log_dir, progress, strict, store_dir, registry_dir) -> 
     outcome = run_retrain(config, store_dir, registry_dir, progress=progress, log_dir=log_dir, strict=strict)
     for path, reason in outcome.skipped.items():
         click.echo(f"warning: skipped {path}: {reason}", err=True)
+    if as_json:
+        paths = [str(path) for path in outcome.paths]
+        print_json({"message": outcome.message, "report": outcome.report, "paths": paths, "skipped": outcome.skipped})
+        return
     click.echo(outcome.message)
     for path in outcome.paths:
         click.echo(f"report: {path}")
