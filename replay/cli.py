@@ -37,7 +37,7 @@ from recorder.info import log_files
 from replay.figure import error_figure
 from replay.outputs import summary, write_mcap, write_parquet, write_summary
 from replay.paper import paper_experiment
-from replay.results import batch_replay
+from replay.results import as_replay
 from replay.run import LogReplay, ReplayError, replay_log
 from replay.view import open_viewer, write_recording
 
@@ -325,7 +325,7 @@ def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_
     cascade = estimator.estimate(samples.q)
     report = evaluation_report(samples.poses, cascade.guesses, cascade)
     if out_dir is not None:
-        result = batch_replay(name, np.arange(len(samples.q)), samples.q, cascade, samples.poses)
+        result = as_replay(name, np.arange(len(samples.q)), samples.q, cascade, samples.poses)
         paths = _write_outputs(
             out_dir,
             lambda folder: {

@@ -16,7 +16,7 @@ from kinematics.fk import Verdict
 from kinematics.paper import published_trajectory
 from pipeline.arrays import Arrays
 from replay.figure import error_figure
-from replay.results import ReplayResult, batch_replay
+from replay.results import ReplayResult, as_replay
 
 TRAJECTORY = "published trajectory (50 points)"
 RIGHT_ROOT_M = 1e-6  # a converged pose this close to the truth (m, and rad for phi) is the right root
@@ -70,7 +70,7 @@ def paper_experiment(folder: Path, estimator: CascadeEstimator, validation: Arra
         sets[f"validation split ({len(validation.q):,} samples)"] = validation
     results = {name: compare(estimator, samples, seed) for name, samples in sets.items()}
     seconds = np.arange(len(trajectory.q)) * 1_000_000_000
-    replay = batch_replay("paper-trajectory", seconds, trajectory.q, results[TRAJECTORY][1], trajectory.poses)
+    replay = as_replay("paper-trajectory", seconds, trajectory.q, results[TRAJECTORY][1], trajectory.poses)
     paths = {
         "figure": error_figure(folder / "errors.png", replay),
         "trajectory": _trajectory_figure(folder / "trajectory.png", replay),

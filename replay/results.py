@@ -10,6 +10,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from kinematics.cascade import CascadeResult
+    from kinematics.fk import FKResult
 
 
 @dataclass(frozen=True)
@@ -51,14 +52,23 @@ class ReplayResult:
         return (self.time_ns - self.time_ns[0]) * 1e-9 if len(self) else np.empty(0)
 
 
-def batch_replay(name: str, time_ns: np.ndarray, q: np.ndarray, cascade: CascadeResult, reference: np.ndarray) -> ReplayResult:
-    """The cascade's batch result on samples q with known poses (`CascadeEstimator.estimate`) as a replay, for the
-    outputs written from one; `time_ns` stands in for the times such samples do not have."""
+def as_replay(
+    name: str,
+    time_ns: np.ndarray,
+    q: np.ndarray,
+    cascade: CascadeResult,
+    reference: np.ndarray | None,
+    network: np.ndarray | None = None,
+    baseline: FKResult | None = None,
+) -> ReplayResult:
+    """The cascade's result on samples q as a replay, for the outputs written from one. `network`: the network's
+    guess of every sample where the cascade warm-started (else the cascade's own guesses); `time_ns` stands in
+    for the times that dataset rows do not have."""
     return ReplayResult(
         name,
         np.asarray(time_ns, dtype=np.int64),
         q,
-        cascade.guesses,
+        cascade.guesses if network is None else network,
         cascade.poses,
         cascade.verdict,
         cascade.residual,
@@ -69,5 +79,7 @@ def batch_replay(name: str, time_ns: np.ndarray, q: np.ndarray, cascade: Cascade
         cascade.statistic,
         cascade.stage,
         reference,
-        suspect_cable=cascade.suspect_cable,
+        None if baseline is None else baseline.poses,
+        None if baseline is None else baseline.verdict,
+        cascade.suspect_cable,
     )

@@ -13,7 +13,7 @@ from cablesquad.errors import UserError
 from kinematics.cascade import CascadeEstimator
 from kinematics.robot import Robot
 from recorder.reader import LogStreams, alignment_spread, read_log_noting_damage, synchronise
-from replay.results import ReplayResult
+from replay.results import ReplayResult, as_replay
 
 
 class ReplayError(UserError):
@@ -149,22 +149,4 @@ def estimate(
         base = estimator.policy.judged(
             estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=math.inf), q[:, :4], q[:, 4:], spread
         )
-    return ReplayResult(
-        name,
-        np.asarray(times, dtype=np.int64),
-        q,
-        network,
-        cascade.poses,
-        cascade.verdict,
-        cascade.residual,
-        cascade.iterations,
-        cascade.seconds,
-        cascade.start,
-        cascade.covariance,
-        cascade.statistic,
-        cascade.stage,
-        reference,
-        None if base is None else base.poses,
-        None if base is None else base.verdict,
-        cascade.suspect_cable,
-    )
+    return as_replay(name, times, q, cascade, reference, network, base)

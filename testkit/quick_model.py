@@ -137,3 +137,13 @@ def write_artifact(folder: Path, state: dict[str, torch.Tensor], activation: str
     }
     (folder / "card.json").write_text(json.dumps(card, indent=2))
     return folder
+
+
+def champion_registry(folder: Path, robot: Robot) -> Path:
+    """A registry at `folder` whose champion is a tiny network trained in seconds, for the tests that
+    only need a model to get past loading one (its poses are poor)."""
+    staged = write_artifact(folder / "staged", train(robot, hidden=(16,), samples=2000, steps=50), "tanh", robot)
+    version = json.loads((staged / "card.json").read_text())["version"]
+    staged.rename(folder / version)
+    (folder / "aliases.json").write_text(json.dumps({"champion": version}))
+    return folder

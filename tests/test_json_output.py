@@ -12,7 +12,7 @@ import pytest
 
 from kinematics.robot import Robot
 from recorder.reader import read_log
-from testkit.quick_model import train, write_artifact
+from testkit.quick_model import champion_registry
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import write_recipe
 from tests.recorder.test_damaged_logs import write_log
@@ -91,13 +91,7 @@ def test_recorder_recover_prints_kept_and_lost_counts_and_the_output(tmp_path):
 @pytest.fixture(scope="module")
 def registry(tmp_path_factory) -> Path:
     """A registry whose champion is a small network trained in seconds."""
-    robot = Robot.from_yaml(PAPER_YAML)
-    folder = tmp_path_factory.mktemp("json-models") / "models"
-    staged = write_artifact(folder / "staged", train(robot, hidden=(16,), samples=2000, steps=50), "tanh", robot)
-    version = json.loads((staged / "card.json").read_text())["version"]
-    staged.rename(folder / version)
-    (folder / "aliases.json").write_text(json.dumps({"champion": version}))
-    return folder
+    return champion_registry(tmp_path_factory.mktemp("json-models") / "models", Robot.from_yaml(PAPER_YAML))
 
 
 def test_replay_run_prints_the_summary_of_one_log_or_of_each_log_of_a_folder(registry, tmp_path):

@@ -20,7 +20,7 @@ from recorder.log_format import JOINT_NAMES, TOPIC_JOINTS, TOPIC_REFERENCE, pose
 from recorder.mcap_log import LogWriter, run_metadata
 from recorder.reader import read_log
 from recorder.salvage import MAGIC, NotMcap, salvage
-from testkit.quick_model import train, write_artifact
+from testkit.quick_model import champion_registry
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import write_recipe
 
@@ -78,13 +78,7 @@ def logs(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def registry(tmp_path_factory) -> Path:
     """A registry whose champion is a small network trained in seconds: replay must get as far as reading the log."""
-    robot = Robot.from_yaml(PAPER_YAML)
-    folder = tmp_path_factory.mktemp("damaged-models") / "models"
-    staged = write_artifact(folder / "staged", train(robot, hidden=(16,), samples=2000, steps=50), "tanh", robot)
-    version = json.loads((staged / "card.json").read_text())["version"]
-    staged.rename(folder / version)
-    (folder / "aliases.json").write_text(json.dumps({"champion": version}))
-    return folder
+    return champion_registry(tmp_path_factory.mktemp("damaged-models") / "models", Robot.from_yaml(PAPER_YAML))
 
 
 def test_a_byte_flipped_anywhere_is_found_and_never_alters_a_message(logs, tmp_path):

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from kinematics.robot import Robot
-from testkit.quick_model import train, write_artifact
+from testkit.quick_model import champion_registry
 from tests.conftest import PAPER_YAML
 from tests.recorder.test_damaged_logs import write_log
 
@@ -31,13 +31,7 @@ def replay(*args) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def registry(tmp_path_factory) -> Path:
     """A registry whose champion is a small network trained in seconds."""
-    robot = Robot.from_yaml(PAPER_YAML)
-    folder = tmp_path_factory.mktemp("many-models") / "models"
-    staged = write_artifact(folder / "staged", train(robot, hidden=(16,), samples=2000, steps=50), "tanh", robot)
-    version = json.loads((staged / "card.json").read_text())["version"]
-    staged.rename(folder / version)
-    (folder / "aliases.json").write_text(json.dumps({"champion": version}))
-    return folder
+    return champion_registry(tmp_path_factory.mktemp("many-models") / "models", Robot.from_yaml(PAPER_YAML))
 
 
 @pytest.fixture(scope="module")
