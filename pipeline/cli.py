@@ -36,7 +36,10 @@ def _logs(paths: tuple[Path, ...]) -> tuple[Path, ...]:
     out = []
     for path in paths:
         if path.is_dir():
-            out += sorted(path.glob("*.mcap"))
+            found = sorted(path.glob("*.mcap"))
+            if not found:
+                console.print(f"warning: {path} holds no *.mcap logs", markup=False, highlight=False)
+            out += found
         elif path.is_file():
             out.append(path)
         else:

@@ -254,9 +254,19 @@ def read_manifest(folder: Path) -> dict:
             if not (isinstance(value, dict) and all(isinstance(v, (int, float, type(None))) for v in value.values())):
                 raise StoreError(f"{path}: not a valid manifest ({name}.{key} should map names to numbers, got {value!r})")
     manifest["counts"] = {source: _current_split_names(counts, path) for source, counts in manifest["counts"].items()}
+    _check_rows(manifest, path)
     if manifest["id"] != folder.name:
         raise StoreError(f"{path}: not a valid manifest (it names version {manifest['id']!r} but lies in {folder.name!r})")
     return manifest
+
+
+def _check_rows(manifest: dict, path: Path) -> None:
+    """The manifest's row count is its shards' (an edited `rows` would misreport what a model was trained on)."""
+    shard_rows = [shard.get("rows") if isinstance(shard, dict) else None for shard in manifest["shards"]]
+    if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shard_rows):
+        raise StoreError(f"{path}: not a valid manifest (every shard needs a count of its rows)")
+    if manifest["rows"] != sum(shard_rows):
+        raise StoreError(f"{path}: not a valid manifest (rows is {manifest['rows']}, its shards hold {sum(shard_rows)})")
 
 
 def _current_split_names(counts: dict, path: Path) -> dict:

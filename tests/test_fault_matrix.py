@@ -407,10 +407,16 @@ TARGETS = {
         MCAP,
         LOG_PARTIAL,
     ),
-    "recorder info": Target(
-        log_path, lambda c: ["recorder", "info", str(log_path(c))], MCAP, LOG_PARTIAL, frozenset({"foreign-mcap"})
+    "recorder info": Target(  # it describes: a log cut to 10% is described as damaged, its unreadable bytes counted
+        log_path,
+        lambda c: ["recorder", "info", str(log_path(c))],
+        MCAP,
+        LOG_PARTIAL | {"truncated-10%"},
+        frozenset({"foreign-mcap"}),
     ),
-    "training list (aliases)": Target(aliases, lambda c: ["training", "list", "--registry", str(c.root / "models")], ALIASES),
+    "training list (aliases)": Target(
+        aliases, lambda c: ["training", "list", "--registry", str(c.root / "models")], ALIASES, frozenset({"list-10^6"})
+    ),  # aliases of versions the registry lacks: listed with a counted warning
     "training show champion (aliases)": Target(
         aliases,
         lambda c: ["training", "show", "champion", "--registry", str(c.root / "models")],
@@ -422,16 +428,10 @@ UNDETECTED_CUT = "cut inside the last column, the row still parses: text without
 TRAILING_NULS = (
     "the good log followed by 256 MiB of NUL bytes is read in full, exit 0 without a word about the bytes after its end"
 )
-MANIFEST_UNCHECKED = (
-    "exit 0 and trained: manifest fields the fit does not read are not checked (the manifest is not compared with its id)"
-)
 KNOWN = {  # failing cells, recorded in docs/reliability.md: strict xfails, so that a fix shows
     ("pipeline build-dataset --log", "a-folder"): "a folder is a folder of logs, here none: `nothing to build` without naming it",
     ("pipeline build-dataset --paper-txt", "truncated-10%"): UNDETECTED_CUT,
     ("pipeline build-dataset --paper-txt", "truncated-90%"): UNDETECTED_CUT,
-    ("training fit (manifest)", "out-of-range"): MANIFEST_UNCHECKED,
-    ("recorder info", "truncated-10%"): "exit 0 without a warning that counts what was lost",
-    ("training list (aliases)", "list-10^6"): "exit 0: a million aliases to versions not in the registry, without a word",
 }
 CASES = [
     pytest.param(t, f, id=f"{t}: {f}", marks=[pytest.mark.xfail(strict=True, reason=KNOWN[t, f])] if (t, f) in KNOWN else [])

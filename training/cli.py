@@ -155,7 +155,9 @@ def list_models(registry_dir, as_json) -> None:
     """The registered model versions, oldest first, with their validation accuracy."""
     registry = WritableRegistry(registry_dir)
     cards = registry.versions()
-    aliases = {v: k for k, v in registry.aliases().items()}
+    named = registry.aliases()
+    _warn_dangling(registry.root, named, {card["version"] for card in cards})
+    aliases = {v: k for k, v in named.items()}
     listed = [
         {"version": card["version"], "alias": aliases.get(card["version"])} | _listing(card, registry.root / card["version"])
         for card in cards
@@ -170,6 +172,19 @@ def list_models(registry_dir, as_json) -> None:
     for entry in listed:
         table.add_row(entry["version"], entry["alias"] or "", *_listing_row(entry))
     wide_console().print(table)
+
+
+def _warn_dangling(root: Path, aliases: dict[str, str], versions: set[str]) -> None:
+    """Say so when aliases name versions the registry does not hold (an edited or foreign aliases.json)."""
+    dangling = sorted(name for name, version in aliases.items() if version not in versions)
+    if dangling:
+        example = dangling[0]
+        console.print(
+            f"warning: {root / 'aliases.json'}: {len(dangling):,} of {len(aliases):,} aliases name versions not in the "
+            f"registry (e.g. {example} -> {aliases[example]})",
+            markup=False,
+            highlight=False,
+        )
 
 
 def _listing(card: dict, folder: Path) -> dict:
