@@ -28,6 +28,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 
 soak: $(STAMP)
+	$(BIN)/python -m pytest -m soak
 	$(BIN)/python -m bench.soak --minutes $${SOAK_MINUTES:-60}
 
 clean:

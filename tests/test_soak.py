@@ -1,16 +1,19 @@
-"""One minute of the soak (testkit/soak.py; `make soak` runs the hour at twenty times the field
-rate): a field run at ten times the field rate is recorded with nothing lost and flat recorder memory, then replayed and built
-into a dataset, every tracker sample accounted for."""
+"""Half a minute of the soak (testkit/soak.py; `make soak` runs this test for a minute and the
+hour at twenty times the field rate): a field run at ten times the field rate is recorded with
+nothing lost and flat recorder memory, then replayed and built into a dataset, every tracker
+sample accounted for."""
 
 from __future__ import annotations
 
 import math
 
+import pytest
+
 from recorder.simulate import DEFAULT_RATES
 from recorder.wire import Kind
-from testkit.soak import MINUTE_S, soak
+from testkit.soak import MINUTE_S, WARM_S, soak
 
-LEAK_BOUND_MB = 20.0  # 40 bytes kept per frame would show as 21 MB in this minute (528,000 frames)
+LEAK_BYTES_PER_FRAME = 45.0  # the recorder's growth after WARM_S stays below a leak of this much per frame
 
 
 # `make soak` runs at FIELD_SCALE (twenty times the field rate). In the suite the rate is ten
@@ -20,18 +23,20 @@ LEAK_BOUND_MB = 20.0  # 40 bytes kept per frame would show as 21 MB in this minu
 SCALE = 10
 
 
-def test_a_minute_at_ten_times_the_field_rate(trained, tmp_path):
-    report = soak(1.0, tmp_path, trained["registry"], trained["version"], SCALE)
+@pytest.mark.parametrize("minutes", [0.5, pytest.param(1.0, marks=pytest.mark.soak)])
+def test_a_field_run_at_ten_times_the_field_rate(trained, tmp_path, minutes):
+    report = soak(minutes, tmp_path, trained["registry"], trained["version"], SCALE)
 
     field_rate = sum(
         rate * (4 if kind is Kind.ANCHOR else 2 if kind is Kind.INCLINOMETER else 1) for kind, rate in DEFAULT_RATES.items()
     )
     assert report.frames_per_s == SCALE * field_rate
-    assert report.sent == int(MINUTE_S * report.frames_per_s)
+    assert report.sent == int(minutes * MINUTE_S * report.frames_per_s)
     assert (report.recorded, report.lost, report.rejected) == (report.sent, 0, 0)
-    assert report.recorder_growth_mb < LEAK_BOUND_MB, report.recorder_rss_mb
+    watched_frames = report.frames_per_s * (minutes * MINUTE_S - WARM_S)
+    assert report.recorder_growth_mb < LEAK_BYTES_PER_FRAME * watched_frames / 1e6, report.recorder_rss_mb
 
-    tracker_frames = int(MINUTE_S * DEFAULT_RATES[Kind.TRACKER] * SCALE)
+    tracker_frames = int(minutes * MINUTE_S * DEFAULT_RATES[Kind.TRACKER] * SCALE)
     assert sum(r["samples"] for r in report.replays) == tracker_frames
     # A file holds a contiguous stretch of time, so a tracker sample lacks a reading on one side
     # only within one period of the slowest stream of the file's start or end: at most

@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from mcap.opcode import Opcode
 from mcap.writer import Writer
 
@@ -21,16 +22,17 @@ from tests.recorder.helpers import BIN, RecorderProcess
 LOSS_BOUND_S = 1.0  # the recorder flushes and fsyncs every second
 
 
-KILLS = 20
 KILL_WINDOW_S = (0.2, 3.0)  # from before the first flush to a few flushes in
 
 
-def test_kill_9_at_twenty_random_moments_then_recover_keeps_everything_older_than_a_second(tmp_path):
+@pytest.mark.parametrize("kills", [6, pytest.param(20, marks=pytest.mark.soak)])
+def test_kill_9_at_random_moments_then_recover_keeps_everything_older_than_a_second(tmp_path, kills):
     """One loop, one recorder per kill, each sent the same stream and killed at a moment drawn
-    from KILL_WINDOW_S (seeded, so a failure names a moment that can be replayed)."""
+    from KILL_WINDOW_S (seeded, so a failure names a moment that can be replayed). The suite
+    kills six times; `make soak` twenty."""
     robot = Robot.from_yaml(PAPER_YAML)
     frames = schedule(robot, make_truth(robot, "line", KILL_WINDOW_S[1] + 0.5, seed=1), CLEAN, DEFAULT_RATES, 1, time.time_ns())
-    moments = np.random.default_rng(2026).uniform(*KILL_WINDOW_S, KILLS)
+    moments = np.random.default_rng(2026).uniform(*KILL_WINDOW_S, kills)
     for attempt, moment in enumerate(moments):
         folder = tmp_path / f"kill{attempt}"
         recorder = RecorderProcess(folder)
