@@ -210,7 +210,7 @@ class RefinementPolicy:
                 return self._accepted_one(found, spent, warm=True)
         if callable(guess):
             guess = guess()
-        if np.all(np.isfinite(guess)):
+        if all(map(math.isfinite, guess.tolist())):
             found = self._scalar(lengths, config, guess, extra)
         elif self.robot.valid_lengths(lengths[None])[0] and self.robot.valid_configurations(config[None])[0]:
             found = (np.full(3, np.nan), math.nan, math.inf, 0, Verdict.NOT_CONVERGED, False, None, math.nan)  # global search
