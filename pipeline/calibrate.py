@@ -1,109 +1,300 @@
-"""Geometric calibration: the stay cables' base points, the platform attachment points and the
-winch encoders' length offsets, fitted to samples with reference poses by least squares."""
+"""Calibration: the robot file's geometry and encoder constants fitted to samples with reference poses.
+
+The fit is a maximum a posteriori estimate: each parameter has a prior around the drawing (the
+robot file) with a stated tolerance, the samples' residuals are weighted by their noise (the
+sensors' noise model, or the printed digits of a text file), and what the data do not determine
+stays at its prior instead of running off. A multi-start over the base points (the drawing may
+be off by a metre there) finds the global fit. The fit is accepted only when its residuals are
+consistent with the noise: a chi-square test at FALSE_ALARM.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import yaml
 from scipy.optimize import least_squares
+from scipy.stats import chi2
 
 from cablesquad.errors import UserError
 from kinematics.robot import Robot
 from kinematics.robot_config import EncoderScale, RobotConfig
 
-NAMES = (
-    "alpha base x",
-    "alpha base y",
-    "beta base x",
-    "beta base y",
-    *(f"B{i} {c}" for i in range(1, 5) for c in "xy"),
-    *(f"l{i} offset" for i in range(1, 5)),
-)
-POORLY_DETERMINED_M = 1e-3  # a parameter whose standard deviation exceeds this is reported
-SEARCH_M = 0.1  # drawings are wrong by millimetres to centimetres: search within this of them
+GROUPS = {
+    "base": ("alpha base x", "alpha base y", "beta base x", "beta base y"),
+    "attachments": tuple(f"B{i} {c}" for i in range(1, 5) for c in "xy"),
+    "offsets": tuple(f"l{i} offset" for i in range(1, 5)),
+    "scales": tuple(f"l{i} scale" for i in range(1, 5)),
+    "inclinometers": ("alpha inclinometer", "beta inclinometer"),
+}
+NAMES = tuple(itertools.chain(*GROUPS.values()))
+GROUP_OF = [group for group, names in GROUPS.items() for _ in names]
+# The drawing's tolerance (one standard deviation of the prior) and the resolution that matters, per group, in the
+# parameter's own unit: m for geometry and offsets, the ratio of the true to the drawn metres per tick, rad.
+PRIOR_STD = {"base": 1.0, "attachments": 0.1, "offsets": 0.005, "scales": 0.01, "inclinometers": math.radians(1.0)}
+RESOLUTION = {"base": 1e-3, "attachments": 1e-3, "offsets": 1e-3, "scales": 1e-4, "inclinometers": math.radians(0.01)}
+UNITS = {"base": "m", "attachments": "m", "offsets": "m", "scales": "", "inclinometers": "rad"}
+FALSE_ALARM = 1e-3  # a correct calibration is refused this rarely
+STARTS_M = (-0.7, 0.7)  # per base point coordinate: the multi-start grid around the drawing (the drawing is tried first)
+PLAUSIBLE = 5.0  # the fit stays within this many prior standard deviations of the drawing: beyond lies no robot
+SCREEN_ROWS = 200  # the multi-start screens each start on at most this many samples
+SCREEN_EVALUATIONS = 30  # and this many evaluations
+CORRELATED = 0.9  # a parameter left undetermined is explained by those it correlates with beyond this
+ROUNDING = 64.0 * np.finfo(float).eps  # relative length error the geometry's rounding leaves
+INPUT_COLUMNS = 13  # l1..l4, u1..u4, alpha, beta, x, y, phi
 
 
 @dataclass(frozen=True)
 class Calibration:
-    """The fitted robot, each parameter's value and standard deviation (m), and the residuals."""
+    """The fitted robot, each parameter's drawing, value, posterior and prior standard deviation, the
+    per-sample RMS residuals (m) before and after, and the acceptance test: T (the noise-weighted
+    squared residual) against its chi-square threshold for `dof` degrees of freedom."""
 
     robot: RobotConfig
+    drawing: np.ndarray
     parameters: np.ndarray
     std: np.ndarray
-    residual_before: np.ndarray  # (N,) RMS over the four cables, per sample
+    prior_std: np.ndarray
+    free: np.ndarray
+    correlation: np.ndarray
+    residual_before: np.ndarray
     residual_after: np.ndarray
+    weighted_after: np.ndarray  # (N,) the noise-weighted squared residual per sample
+    statistic: float
+    dof: int
+    threshold: float
+
+    @property
+    def accepted(self) -> bool:
+        return self.statistic <= self.threshold
 
     @property
     def poorly_determined(self) -> list[str]:
-        return [name for name, s in zip(NAMES, self.std) if not s <= POORLY_DETERMINED_M]
+        """Freed parameters whose posterior standard deviation exceeds the resolution that matters."""
+        return [n for n, s, g, f in zip(NAMES, self.std, GROUP_OF, self.free) if f and not s <= RESOLUTION[g]]
+
+    @property
+    def at_prior(self) -> list[str]:
+        """Freed parameters the data hardly informed: their posterior is at least half as wide as the prior."""
+        return [n for n, s, p, f in zip(NAMES, self.std, self.prior_std, self.free) if f and s >= 0.5 * p]
+
+    @property
+    def moved(self) -> list[str]:
+        """Parameters the data moved away from the drawing by more than three standard deviations."""
+        return [n for n, d, v, s in zip(NAMES, self.drawing, self.parameters, self.std) if abs(v - d) > 3 * s]
+
+    def partners(self, name: str) -> list[str]:
+        """The parameters `name` is correlated with beyond CORRELATED: what the data cannot tell it from."""
+        k = NAMES.index(name)
+        return [n for j, n in enumerate(NAMES) if j != k and abs(self.correlation[k, j]) >= CORRELATED]
 
 
 def parameters(config: RobotConfig) -> np.ndarray:
-    """The 16 calibrated values of a config: base points, attachments, length offsets (m)."""
+    """The 22 calibrated values of a config: base points, attachments, length offsets (m), scale ratios (1 for the
+    file's own ticks per metre) and inclinometer offset corrections (0 for the file's own)."""
     offsets = [o / t for o, t in zip(config.encoders.winch.offset_ticks, config.encoders.winch.ticks_per_m)]
     return np.array(
-        [*config.stay_cables["alpha"].base_m, *config.stay_cables["beta"].base_m, *np.ravel(config.attachments_m), *offsets]
+        [
+            *config.stay_cables["alpha"].base_m,
+            *config.stay_cables["beta"].base_m,
+            *np.ravel(config.attachments_m),
+            *offsets,
+            1.0,
+            1.0,
+            1.0,
+            1.0,
+            0.0,
+            0.0,
+        ]
     )
 
 
 def with_parameters(config: RobotConfig, theta: np.ndarray) -> RobotConfig:
-    """`config` with the 16 values of `theta` in place."""
+    """`config` with the values of `theta` in place: a scale ratio k makes ticks per metre t / k, an
+    inclinometer correction d (rad) adds d to the offset."""
     cables = {
         name: dataclasses.replace(config.stay_cables[name], base_m=tuple(map(float, theta[2 * k : 2 * k + 2])))
         for k, name in enumerate(("alpha", "beta"))
     }
-    winch = config.encoders.winch
-    winch = EncoderScale(winch.ticks_per_m, tuple(float(d * t) for d, t in zip(theta[12:16], winch.ticks_per_m)))
+    ticks_per_m = [t / k for t, k in zip(config.encoders.winch.ticks_per_m, theta[16:20])]
+    winch = EncoderScale(tuple(map(float, ticks_per_m)), tuple(float(d * t) for d, t in zip(theta[12:16], ticks_per_m)))
+    inclinometers = tuple(float(o + math.degrees(d)) for o, d in zip(config.encoders.inclinometer_offset_deg, theta[20:22]))
     return dataclasses.replace(
         config,
         stay_cables=cables,
         attachments_m=tuple(tuple(map(float, p)) for p in theta[4:12].reshape(4, 2)),
-        encoders=dataclasses.replace(config.encoders, winch=winch),
+        encoders=dataclasses.replace(config.encoders, winch=winch, inclinometer_offset_deg=inclinometers),
     )
 
 
 def residuals(config: RobotConfig, theta: np.ndarray, q, lengths, poses) -> np.ndarray:
-    """Model minus measurement per sample and cable (N, 4). Measured lengths are the recorded
-    ones (calibrated with `config`'s offsets); the model applies the offsets in `theta`."""
-    recorded_offsets = parameters(config)[12:16]
-    raw = lengths + recorded_offsets  # back to what the encoder read, in metres
-    return Robot(with_parameters(config, theta)).inverse(poses, q) - (raw - theta[12:16])
+    """Model minus measurement per sample and cable (N, 4). Measured values are the recorded ones
+    (converted with `config`'s constants); the model reads them with those in `theta`."""
+    raw = lengths + parameters(config)[12:16]  # back to what the encoder read, in the file's metres
+    return model_lengths(Robot(config).angle_column, theta, q, poses) - (raw * theta[16:20] - theta[12:16])
 
 
-def calibrate(config: RobotConfig, q: np.ndarray, lengths: np.ndarray, poses: np.ndarray) -> Calibration:
-    """Fit the 16 parameters from samples (q (N, 6), recorded lengths (N, 4), reference poses
-    (N, 3)), starting at `config`'s values and staying within SEARCH_M of them; a parameter
-    the samples do not pin down ends at that limit with an infinite standard deviation."""
+def model_lengths(columns: np.ndarray, theta: np.ndarray, q: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """`Robot.inverse` (N, 4) of the robot `theta` describes, computed from `theta` directly (the fit
+    evaluates it thousands of times); `columns` says which stay cable (0 alpha, 1 beta) each cable rides."""
+    return _geometry(columns, theta, q, poses)[0]
+
+
+def model_jacobian(columns: np.ndarray, theta: np.ndarray, q: np.ndarray, poses: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """d misfit / d theta (N, 4, 22) of the misfit `model_lengths - (raw * scale - offset)`, analytically."""
+    lengths, vx, vy, c, s, u, angles = _geometry(columns, theta, q, poses)
+    ux, uy = (vx / lengths.T).T, (vy / lengths.T).T  # (N, 4): the unit cable vectors
+    n = len(q)
+    jac = np.zeros((n, 4, len(NAMES)))
+    for cable, stay in enumerate(columns):
+        jac[:, cable, 2 * stay], jac[:, cable, 2 * stay + 1] = ux[:, cable], uy[:, cable]
+        jac[:, cable, 4 + 2 * cable] = -(c * ux[:, cable] + s * uy[:, cable])
+        jac[:, cable, 5 + 2 * cable] = -(-s * ux[:, cable] + c * uy[:, cable])
+        jac[:, cable, 12 + cable] = 1.0
+        jac[:, cable, 16 + cable] = -raw[:, cable]
+        along = u[cable] * (np.sin(angles[cable]) * ux[:, cable] + np.cos(angles[cable]) * uy[:, cable])
+        jac[:, cable, 20 + stay] = -along
+    return jac
+
+
+def _geometry(columns: np.ndarray, theta: np.ndarray, q: np.ndarray, poses: np.ndarray):
+    """Lengths (N, 4), cable vectors vx, vy (4, N), cos and sin of phi (N,), travels and inclinations (4, N)."""
+    base = theta[0:4].reshape(2, 2)[columns]
+    attachments = theta[4:12].reshape(4, 2)
+    angles = (q[:, 4:6] - theta[20:22]).T[columns]
+    u = q[:, :4].T
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    bx, by = attachments[:, :1], attachments[:, 1:]
+    vx = base[:, :1] - u * np.cos(angles) - poses[:, 0] - (bx * c - by * s)
+    vy = base[:, 1:] + u * np.sin(angles) - poses[:, 1] - (bx * s + by * c)
+    return np.sqrt(vx * vx + vy * vy).T, vx, vy, c, s, u, angles
+
+
+def residual_noise(config: RobotConfig, q, lengths, poses, input_std: np.ndarray) -> np.ndarray:
+    """The standard deviation (N, 4) of each residual from the inputs' noise (N, 13) or (13,), carried
+    through the geometry to first order (central differences), with the geometry's rounding as a floor."""
+    robot = Robot(config)
+    std = np.broadcast_to(np.asarray(input_std, dtype=float), (len(q), INPUT_COLUMNS))
+    variance = std[:, 0:4] ** 2 + (ROUNDING * np.abs(lengths)) ** 2
+    inputs = np.column_stack([q, poses])
+    for k in range(9):
+        step = np.zeros(9)
+        step[k] = 1e-6
+        plus, minus = inputs + step, inputs - step
+        slope = (robot.inverse(plus[:, 6:], plus[:, :6]) - robot.inverse(minus[:, 6:], minus[:, :6])) / 2e-6
+        column = 4 + k  # u1..u4, alpha, beta, x, y, phi
+        variance += (slope * std[:, column : column + 1]) ** 2
+    return np.sqrt(variance)
+
+
+def calibrate(
+    config: RobotConfig,
+    q: np.ndarray,
+    lengths: np.ndarray,
+    poses: np.ndarray,
+    input_std: np.ndarray,
+    groups: tuple[str, ...] = tuple(GROUPS),
+) -> Calibration:
+    """The MAP fit of the parameters in `groups` (the rest held at `config`'s values) to samples
+    (q (N, 6), recorded lengths (N, 4), reference poses (N, 3)) whose inputs have the standard
+    deviations `input_std` ((N, 13) or (13,), SI, in the paper's column order)."""
     if len(poses) < 8:
         raise UserError(f"calibration needs at least 8 samples with reference poses, got {len(poses)}")
-    start = parameters(config)
-    fit = least_squares(
-        lambda theta: residuals(config, theta, q, lengths, poses).ravel(),
-        start,
-        method="trf",
-        bounds=(start - SEARCH_M, start + SEARCH_M),
-        x_scale=0.01,
-        xtol=1e-12,
-        ftol=1e-12,
+    unknown = sorted(set(groups) - set(GROUPS))
+    if unknown or not groups:
+        raise UserError(f"calibration groups: choose from {', '.join(GROUPS)}, got {', '.join(unknown) or 'none'}")
+    drawing = parameters(config)
+    prior = np.array([PRIOR_STD[g] for g in GROUP_OF])
+    free = np.array([g in groups for g in GROUP_OF])
+    sigma = residual_noise(config, q, lengths, poses, input_std)
+
+    columns = Robot(config).angle_column
+    raw = lengths + drawing[12:16]
+
+    lo, hi = drawing[free] - PLAUSIBLE * prior[free], drawing[free] + PLAUSIBLE * prior[free]
+
+    def theta_of(x: np.ndarray) -> np.ndarray:
+        theta = drawing.copy()
+        theta[free] = x
+        return theta
+
+    def objective(rows: np.ndarray):
+        """The whitened misfit and prior terms on `rows`, and their Jacobian, as functions of the freed values."""
+
+        def weighted(x: np.ndarray) -> np.ndarray:
+            theta = theta_of(x)
+            misfit = model_lengths(columns, theta, q[rows], poses[rows]) - (raw[rows] * theta[16:20] - theta[12:16])
+            return np.concatenate([(misfit / sigma[rows]).ravel(), (x - drawing[free]) / prior[free]])
+
+        def jacobian(x: np.ndarray) -> np.ndarray:
+            jac = model_jacobian(columns, theta_of(x), q[rows], poses[rows], raw[rows])[:, :, free] / sigma[rows][:, :, None]
+            return np.vstack([jac.reshape(-1, int(free.sum())), np.diag(1.0 / prior[free])])
+
+        return weighted, jacobian
+
+    def fit(start: np.ndarray, rows: np.ndarray, max_nfev: int | None = None):
+        fun, jac = objective(rows)
+        options = {"x_scale": prior[free], "max_nfev": max_nfev, "xtol": 1e-15, "ftol": 1e-15}
+        return least_squares(fun, np.clip(start, lo, hi), jac=jac, bounds=(lo, hi), method="trf", **options)
+
+    everything = np.arange(len(q))
+    best = fit(drawing[free], everything)
+    if 2.0 * best.cost > _threshold(sigma.size, int(free.sum())) and "base" in groups:
+        starts = _global_starts(free, q, lambda shift, rows: fit(drawing[free] + shift, rows, SCREEN_EVALUATIONS))
+        best = min([best, *(fit(x, everything) for x in starts)], key=lambda f: f.cost)
+    theta = theta_of(best.x)
+    jac = (model_jacobian(columns, theta, q, poses, raw)[:, :, free] / sigma[:, :, None]).reshape(-1, int(free.sum()))
+    covariance = np.zeros((len(NAMES), len(NAMES)))
+    covariance[np.ix_(free, free)] = np.linalg.inv(jac.T @ jac + np.diag(prior[free] ** -2.0))
+    std = np.sqrt(np.diag(covariance))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        correlation = np.nan_to_num(covariance / np.outer(std, std))
+    after = residuals(config, theta, q, lengths, poses)
+    weighted = np.sum((after / sigma) ** 2, axis=1)
+    dof = max(sigma.size - int(free.sum()), 1)
+    return Calibration(
+        with_parameters(config, theta),
+        drawing,
+        theta,
+        std,
+        prior,
+        free,
+        correlation,
+        np.sqrt(np.mean(residuals(config, drawing, q, lengths, poses) ** 2, axis=1)),
+        np.sqrt(np.mean(after**2, axis=1)),
+        weighted,
+        float(weighted.sum()),
+        dof,
+        _threshold(sigma.size, int(free.sum())),
     )
-    dof = max(fit.fun.size - start.size, 1)
-    sigma2 = float(fit.fun @ fit.fun) / dof
-    _, singular, vt = np.linalg.svd(fit.jac, full_matrices=False)
-    with np.errstate(divide="ignore"):
-        covariance = (vt.T / singular**2) @ vt * sigma2
-    std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
-    before = np.sqrt(np.mean(residuals(config, start, q, lengths, poses) ** 2, axis=1))
-    after = np.sqrt(np.mean(fit.fun.reshape(-1, 4) ** 2, axis=1))
-    at_limit = np.abs(fit.x - start) >= SEARCH_M * (1 - 1e-6)
-    std[at_limit] = np.inf  # pinned at the search limit: the data did not determine it
-    return Calibration(with_parameters(config, fit.x), fit.x, std, before, after)
 
 
-def robot_yaml(config: RobotConfig) -> str:
-    """A robot file for `config` (the same keys as configs/robot/*.yaml)."""
+def _threshold(residuals_n: int, free_n: int) -> float:
+    """The largest accepted noise-weighted squared residual: the chi-square quantile at 1 - FALSE_ALARM."""
+    return float(chi2.ppf(1.0 - FALSE_ALARM, max(residuals_n - free_n, 1)))
+
+
+def _global_starts(free: np.ndarray, q: np.ndarray, screen) -> list[np.ndarray]:
+    """Starts for the global fit: every base point moved over STARTS_M in x and y from the drawing, each
+    screened by `screen(shift, rows)`, a short fit on a subsample; the end points of the best few."""
+    rows = np.linspace(0, len(q) - 1, min(len(q), SCREEN_ROWS)).astype(int)
+    base = np.flatnonzero(free[:4])
+    found = []
+    for offsets in itertools.product(STARTS_M, repeat=len(base)):
+        shift = np.zeros(int(free.sum()))
+        shift[: len(base)] = offsets
+        result = screen(shift, rows)
+        found.append((result.cost, result.x))
+    found.sort(key=lambda item: item[0])
+    return [x for _, x in found[:3]]
+
+
+def robot_yaml(config: RobotConfig, provenance: list[str] | None = None) -> str:
+    """A robot file for `config` (the same keys as configs/robot/*.yaml), with `provenance` as leading comments."""
     data = {
         "name": config.name,
         "stay_cables": {name: {"base_m": list(c.base_m), "anchors": list(c.anchors)} for name, c in config.stay_cables.items()},
@@ -130,7 +321,10 @@ def robot_yaml(config: RobotConfig) -> str:
             "alpha_deg": config.nominal.alpha_deg,
             "beta_deg": config.nominal.beta_deg,
         }
-    return yaml.safe_dump(data, sort_keys=False)
+    if config.noise is not None:
+        data["noise"] = dataclasses.asdict(config.noise)
+    header = "".join(f"# {line}\n" for line in provenance or [])
+    return header + yaml.safe_dump(data, sort_keys=False)
 
 
-__all__ = ["NAMES", "Calibration", "calibrate", "robot_yaml"]
+__all__ = ["GROUPS", "NAMES", "Calibration", "calibrate", "robot_yaml"]

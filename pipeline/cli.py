@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -19,9 +20,11 @@ from cablesquad.atomic import write_file
 from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, json_option, print_json, reported, wide_console
 from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
-from pipeline.calibrate import NAMES, POORLY_DETERMINED_M, parameters
+from pipeline.calibrate import GROUPS
 from pipeline.calibrate import calibrate as fit_geometry
 from pipeline.calibrate import robot_yaml as calibrated_yaml
+from pipeline.calibration_report import as_json as report_json
+from pipeline.calibration_report import parameter_table, provenance, undetermined_lines, verdict_lines
 from pipeline.recipe import load_recipe
 from pipeline.sources import field_samples, paper_text_samples
 from pipeline.store import BuildOptions, Store, diff
@@ -250,59 +253,82 @@ def export(dataset_id, fmt, split, out, store_dir, as_json) -> None:
     "papers",
     multiple=True,
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="13-column paper text file with reference poses; repeatable.",
+    help="13-column paper text file with reference poses; repeatable. Its noise is the digits it was printed to.",
 )
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest gap (s) a log sample may be interpolated across.")
+@click.option(
+    "--fit",
+    "groups",
+    default=",".join(GROUPS),
+    show_default=True,
+    help="Parameter groups to fit (comma-separated); the others are held at the drawing.",
+)
+@click.option("--reference-noise-mm", default=0.5, show_default=True, help="Std of a log's reference positions (tracker).")
+@click.option("--reference-noise-deg", default=0.03, show_default=True, help="Std of a log's reference angles (tracker).")
+@click.option("--force", is_flag=True, help="Write the robot file even when the fit is refused (marked NOT ACCEPTED in it).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Calibrated robot file to write.")
 @json_option
 @reported
-def calibrate(robot_yaml, logs, papers, max_gap, out, as_json) -> None:
-    """Fit the stay cables' base points, the attachment points and the winch length offsets of
-    ROBOT_YAML (a file or a packaged name) to samples with reference poses; write the calibrated robot file."""
+def calibrate(robot_yaml, logs, papers, max_gap, groups, reference_noise_mm, reference_noise_deg, force, out, as_json) -> None:
+    """Fit the geometry and encoder constants of ROBOT_YAML (a file or a packaged name) to samples with
+    reference poses: a MAP fit around the drawing's tolerances (base points 1 m, attachments 10 cm, length
+    offsets 5 mm, encoder scales 1%, inclinometers 1 deg). The robot file is written only when the residual
+    is consistent with the samples' noise (exit 1 otherwise, unless --force)."""
     if out.exists():
         raise click.ClickException(f"{out} exists; choose another --out")
+    chosen = tuple(g.strip() for g in groups.split(",") if g.strip())
     robot = Robot.from_yaml(robot_yaml)
     samples = [field_samples(p, robot, max_gap, strict=False) for p in _logs(logs)] + [paper_text_samples(p) for p in papers]
     usable = [s for s in samples if len(s.poses)]
     if not usable:
         raise click.ClickException("no samples with reference poses: give --log runs with a tracker or --paper-txt files")
+    log_std = _log_noise(robot, reference_noise_mm / 1e3, math.radians(reference_noise_deg))
+    input_std = np.concatenate([_input_std(s, log_std) for s in usable])
     q, lengths, poses = (np.concatenate([getattr(s, k) for s in usable]) for k in ("q", "lengths", "poses"))
-    result = fit_geometry(robot.config, q, lengths, poses)
-    fitted = list(zip(NAMES, parameters(robot.config), result.parameters, result.std))
-    table = Table("parameter", "before", "after", "std", title=f"calibration of {robot.config.name} on {len(poses):,} samples")
-    for name, before, after, std in fitted:
-        flag = " [red](poorly determined)[/red]" if not std <= POORLY_DETERMINED_M else ""
-        table.add_row(name, f"{before:+.6f}", f"{after:+.6f}", f"{std:.2e}{flag}")
-    console.print(table)
+    result = fit_geometry(robot.config, q, lengths, poses, input_std, chosen)
+    console.print(parameter_table(result, f"calibration of {robot.config.name} on {len(poses):,} samples"))
     residuals = {label: _residual(r) for label, r in (("before", result.residual_before), ("after", result.residual_after))}
     for label, residual in residuals.items():
         console.print(f"residual {label}: RMS {residual['rms_m']:.3e} m, max {residual['max_m']:.3e} m per sample")
-    if result.poorly_determined:
-        console.print(
-            f"[yellow]poorly determined by these samples[/yellow]: {', '.join(result.poorly_determined)}; "
-            "add runs with other configurations"
+    for line in undetermined_lines(result):
+        console.print(f"[yellow]{escape(line)}[/yellow]")
+    for line in verdict_lines(result):
+        console.print(escape(line))
+    written = result.accepted or force
+    if written:
+        name = robot.config.name if robot.config.name.endswith("-calibrated") else f"{robot.config.name}-calibrated"
+        calibrated = dataclasses.replace(result.robot, name=name)
+        write_file(out, calibrated_yaml(calibrated, provenance(result, [s.lineage for s in usable])))
+    if as_json:
+        document = {"robot": robot.config.name, "samples": len(poses), **report_json(result), "residual": residuals}
+        print_json(document | {"path": str(out) if written else None})
+    elif written:
+        click.echo(f"wrote {out}" + ("" if result.accepted else " (NOT ACCEPTED: written with --force)"))
+    if not written:
+        raise click.ClickException(
+            f"calibration refused: nothing written to {out} (--force writes it anyway, marked as not accepted)"
         )
-    write_file(out, calibrated_yaml(result.robot))
-    if not as_json:
-        click.echo(f"wrote {out}")
-        return
-    print_json(
-        {
-            "robot": robot.config.name,
-            "samples": len(poses),
-            "parameters": {name: {"before": float(b), "after": float(a), "std": _finite(s)} for name, b, a, s in fitted},
-            "poorly_determined": result.poorly_determined,
-            "residual": residuals,
-            "path": str(out),
-        }
+
+
+def _input_std(samples, log_std: np.ndarray) -> np.ndarray:
+    """The standard deviation (N, 13) of each input of each sample: a text file's printed step (uniform
+    rounding: step / sqrt(12)); a log's sensor noise, grown by how far its interpolated measurements may be off."""
+    if samples.printed_step is not None:
+        return np.tile(samples.printed_step / math.sqrt(12.0), (len(samples.poses), 1))
+    std = np.tile(log_std, (len(samples.poses), 1))
+    std[:, :10] = np.hypot(std[:, :10], samples.spread)
+    return std
+
+
+def _log_noise(robot: Robot, reference_m: float, reference_rad: float) -> np.ndarray:
+    """The standard deviation of each of a log sample's 13 inputs: the robot file's noise model for the
+    measurements, the tracker's for the reference pose."""
+    noise = robot.noise
+    return np.array(
+        [noise.length_m] * 4 + [noise.anchor_m] * 4 + [noise.inclination_rad] * 2 + [reference_m] * 2 + [reference_rad]
     )
 
 
 def _residual(residual: np.ndarray) -> dict[str, float]:
     """RMS and maximum of the per-sample residuals (m)."""
     return {"rms_m": float(np.sqrt(np.mean(residual**2))), "max_m": float(residual.max())}
-
-
-def _finite(value: float) -> float | None:
-    """`value`, or None where it is not finite (a parameter the samples do not determine), for strict JSON."""
-    return float(value) if np.isfinite(value) else None

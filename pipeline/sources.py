@@ -14,7 +14,7 @@ from cablesquad.errors import UserError
 from kinematics.names import INPUTS, POSE
 from kinematics.robot import Robot
 from pipeline.table import file_sha256
-from recorder.reader import read_log_noting_damage, synchronise
+from recorder.reader import alignment_spread, read_log_noting_damage, synchronise
 
 PAPER_COLUMNS = 13
 NAMES = INPUTS + POSE  # l1..l4, u1..u4, alpha, beta, x, y, phi: the paper's columns, and the dataset's
@@ -34,13 +34,16 @@ class SourceError(UserError):
 @dataclass(frozen=True)
 class Samples:
     """Configurations q (N, 6), lengths (N, 4), poses (N, 3), per-sample times (ns; 0 when
-    the source has none), and the input's lineage entry."""
+    the source has none), and the input's lineage entry; a text source also says to what digit its
+    columns were printed, a log how far its interpolated measurements may be off: their noise beyond the sensors'."""
 
     q: np.ndarray
     lengths: np.ndarray
     poses: np.ndarray
     time_ns: np.ndarray
     lineage: dict
+    printed_step: np.ndarray | None = None  # (13,) SI: the coarsest printed digit of each column of a text source
+    spread: np.ndarray | None = None  # (N, 10) SI: how far a log's interpolated measurements may be off (1 sigma)
 
 
 def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, recalibrate: bool = False) -> Samples:
@@ -86,7 +89,8 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
     if converted:
         q10 = _recalibrated(q10, _recorded_calibration(streams.run, path), robot.config.encoders)
     lineage.update(samples=int(finite.sum()), dropped=int((~finite).sum()))
-    return Samples(q10[:, 4:], q10[:, :4], poses, times, lineage)
+    spread = alignment_spread(streams, times, robot.noise.timing_s)
+    return Samples(q10[:, 4:], q10[:, :4], poses, times, lineage, spread=spread)
 
 
 def found_log_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, recalibrate: bool = False) -> Samples:
@@ -150,7 +154,26 @@ def paper_text_samples(path: Path) -> Samples:
         si[:, 10:13],
         np.zeros(len(table), dtype=np.int64),
         {"kind": "paper-txt" if header is None else "csv", "path": str(path), "sha256": file_sha256(path), "samples": len(table)},
+        _printed_step([text for _, text in rows], columns, units),
     )
+
+
+def _printed_step(rows: list[str], columns: list[int], units) -> np.ndarray:
+    """The coarsest last printed digit of each paper column over the rows (13,), in SI units: 0.001
+    for a value printed as 12.345 cm is 1e-5 m."""
+    exponent = np.full(PAPER_COLUMNS, -400)
+    for text in rows:
+        fields = next(csv.reader([text])) if "," in text else text.split()
+        for k, column in enumerate(columns):
+            exponent[k] = max(exponent[k], _last_digit(fields[column].strip()))
+    return np.array([10.0 ** float(e) / PER_SI_UNIT[unit] for e, unit in zip(exponent, units)])
+
+
+def _last_digit(field: str) -> int:
+    """The decimal exponent of a number's last printed digit: -3 for 12.345, 2 for 1.2e3."""
+    mantissa, _, power = field.lower().partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return (int(power) if power else 0) - decimals
 
 
 def within_robot(samples: Samples, robot: Robot) -> Samples:
@@ -168,12 +191,12 @@ def within_robot(samples: Samples, robot: Robot) -> Samples:
 
 
 def _data_lines(path: Path) -> list[tuple[int, str]]:
-    """(line number, text) of every line that is neither blank nor a `#` comment; refuses an empty file."""
+    """(line number, text before any `#` comment) of every line that holds data; refuses an empty file."""
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise SourceError(f"{path}: cannot read it as text ({exc})") from None
-    lines = [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip() and not line.lstrip().startswith("#")]
+    lines = [(n, data) for n, line in enumerate(text.splitlines(), 1) if (data := line.split("#", 1)[0]).strip()]
     if not lines:
         raise SourceError(f"{path}: empty: no rows of the {PAPER_COLUMNS} paper columns ({', '.join(NAMES)})")
     return lines
