@@ -15,13 +15,14 @@ from pathlib import Path  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from bench import cascade_bench, kinematics_bench, pipeline_bench, recorder_bench, training_bench  # noqa: E402
+from bench import cascade_bench, kinematics_bench, pipeline_bench, recorder_bench, replay_bench, training_bench  # noqa: E402
 
 SUITES = {
     "kinematics": kinematics_bench.run,
     "cascade": cascade_bench.run,
     "recorder": recorder_bench.run,
     "pipeline": pipeline_bench.run,
+    "replay": replay_bench.run,
     "training": training_bench.run,
 }
 REPORT = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"

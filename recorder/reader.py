@@ -1,21 +1,36 @@
 """The log reader other packages use: a log's configuration and reference-pose streams as
-arrays, and their synchronisation onto a common timeline without inventing samples."""
+arrays, and their synchronisation onto a common timeline without inventing samples. An intact log
+is read through its index (recorder/indexed.py), any other as far as salvage reads it; only the
+topics asked for are decoded, the project's own types by fixed layout (recorder/cdr_decode.py)."""
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
+from array import array
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
-import numpy.typing as npt
+from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap_ros2.decoder import DecoderFactory
 
 from cablesquad.errors import UserError
+from recorder.batch import MessageBatch
+from recorder.cdr_decode import FLOAT_BLOCKS, Columns, decode_columns, decoder_for, is_ours, one_column
+from recorder.indexed import open_indexed
 from recorder.ingest import CLOCK_JUMP_NS
-from recorder.log_format import ATTACHMENT_ROBOT, JOINT_NAMES, METADATA_RUN, TOPIC_JOINTS, TOPIC_RAW, TOPIC_REFERENCE, stamp_ns
+from recorder.log_format import (
+    ATTACHMENT_ROBOT,
+    JOINT_NAMES,
+    METADATA_RUN,
+    TOPIC_JOINTS,
+    TOPIC_RAW,
+    TOPIC_REFERENCE,
+    TOPIC_SCHEMAS,
+    stamp_ns,
+)
 from recorder.salvage import Salvage, salvage
 
 BACKWARDS_TOLERANCE_NS = CLOCK_JUMP_NS  # a step back in time smaller than a clock jump is network reordering
@@ -45,43 +60,82 @@ class LogStreams:
 
 
 def read_log(path: str | Path) -> LogStreams:
-    """Open a log; a damaged one is read as far as it is intact, with a DamagedLogWarning."""
+    """Open a log; a damaged one is read as far as it is intact, with a DamagedLogWarning. Only the
+    joint and reference topics are decoded, some thousands of messages at a time, into arrays."""
     path = Path(path)
-    found = salvage(path)
-    damage = found.damage()
-    if damage:
-        warnings.warn(f"{path}: {'; '.join(damage)}; {len(found.messages)} messages read", DamagedLogWarning, stacklevel=2)
-    run = next((m.metadata for m in found.metadata if m.name == METADATA_RUN), None)
+    log = open_log_file(path)
+    damage = log.damage()
+    if isinstance(log, Salvage) and damage:
+        warnings.warn(f"{path}: {'; '.join(damage)}; {len(log.messages)} messages read", DamagedLogWarning, stacklevel=2)
+    run = next((m.metadata for m in log.metadata if m.name == METADATA_RUN), None)
     if not run or "robot_config_hash" not in run:
         raise UserError(
             f"{path}: no run metadata naming its robot config (not a log written by `recorder record`, or damaged "
             "before its metadata; docs/log-format.md)"
         )
-    decoded = decode_topics(found, (TOPIC_JOINTS, TOPIC_REFERENCE))
-    joints: dict[str, tuple[list[int], list[float]]] = {name: ([], []) for name in JOINT_NAMES}
-    for message in decoded.get(TOPIC_JOINTS, []):
-        stamp = stamp_ns(message.header.stamp)
-        for name, value in zip(message.name, message.position):
-            if name in joints:
-                joints[name][0].append(stamp)
-                joints[name][1].append(value)
-    reference = decoded.get(TOPIC_REFERENCE, [])
-    ref_t = np.array([stamp_ns(m.header.stamp) for m in reference], dtype=np.int64)
-    ref_pose = np.array(
-        [[m.pose.position.x, m.pose.position.y, 2.0 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)] for m in reference]
-    ).reshape(-1, 3)
-    robot_yaml = next((a.data for a in found.attachments if a.name == ATTACHMENT_ROBOT), b"")
+    joints = {name: _Pieces() for name in JOINT_NAMES}
+    reference = _Pieces(width=3)
+    for batch in iter_columns(log, (TOPIC_JOINTS, TOPIC_REFERENCE)):
+        for topic, (rows, template, stamps, values) in batch:
+            if topic == TOPIC_REFERENCE:
+                reference.add(rows, stamps, np.column_stack([values[:, :2], 2.0 * np.arctan2(values[:, 5], values[:, 6])]))
+                continue
+            for k, name in enumerate(template.name[: values.shape[1]]):
+                if name in joints:
+                    joints[name].add(rows, stamps, values[:, k])
+        for pieces in [*joints.values(), reference]:
+            pieces.end_batch()
+    robot_yaml = next((a.data for a in log.attachments if a.name == ATTACHMENT_ROBOT), b"")
     backwards: dict[str, tuple[int, float]] = {}
     streams: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    stamped: list[tuple[str, tuple[npt.ArrayLike, npt.ArrayLike]]] = [*joints.items(), ("reference", (ref_t, ref_pose))]
-    for name, (times, values) in stamped:
-        t = np.array(times, dtype=np.int64)
+    for name in [*JOINT_NAMES, "reference"]:
+        pieces = joints.pop(name) if name in joints else reference
+        t, values = pieces.arrays()
+        del pieces  # a stream copied below is then held twice at most, not every stream
         keep, step = forward_in_time(t)
         if not keep.all():
             backwards[name] = (int((~keep).sum()), step)
-        streams[name] = _sorted(t[keep], np.asarray(values, dtype=float)[keep])
-    ref_t, ref_pose = streams.pop("reference")
-    return LogStreams(path, dict(run), robot_yaml, streams, ref_t, ref_pose.reshape(-1, 3), bool(damage), backwards)
+            t, values = t[keep], values[keep]
+        streams[name] = _sorted(t, values)
+    ref_times, ref_poses = streams.pop("reference")
+    return LogStreams(
+        path,
+        dict(run),
+        robot_yaml,
+        streams,
+        ref_times,
+        ref_poses.reshape(-1, 3),
+        bool(damage),
+        backwards,
+    )
+
+
+class LogFile(Protocol):
+    """What the reader needs of a log: its records outside the chunks, damage, and its messages of some channels."""
+
+    @property
+    def path(self) -> Path: ...
+
+    @property
+    def schemas(self) -> dict[int, Schema]: ...
+
+    @property
+    def channels(self) -> dict[int, Channel]: ...
+
+    @property
+    def metadata(self) -> list[Metadata]: ...
+
+    @property
+    def attachments(self) -> list[Attachment]: ...
+
+    def damage(self) -> list[str]: ...
+
+    def batches(self, channel_ids: set[int]) -> Iterator[MessageBatch]: ...
+
+
+def open_log_file(path: Path) -> LogFile:
+    """An intact log through its index (recorder/indexed.py), any other as far as salvage reads it."""
+    return open_indexed(path) or salvage(path)
 
 
 def forward_in_time(t_ns: np.ndarray, tolerance_ns: int = BACKWARDS_TOLERANCE_NS) -> tuple[np.ndarray, float]:
@@ -106,34 +160,114 @@ def read_log_noting_damage(path: str | Path) -> tuple[LogStreams, list[str]]:
 
 def raw_frames(path: str | Path) -> list[tuple[int, bytes]]:
     """Every frame kept as received: (receive time ns, bytes), in log order."""
-    messages = decode_topics(salvage(Path(path)), (TOPIC_RAW,)).get(TOPIC_RAW, [])
-    return [(stamp_ns(m.receive_stamp), bytes(m.data)) for m in messages]
+    return [(stamp_ns(m.receive_stamp), bytes(m.data)) for _, m in iter_decoded(open_log_file(Path(path)), (TOPIC_RAW,))]
 
 
-def decode_topics(found: Salvage, topics: tuple[str, ...]) -> dict[str, list]:
+def decode_topics(log: LogFile, topics: tuple[str, ...]) -> dict[str, list]:
     """Decoded ROS 2 messages of the given topics, per topic, in log order."""
-    factory = DecoderFactory()
-    decoders: dict[int, Callable[[bytes], Any]] = {}
     out: dict[str, list] = {}
-    for message in found.messages:
-        channel = found.channels.get(message.channel_id)
-        if channel is None or channel.topic not in topics:
-            continue
-        if channel.id not in decoders:
-            decoders[channel.id] = _decoder(factory, channel, found)
-        out.setdefault(channel.topic, []).append(decoders[channel.id](message.data))
+    for topic, message in iter_decoded(log, topics):
+        out.setdefault(topic, []).append(message)
     return out
 
 
-def _decoder(factory: DecoderFactory, channel: Any, found: Salvage) -> Callable[[bytes], Any]:
+def iter_decoded(log: LogFile, topics: tuple[str, ...]) -> Iterator[tuple[str, Any]]:
+    """(topic, decoded message) of the given topics, in log order; only their messages are read and decoded,
+    the project's own types by fixed layout (recorder/cdr_decode.py)."""
+    channels = _channels_of(log, topics)
+    decoders = _Decoders(log)
+    for batch in log.batches(set(channels)):
+        for channel_id, data in batch.messages():
+            yield channels[channel_id].topic, decoders.of(channels[channel_id])(data)
+
+
+def iter_columns(log: LogFile, topics: tuple[str, ...]) -> Iterator[list[tuple[str, Columns]]]:
+    """Per batch (some thousands of messages), its messages of the given topics (joint states, reference
+    poses) in groups of one layout, each group's rows being its messages' places in the batch; the
+    project's own types are decoded a layout at a time."""
+    channels = _channels_of(log, topics)
+    decoders = _Decoders(log)
+    for batch in log.batches(set(channels)):
+        out = []
+        for channel_id in np.unique(batch.channels).tolist():
+            channel = channels[channel_id]
+            decode, schema = decoders.of(channel), log.schemas[channel.schema_id]
+            block = FLOAT_BLOCKS[_expected_type(log, channel, schema)]
+            rows = np.flatnonzero(batch.channels == channel_id)
+            if is_ours(schema):
+                for columns in decode_columns(batch.buffer, batch.starts[rows], batch.lengths[rows], block, decode):
+                    out.append((channel.topic, columns._replace(rows=rows[columns.rows])))
+                continue
+            for row in rows.tolist():
+                start = int(batch.starts[row])
+                message = decode(batch.buffer[start : start + int(batch.lengths[row])])
+                out.append((channel.topic, one_column(row, message, block)))
+        yield out
+
+
+def _channels_of(log: LogFile, topics: tuple[str, ...]) -> dict[int, Channel]:
+    return {c.id: c for c in log.channels.values() if c.topic in topics}
+
+
+def _expected_type(log: LogFile, channel: Channel, schema: Schema) -> str:
+    """The message type the log format gives the channel's topic, refused by name when the log holds another."""
+    expected = TOPIC_SCHEMAS[channel.topic]
+    if schema.name != expected:
+        raise UserError(f"{log.path}: topic {channel.topic} holds {schema.name}; expected {expected} (docs/log-format.md)")
+    return expected
+
+
+class _Decoders:
+    """Each channel's decoder, made when its first message is read."""
+
+    def __init__(self, log: LogFile) -> None:
+        self.log, self.factory = log, DecoderFactory()
+        self.made: dict[int, Callable[[bytes], Any]] = {}
+
+    def of(self, channel: Channel) -> Callable[[bytes], Any]:
+        if channel.id not in self.made:
+            self.made[channel.id] = _decoder(self.factory, channel, self.log)
+        return self.made[channel.id]
+
+
+class _Pieces:
+    """One stream's readings as batches decode them, each batch's put in log order when it ends and
+    appended to growing arrays (no list of pieces to join at the end, which would double the memory)."""
+
+    def __init__(self, width: int = 0) -> None:
+        self.width = width  # values per reading; 0 for a scalar stream
+        self.batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # places in the batch, stamps, values
+        self.stamps = array("q")
+        self.values = array("d")
+
+    def add(self, places: np.ndarray, stamps: np.ndarray, values: np.ndarray) -> None:
+        self.batch.append((places, stamps, values))
+
+    def end_batch(self) -> None:
+        """The batch's readings in log order (a message's readings of one stream in the order it holds them)."""
+        if not self.batch:
+            return
+        places, stamps, values = (np.concatenate(part) for part in zip(*self.batch))
+        order = np.argsort(places, kind="stable")
+        self.stamps.frombytes(stamps[order].astype(np.int64).tobytes())
+        self.values.frombytes(np.ascontiguousarray(values[order], dtype=float).tobytes())
+        self.batch = []
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """All stamps and values, in log order."""
+        values = np.frombuffer(self.values, dtype=float)
+        return np.frombuffer(self.stamps, dtype=np.int64), values.reshape(-1, self.width) if self.width else values
+
+
+def _decoder(factory: DecoderFactory, channel: Channel, log: LogFile) -> Callable[[bytes], Any]:
     """The CDR decoder of one of the project's topics, refused by name when the log holds that
     topic in another encoding or without its schema (a foreign file)."""
-    schema = found.schemas.get(channel.schema_id)
-    decoder = factory.decoder_for(channel.message_encoding, schema) if schema is not None else None
+    schema = log.schemas.get(channel.schema_id)
+    decoder = decoder_for(channel, schema, factory)
     if decoder is None:
         encoding = schema.encoding if schema is not None else "no schema"
         raise UserError(
-            f"{found.path}: topic {channel.topic} is {channel.message_encoding} ({encoding}); "
+            f"{log.path}: topic {channel.topic} is {channel.message_encoding} ({encoding}); "
             "expected cdr with a ros2msg schema, as docs/log-format.md describes"
         )
     return decoder
@@ -170,6 +304,9 @@ def alignment_spread(streams: LogStreams, times_ns: np.ndarray, timing_s: float)
 
 
 def _sorted(t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Readings in time order, ties in log order; ones already in order are not copied."""
+    if np.all(t[1:] >= t[:-1]):
+        return t, v
     order = np.argsort(t, kind="stable")
     return t[order], v[order]
 

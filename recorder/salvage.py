@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -23,6 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from cablesquad.atomic import staged_file
 from cablesquad.errors import UserError
+from recorder.batch import BATCH, MessageBatch
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_HEAD = struct.Struct("<BQ")
@@ -72,6 +74,12 @@ class Salvage:
     recorded_messages: int | None = None  # the count in the summary's statistics, when it was reached
     section_crc_failed: bool = False  # the data section's CRC (in its end record) does not match its bytes
     summary_crc_failed: bool = False  # the footer's CRC of the summary section does not match: its records were not used
+
+    def batches(self, channel_ids: set[int]) -> Iterator[MessageBatch]:
+        """The messages read of those channels, in file order, BATCH at a time."""
+        wanted = [(m.channel_id, m.data) for m in self.messages if m.channel_id in channel_ids]
+        for first in range(0, len(wanted), BATCH):
+            yield MessageBatch.joined(wanted[first : first + BATCH])
 
     def count(self, topic: str) -> int:
         ids = {c.id for c in self.channels.values() if c.topic == topic}
@@ -299,7 +307,7 @@ def write_salvage(found: Salvage, out: Path) -> int:
     renamed into place (a failure leaves nothing at `out`); returns the messages written."""
     written = 0
     with staged_file(out) as staging, open(staging, "xb") as stream:
-        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)  # so readers can tell it intact
         writer.start(profile="ros2", library="cablesquad recorder recover")
         schema_ids = {old: writer.register_schema(s.name, s.encoding, s.data) for old, s in found.schemas.items()}
         channel_ids = {

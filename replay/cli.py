@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import time
@@ -37,6 +38,7 @@ from recorder.info import log_files
 from replay.figure import error_figure
 from replay.outputs import summary, write_mcap, write_parquet, write_summary
 from replay.paper import paper_experiment
+from replay.parallel import each_log
 from replay.results import as_replay
 from replay.run import LogReplay, ReplayError, replay_log
 from replay.view import open_viewer, write_recording
@@ -147,6 +149,13 @@ def main() -> None:
 @click.option("--baseline", is_flag=True, help="Also run the random-start Newton-Raphson baseline.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest encoder gap (s) interpolated across.")
 @click.option("--strict", is_flag=True, help="With several logs: stop at the first that cannot be replayed, writing none.")
+@click.option(
+    "--workers",
+    default=1,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="With several logs: replay this many at once, each in its own process (a core each).",
+)
 @click.option("--spawn", is_flag=True, help="Open the Rerun viewer on the recording.")
 @click.option("--serve", is_flag=True, help="Serve the recording in the web viewer on 127.0.0.1 until Ctrl-C.")
 @acceptance_options(solve_cap=True)
@@ -161,7 +170,20 @@ def main() -> None:
 )
 @reported
 def run(
-    logs, model, out_dir, warm_start, baseline, max_gap, strict, spawn, serve, acceptance, robot_path, registry_dir, as_json
+    logs,
+    model,
+    out_dir,
+    warm_start,
+    baseline,
+    max_gap,
+    strict,
+    workers,
+    spawn,
+    serve,
+    acceptance,
+    robot_path,
+    registry_dir,
+    as_json,
 ) -> None:
     """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure. Several
     LOGs (or a FOLDER of them) are replayed one by one into subfolders of --out named by each log, a bad one skipped."""
@@ -172,7 +194,7 @@ def run(
         return
     if spawn or serve:
         raise UserError("--spawn and --serve open one recording: give one log")
-    _run_many(_distinct_stems(log_files(logs)), out_dir or replays_dir(), estimator, options, strict, as_json)
+    _run_many(_distinct_stems(log_files(logs)), out_dir or replays_dir(), estimator, options, strict, workers, as_json)
 
 
 def _run_one(
@@ -200,10 +222,19 @@ def _replayed(log: Path, estimator: CascadeEstimator, options: dict) -> tuple[Lo
     """The replay of one log and its summary (summary.json's content), the log's faults printed as warnings."""
     with console.status(f"replaying {log.name}"):
         replayed = replay_log(log, estimator.robot, estimator, **options)
-    for note in replayed.warnings:
-        console.print(f"[yellow]warning[/yellow]: {escape(note)}")
+    _print_warnings(replayed.warnings)
+    return replayed, _report(log, estimator, replayed)
+
+
+def _report(log: Path, estimator: CascadeEstimator, replayed: LogReplay) -> dict:
+    """summary.json's content for one replay."""
     run = {"log": str(log), "model": estimator.network.version, "warnings": replayed.warnings}
-    return replayed, summary(replayed.result) | run
+    return summary(replayed.result) | run
+
+
+def _print_warnings(notes: list[str]) -> None:
+    for note in notes:
+        console.print(f"[yellow]warning[/yellow]: {escape(note)}")
 
 
 def _replay_outputs(folder: Path, log: Path, estimator: CascadeEstimator, replayed: LogReplay, report: dict) -> dict[str, Path]:
@@ -230,7 +261,9 @@ def _distinct_stems(logs: list[Path]) -> list[Path]:
     return logs
 
 
-def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, options: dict, strict: bool, as_json: bool) -> None:
+def _run_many(
+    logs: list[Path], out_root: Path, estimator: CascadeEstimator, options: dict, strict: bool, workers: int, as_json: bool
+) -> None:
     """Each log replayed into `out_root/<stem>`, a table of all at the end (or, as JSON, a list of each log's summary or
     why it was skipped); exit 1 only when none could be replayed.
     With `strict` every output is staged and moved into place only once all logs are replayed, so a bad log leaves none."""
@@ -238,12 +271,12 @@ def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, opt
     require_writable(out_root)
     if strict:
         with writing_to(out_root), staged_folder(out_root.parent) as staging:
-            rows = _replay_each(logs, estimator, options, strict, functools.partial(_write_staged, staging))
+            rows = _replay_each(logs, estimator, options, strict, workers, functools.partial(_write_staged, staging))
             out_root.mkdir(exist_ok=True)
             for log in rows:
                 replace_folder(staging / log.stem, out_root / log.stem)
     else:
-        rows = _replay_each(logs, estimator, options, strict, lambda log, outputs: _write_outputs(out_root / log.stem, outputs))
+        rows = _replay_each(logs, estimator, options, strict, workers, functools.partial(_write_into, out_root))
     if as_json:
         print_json([{"log": str(log), "skipped": row} if isinstance(row, str) else row for log, row in rows.items()])
     else:
@@ -252,23 +285,41 @@ def _run_many(logs: list[Path], out_root: Path, estimator: CascadeEstimator, opt
         raise UserError(f"none of the {len(logs)} logs could be replayed")
 
 
-def _replay_each(logs: list[Path], estimator: CascadeEstimator, options: dict, strict: bool, write) -> dict[Path, dict | str]:
+def _replay_each(
+    logs: list[Path], estimator: CascadeEstimator, options: dict, strict: bool, workers: int, write
+) -> dict[Path, dict | str]:
     """Per log its summary, written by `write(log, outputs)`, or why it was skipped, for a log skipped with a warning
-    naming it and why; with `strict` such a log stops the run."""
+    naming it and why; with `strict` such a log stops the run. `workers` logs are replayed at once."""
     rows: dict[Path, dict | str] = {}
-    for log in logs:
-        try:
-            replayed, report = _replayed(log, estimator, options)
-        except ReplayError as exc:
-            if strict:
-                raise UserError(f"{exc} (--strict: no replay written)") from None
-            console.print(f"[yellow]warning[/yellow]: skipped {escape(str(log))}: {escape(str(exc))}")
-            rows[log] = str(exc)
-            continue
-        write(log, functools.partial(_replay_outputs, log=log, estimator=estimator, replayed=replayed, report=report))
-        rows[log] = report
-        console.print(f"{escape(log.name)}: {report['samples']:,} samples replayed")
+    task = functools.partial(_replay_and_write, options=options, write=write)
+    with contextlib.closing(each_log(logs, estimator, workers, task)) as replayed:
+        for log, (row, notes) in replayed:
+            _print_warnings(notes)
+            if isinstance(row, str):
+                if strict:
+                    raise UserError(f"{row} (--strict: no replay written)")
+                console.print(f"[yellow]warning[/yellow]: skipped {escape(str(log))}: {escape(row)}")
+            else:
+                console.print(f"{escape(log.name)}: {row['samples']:,} samples replayed")
+            rows[log] = row
     return rows
+
+
+def _replay_and_write(estimator: CascadeEstimator, log: Path, options: dict, write) -> tuple[dict | str, list[str]]:
+    """One log of a batch replayed and written (in a worker process, with --workers): its summary and warnings,
+    or why it cannot be replayed."""
+    try:
+        replayed = replay_log(log, estimator.robot, estimator, **options)
+    except ReplayError as exc:
+        return str(exc), []
+    report = _report(log, estimator, replayed)
+    write(log, functools.partial(_replay_outputs, log=log, estimator=estimator, replayed=replayed, report=report))
+    return report, replayed.warnings
+
+
+def _write_into(out_root: Path, log: Path, outputs) -> None:
+    """One log's outputs into its subfolder of `out_root`."""
+    _write_outputs(out_root / log.stem, outputs)
 
 
 def _write_staged(staging: Path, log: Path, outputs) -> None:

@@ -9,6 +9,7 @@ import hashlib
 import itertools
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -139,10 +140,12 @@ def write_artifact(folder: Path, state: dict[str, torch.Tensor], activation: str
     return folder
 
 
-def champion_registry(folder: Path, robot: Robot) -> Path:
+def champion_registry(folder: Path, robot: Robot, **training: Any) -> Path:
     """A registry at `folder` whose champion is a tiny network trained in seconds, for the tests that
-    only need a model to get past loading one (its poses are poor)."""
-    staged = write_artifact(folder / "staged", train(robot, hidden=(16,), samples=2000, steps=50), "tanh", robot)
+    only need a model to get past loading one (its poses are poor); `training` (train's options) makes another."""
+    options: dict[str, Any] = {"hidden": (16,), "samples": 2000, "steps": 50} | training
+    state = train(robot, **options)
+    staged = write_artifact(folder / "staged", state, training.get("activation", "tanh"), robot)
     version = json.loads((staged / "card.json").read_text())["version"]
     staged.rename(folder / version)
     (folder / "aliases.json").write_text(json.dumps({"champion": version}))

@@ -87,3 +87,19 @@ def test_a_batch_where_no_log_replays_fails(registry, logs, tmp_path):
     done = replay("run", bad, "--out", tmp_path / "out", "--registry", registry)
     assert done.returncode == 1 and done.stderr.strip().splitlines()[-1] == "Error: none of the 2 logs could be replayed"
     assert done.stderr.count("warning: skipped") == 2 and not (tmp_path / "out").exists()
+
+
+def test_workers_replay_logs_at_once_into_the_same_folders_and_still_skip_a_bad_log(registry, logs, tmp_path):
+    out = tmp_path / "batch"
+    done = replay("run", logs, "--workers", "2", "--registry", registry, "--out", out)
+    assert done.returncode == 0, done.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["a_first", "c_second"]
+    for name in ("a_first", "c_second"):
+        assert sorted(p.name for p in (out / name).iterdir()) == OUTPUTS
+        assert json.loads((out / name / "summary.json").read_text())["samples"] == 100
+    assert f"warning: skipped {logs / 'b_broken.mcap'}: " in done.stderr
+    assert [cells[:2] for cells in table_rows(done.stdout)] == [
+        ["a_first.mcap", "100"],
+        ["b_broken.mcap", "skipped"],
+        ["c_second.mcap", "100"],
+    ]

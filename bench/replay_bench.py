@@ -1,0 +1,128 @@
+"""`replay run` at field scale: what one more hour of log costs, whether peak memory grows with the
+log, and how fast the reader gets a log's joint and reference streams out of it. The logs are
+simulated walks (100 Hz encoders, 20 Hz tracker, every radio imperfection) written at speed through
+the recorder's own ingest and writer (testkit/fieldlog.py). Baselines, in the same process: reading
+as `replay run` did before (every record salvaged, every message decoded by mcap-ros2-support), and
+mcap's indexed reader with mcap-ros2-support's decoder on the same file."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from bench.common import Row
+from kinematics.paper import PAPER_ROBOT
+from kinematics.robot import Robot
+from recorder.log_format import TOPIC_JOINTS, TOPIC_REFERENCE
+from recorder.reader import read_log
+from recorder.salvage import salvage
+from recorder.simulate import Imperfections
+from testkit.fieldlog import write_field_log
+from testkit.quick_model import champion_registry
+
+SHORT_S, LONG_S = 120.0, 600.0
+HOUR_S = 3600.0
+TOPICS = (TOPIC_JOINTS, TOPIC_REFERENCE)
+REPLAY = Path(sys.executable).parent / "replay"
+T = TypeVar("T")
+LAUNCHER = """
+import resource, subprocess, sys
+code = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL).returncode
+print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+sys.exit(code)
+"""
+
+
+def replayed(log: Path, registry: Path, out: Path) -> tuple[float, int]:
+    """`replay run` of one log with every output written, as a user runs it: wall seconds and peak RSS (kB).
+    It is started from a small launcher: a child forked from this process would count this process's memory
+    (which holds a trained model) as its own peak, since the peak RSS survives exec."""
+    argv = [str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out)]
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-c", LAUNCHER, *argv], capture_output=True, text=True)
+    took = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"replay run {log} failed:\n{done.stderr}")
+    return took, int(done.stdout.split()[-1])
+
+
+def read_as_before(log: Path) -> int:
+    """The reading `replay run` did before: salvage every record, decode every message with mcap-ros2-support."""
+    found = salvage(log)
+    factory = DecoderFactory()
+    decoders = {c.id: factory.decoder_for(c.message_encoding, found.schemas[c.schema_id]) for c in found.channels.values()}
+    return len([decode(m.data) for m in found.messages if (decode := decoders[m.channel_id]) is not None])
+
+
+def read_with_mcap_ros2(log: Path) -> int:
+    """The joint and reference messages through mcap's indexed reader and mcap-ros2-support's decoder."""
+    with open(log, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        return sum(1 for _ in reader.iter_decoded_messages(topics=TOPICS, log_time_order=False))
+
+
+def timed(fn: Callable[..., T], *args: object) -> tuple[float, T]:
+    """Wall seconds of one call, and what it returned."""
+    start = time.perf_counter()
+    out = fn(*args)
+    return time.perf_counter() - start, out
+
+
+def per_hour(short_s: float, long_s: float) -> float:
+    """Seconds one more hour of log costs, from the runs of the short and the long log."""
+    return (long_s - short_s) / (LONG_S - SHORT_S) * HOUR_S
+
+
+def run() -> list[Row]:
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        robot = Robot.from_yaml(PAPER_ROBOT)
+        registry = champion_registry(folder / "models", robot, hidden=(64, 64), samples=40_000, steps=3000)
+        logs = {
+            d: write_field_log(folder / f"walk{d:.0f}.mcap", PAPER_ROBOT, d, imperfections=Imperfections())
+            for d in (SHORT_S, LONG_S)
+        }
+        runs = {d: replayed(log, registry, folder / f"out{d:.0f}") for d, log in logs.items()}
+        ours_read = {d: timed(read_log, log)[0] for d, log in logs.items()}
+        before = {d: timed(read_as_before, log)[0] for d, log in logs.items()}
+        mcap_s, messages = timed(read_with_mcap_ros2, logs[LONG_S])
+    (short_s, short_kb), (long_s, long_kb) = runs[SHORT_S], runs[LONG_S]
+    hour = per_hour(short_s, long_s)
+    read_hour, before_hour = per_hour(ours_read[SHORT_S], ours_read[LONG_S]), per_hour(before[SHORT_S], before[LONG_S])
+    growth_kb_per_s = (long_kb - short_kb) / (LONG_S - SHORT_S)
+    eight_hours_mb = (long_kb + growth_kb_per_s * (8 * HOUR_S - LONG_S)) / 1024
+    ours_rate, mcap_rate = messages / ours_read[LONG_S], messages / mcap_s
+    return [
+        Row(
+            "replay run, one more hour of log (every output)",
+            f"{hour:.1f} s/h (reading {read_hour:.1f} s/h)",
+            f"reading as before {before_hour:.1f} s/h",
+            before_hour / hour,
+            "<= 10 s per hour",
+            hour <= 10.0,
+        ),
+        Row(
+            "replay run, peak memory, 10-min vs 2-min log",
+            f"{long_kb / 1024:.0f} MB (8 h by its growth: {eight_hours_mb:.0f} MB)",
+            f"{short_kb / 1024:.0f} MB",
+            long_kb / short_kb,
+            "within 15%",
+            long_kb <= 1.15 * short_kb,
+        ),
+        Row(
+            f"reading joint and reference streams, {messages:,} messages",
+            f"{ours_rate:,.0f} messages/s",
+            f"{mcap_rate:,.0f} /s (mcap reader + mcap-ros2-support)",
+            ours_rate / mcap_rate,
+            "(reported)",
+            True,
+        ),
+    ]
