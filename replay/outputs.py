@@ -14,7 +14,14 @@ from cablesquad.jsonfile import to_json
 from kinematics.accuracy import AXES, axis_errors, std_summary
 from kinematics.fk import Verdict
 from kinematics.names import INPUTS
-from recorder.log_format import ESTIMATE_TOPIC_SCHEMAS, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE, pose_message
+from recorder.log_format import (
+    ESTIMATE_TOPIC_SCHEMAS,
+    POSE_FRAME,
+    TOPIC_ESTIMATED,
+    TOPIC_NETWORK,
+    TOPIC_REFERENCE,
+    pose_message,
+)
 from recorder.mcap_log import LogWriter
 from replay.results import ReplayResult
 
@@ -49,7 +56,7 @@ def summary(result: ReplayResult) -> dict:
         out["network"] = axis_errors(result.network[usable], result.reference[usable]) if usable.any() else None
         out["cascade"] = axis_errors(result.cascade[refined], result.reference[refined]) if refined.any() else None
         if result.baseline is not None:
-            ok = result.baseline_verdict == Verdict.CONVERGED
+            ok = np.asarray(result.baseline_verdict) == Verdict.CONVERGED
             out["baseline_convergence"] = float(ok.mean())
             ok &= truth
             out["baseline"] = axis_errors(result.baseline[ok], result.reference[ok]) if ok.any() else None
@@ -97,17 +104,18 @@ def write_parquet(path: Path, result: ReplayResult) -> Path:
 
 
 def write_mcap(path: Path, result: ReplayResult, robot_yaml: bytes, run: dict[str, str]) -> Path:
-    """The poses as PoseStamped: the cascade's on /squad/estimated_pose only where it
-    converged, the network's guess on /squad/network_pose, and the reference copied over."""
+    """The poses as PoseStamped, all in the one frame POSE_FRAME so Foxglove overlays them: the cascade's on
+    /squad/estimated_pose only where it converged, the network's guess on /squad/network_pose, and the reference
+    copied over."""
     start = int(result.time_ns[0]) if len(result) else 0
     writer = LogWriter(path, robot_yaml, run, start, topics=ESTIMATE_TOPIC_SCHEMAS)
     converged = result.verdict == Verdict.CONVERGED
     for k, t in enumerate(result.time_ns.tolist()):
         if np.all(np.isfinite(result.network[k])):
-            writer.write(TOPIC_NETWORK, pose_message(t, "network", *result.network[k].tolist()), t, t)
+            writer.write(TOPIC_NETWORK, pose_message(t, POSE_FRAME, *result.network[k].tolist()), t, t)
         if converged[k]:
-            writer.write(TOPIC_ESTIMATED, pose_message(t, "cascade", *result.cascade[k].tolist()), t, t)
+            writer.write(TOPIC_ESTIMATED, pose_message(t, POSE_FRAME, *result.cascade[k].tolist()), t, t)
         if result.reference is not None:
-            writer.write(TOPIC_REFERENCE, pose_message(t, "tracker", *result.reference[k].tolist()), t, t)
+            writer.write(TOPIC_REFERENCE, pose_message(t, POSE_FRAME, *result.reference[k].tolist()), t, t)
     writer.close({"samples": str(len(result)), "converged": str(int(converged.sum()))})
     return path

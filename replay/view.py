@@ -1,26 +1,38 @@
-"""Rerun recording of a replay: the robot in its plane per sample, beside the error, residual,
-iteration, solve-time and verdict series, with the blueprint that lays them out.
+"""Rerun recording of a replay: the robot in the paper's frame {g} (y up) per sample, an overview with fixed
+bounds beside a view that follows the platform, the error, residual and verdict series, the worst moments as a
+table, and the blueprint that lays them out.
 
-Everything per sample goes through `send_columns` (one chunk per entity), so a replay of
-thousands of samples writes in well under a second. Each per-sample entity has a row at every
-sample; where there is nothing to show (a cascade that did not converge, a NaN input) the row is
-an empty batch, so a viewer scrubbing time shows nothing there rather than the last good pose.
+Everything per sample goes through `send_columns` (one chunk per entity), so a replay of thousands of samples writes
+in well under a second. The scene's context (stay cables, anchors, driving cables) has a row only where it is known,
+so a sample with invalid input keeps the last scene; each estimate (platform outline and position) has a row at
+every sample, an empty batch where that estimate has no pose, so a viewer never shows a stale pose as current, and
+`scene/no_pose` marks those samples with "no pose: <verdict>" where the platform was last seen, and
+`scene/suspect_cable` rings the anchor of the cable a failed sample named.
 
-Trajectories are logged as one segment per sample (from the previous sample to this one, only
-where both are known) under `scene/<estimate>/trajectory`, and the blueprint gives those entities
-a visible time range from the start to the time cursor: scrubbing shows the path up to that
-point. The current position is `scene/<estimate>/position`.
+Rerun's 2D views draw +y downward; the static transform on `scene` mirrors y, so the data stay in {g} (metres) and
+the screen shows y up as the paper's figures do. Trajectories are logged as one segment per sample (from the
+previous sample to this one, only where both are known) under `scene/<estimate>/trajectory`, shown from the start
+to the time cursor. Line widths and point sizes are in screen points, so zooming does not clutter.
+
+Rerun 0.46's blueprint cannot place the time cursor, nor does its web viewer honour a `#when=` URL fragment (tried):
+`open_viewer` serves the recording as a file, which opens at the first sample and plays, and `audit/worst_moments`
+lists the times worth jumping to.
 """
 
 from __future__ import annotations
 
 import atexit
 import os
+import shutil
 import socket
 import subprocess
 import tempfile
+import threading
 import time
+from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 import numpy as np
@@ -29,24 +41,41 @@ import rerun.blueprint as rrb
 import rerun_cli
 
 from cablesquad.atomic import write_file
-from kinematics.accuracy import AXES, UNITS
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from replay.results import ReplayResult
 
 NO_REFERENCE_NOTE = "no reference pose in this log: estimates, residuals and verdicts only"
-ESTIMATE_COLOURS = {"reference": (0, 90, 230), "network": (0, 0, 0), "cascade": (220, 30, 30)}
+ESTIMATE_COLOURS = {"reference": (0, 90, 230), "network": (0, 0, 0), "cascade": (220, 30, 30), "baseline": (0, 150, 60)}
+ESTIMATE_LEGEND = {
+    "reference": "reference (tracker)",
+    "network": "network",
+    "cascade": "cascade",
+    "baseline": "baseline (random-start NR)",
+}
+OUTLINE_PX = {"reference": 5.0, "baseline": 2.0, "network": 1.5, "cascade": 1.5}  # the reference widest, under the rest
+DRAW_ORDER = {"reference": 10.0, "baseline": 20.0, "network": 30.0, "cascade": 40.0}
+CASCADE_PHI_COLOUR = (240, 130, 0)
+SUSPECT_COLOUR = (255, 0, 200)
 STAY_COLOUR = (150, 150, 150)
 ANCHOR_COLOUR = (230, 140, 0)
 CABLE_COLOUR = (90, 90, 90)
+FRAME_COLOUR = (120, 120, 120)
 BACKGROUND = (255, 255, 255)
-LINE_RADIUS_M = 0.003
-POINT_RADIUS_M = 0.012
-VERDICT_LEGEND = "verdict (" + ", ".join(f"{v.value} {v.name.lower().replace('_', ' ')}" for v in Verdict) + ")"
-PER_SI_UNIT = {"mm": 1e3, "deg": float(np.degrees(1.0))}
+LINE_PX = 1.5
+POINT_PX = 4.0
+FLIP_Y = (1.0, -1.0, 1.0)  # {g} (y up) to Rerun's 2D screen space (y down)
+BOUNDS_MARGIN = 0.08  # of the workspace's larger side, around it
+FOLLOW_PLATFORM_RADII = 3.0  # half the follow view's width, in platform radii
+FRAME_ARROW_M = 0.2
+VERDICT_TITLE = "verdict: " + ", ".join(f"{v.value} {v.name.lower().replace('_', ' ')}" for v in Verdict)
+VERDICT_RANGE = (-0.5, max(Verdict) + 0.5)
+LARGEST = 3  # samples listed per largest-error entry of the worst moments
+MAX_RUNS = 20  # runs of samples without a pose listed in the worst moments (the rest counted)
 SERVE_TIMEOUT_S = 30.0
 
-_served: list[subprocess.Popen] = []
+_Drawn = type[rr.LineStrips2D] | type[rr.Points2D]
+_served: list[subprocess.Popen | ThreadingHTTPServer] = []
 
 
 def write_recording(path: Path, robot: Robot, result: ReplayResult, *, application_id: str = "cablesquad-replay") -> Path:
@@ -58,43 +87,165 @@ def write_recording(path: Path, robot: Robot, result: ReplayResult, *, applicati
     stream = rr.binary_stream(recording=rec)
     try:
         rec.send_recording_name(result.name)
-        rec.send_blueprint(blueprint(result.reference is not None))
+        bounds = workspace_bounds(robot, result)
+        rec.send_blueprint(blueprint(result, bounds, FOLLOW_PLATFORM_RADII * robot.platform_radius))
         indexes = _Indexes(result)
-        _log_scene(rec, robot, result, indexes)
+        _log_scene(rec, robot, result, indexes, bounds)
         _log_series(rec, result, indexes)
+        _log_static(rec, "audit/worst_moments", rr.TextDocument(moments_markdown(result), media_type=rr.MediaType.MARKDOWN))
         if result.reference is None:
-            rec.log("note", rr.TextDocument(NO_REFERENCE_NOTE), static=True, strict=True)
+            _log_static(rec, "audit/note", rr.TextDocument(NO_REFERENCE_NOTE))
         data = stream.read(flush=True)
     finally:
         rec.disconnect()
     return write_file(path, data or b"")
 
 
-def blueprint(has_reference: bool) -> rrb.Blueprint:
-    """The 2D scene beside a column of time series (errors only with a reference)."""
+def blueprint(result: ReplayResult, bounds: np.ndarray, follow_half_width_m: float) -> rrb.Blueprint:
+    """The overview of {g} above the follow view and the worst moments, beside a column of taller plots; the blueprint
+    and selection panels collapsed to give them room."""
     start, cursor = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
     everything_so_far = [rrb.VisibleTimeRange(timeline, start=start, end=cursor) for timeline in ("time", "sample")]
-    estimates = ("reference", "network", "cascade") if has_reference else ("network", "cascade")
-    scene = rrb.Spatial2DView(
-        origin="scene",
-        name="scene" if has_reference else "scene (no reference pose)",
+    names = [name for name, _ in _estimates(result)]
+    (x0, y0), (x1, y1) = bounds
+    overview = rrb.Spatial2DView(
+        origin="/",
+        contents="/scene/**",
+        name="bridge frame {g}, y up: " + " · ".join(f"{ESTIMATE_LEGEND[name]} ({_colour_name(name)})" for name in names),
         background=BACKGROUND,
-        overrides={f"scene/{name}/trajectory": everything_so_far for name in estimates},
+        visual_bounds=rrb.VisualBounds2D(x_range=(x0, x1), y_range=(-y1, -y0)),
+        overrides={f"scene/{name}/trajectory": everything_so_far for name in names},
     )
-    series: list[rrb.View] = []
-    if has_reference:
-        series += [
-            rrb.TimeSeriesView(origin=f"series/error/{axis}_{UNITS[axis]}", name=f"{axis} error ({UNITS[axis]})") for axis in AXES
+    h = follow_half_width_m
+    follow = rrb.Spatial2DView(
+        origin="/follow",
+        contents=["/scene/**", "- /scene/legend", "- /scene/frame"],
+        name="following the platform",
+        background=BACKGROUND,
+        visual_bounds=rrb.VisualBounds2D(x_range=(-h, h), y_range=(-h, h)),
+        overrides={f"scene/{name}/trajectory": everything_so_far for name in names},
+    )
+    texts = [rrb.TextDocumentView(origin="audit/worst_moments", name="worst moments")]
+    if result.reference is None:
+        texts.insert(0, rrb.TextDocumentView(origin="audit/note", name="note"))
+    left = rrb.Vertical(overview, rrb.Horizontal(follow, rrb.Tabs(*texts), column_shares=[1, 1]), row_shares=[3, 2])
+    return rrb.Blueprint(
+        rrb.Horizontal(left, rrb.Vertical(*_plots(result)), column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
+    )
+
+
+def _plots(result: ReplayResult) -> list[rrb.View | rrb.Container]:
+    """Position and phi errors (the cascade's on an axis of its own), the solver's series as tabs, the verdict on a
+    fixed range; each title names its series' colours, so no legend covers the data."""
+
+    def plot(origin: str, name: str, **options: Any) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=rrb.PlotLegend(visible=False), **options)
+
+    plots: list[rrb.View | rrb.Container] = []
+    if result.reference is not None:
+        others = "network (black)" + (", baseline (green)" if result.baseline is not None else "")
+        plots += [
+            plot("series/position_error_mm", f"position error (mm): {others}"),
+            plot("series/phi_error_deg", f"phi error (deg): {others}"),
+            plot("series/cascade_error", "cascade error: position (µm, red), phi (mdeg, orange)"),
         ]
-    else:
-        series.append(rrb.TextDocumentView(origin="note", name="note"))
-    series += [
-        rrb.TimeSeriesView(origin="series/residual_m", name="residual (m)"),
-        rrb.TimeSeriesView(origin="series/iterations", name="iterations"),
-        rrb.TimeSeriesView(origin="series/solve_time_us", name="solve time (µs)"),
-        rrb.TimeSeriesView(origin="series/verdict", name="verdict"),
+    plots += [
+        rrb.Tabs(
+            plot("series/residual_um", "residual (µm)"),
+            plot("series/iterations", "iterations"),
+            plot("series/solve_time_us", "solve time (µs)"),
+        ),
+        plot("series/verdict", VERDICT_TITLE, axis_y=rrb.ScalarAxis(range=VERDICT_RANGE, zoom_lock=True)),
     ]
-    return rrb.Blueprint(rrb.Horizontal(scene, rrb.Vertical(*series), column_shares=[3, 2]))
+    return plots
+
+
+def _colour_name(name: str) -> str:
+    return {"reference": "blue", "network": "black", "cascade": "red", "baseline": "green"}[name]
+
+
+def workspace_bounds(robot: Robot, result: ReplayResult) -> np.ndarray:
+    """[[x_min, y_min], [x_max, y_max]] in {g}: every anchor, stay-cable end and platform corner of the replay, with a
+    margin; fixed for the whole recording, so the overview does not jump from frame to frame."""
+    configs = np.asarray(result.q, dtype=float)[:, 4:]
+    points = [np.zeros((1, 2)), robot.base, robot.anchors(configs).reshape(-1, 2), _stay_cables(robot, configs).reshape(-1, 2)]
+    points += [_attachment_points(robot, poses).reshape(-1, 2) for _, poses in _estimates(result)]
+    xy = np.concatenate(points)
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    margin = BOUNDS_MARGIN * float(np.max(high - low))
+    return np.stack([low - margin, high + margin])
+
+
+@dataclass(frozen=True)
+class Moment:
+    """One line of the worst moments: what, over which samples (first..last), and how much."""
+
+    what: str
+    first: int
+    last: int
+    value: str
+
+
+def worst_moments(result: ReplayResult) -> list[Moment]:
+    """The LARGEST position errors of each estimate (with a reference), largest first, then each run of samples
+    without a cascade pose, in time order, with its verdicts and the suspect cables it named."""
+    moments = []
+    if result.reference is not None:
+        for name, poses in _estimates(result):
+            if name == "reference":
+                continue
+            error = _position_error(poses, result.reference)
+            rows = np.flatnonzero(np.isfinite(error))
+            for k in rows[np.argsort(-error[rows], kind="stable")[:LARGEST]].tolist():  # ties: the earliest first
+                moments.append(Moment(f"largest {name} position error", k, k, f"{error[k] * 1e3:.4g} mm"))
+    verdict = np.asarray(result.verdict)
+    suspects = _suspects(result)
+    for first, last in _runs(verdict != Verdict.CONVERGED):
+        names = sorted({Verdict(v).name.lower() for v in verdict[first : last + 1]})
+        count = last - first + 1
+        named = sorted(set(suspects[first : last + 1].tolist()) - {0})
+        blamed = f", suspect cable {', '.join(map(str, named))}" if named else ""
+        moments.append(Moment("no pose: " + ", ".join(names) + blamed, first, last, f"{count} sample{'s' * (count > 1)}"))
+    return moments
+
+
+def moments_markdown(result: ReplayResult) -> str:
+    """The worst moments as a Markdown table with their times, so an auditor can jump to them."""
+    seconds = result.seconds
+    lines = ["| what | time (s) | sample | value |", "| --- | --- | --- | --- |"]
+    moments = worst_moments(result)
+    runs = [m for m in moments if m.what.startswith("no pose")]
+    for m in [m for m in moments if not m.what.startswith("no pose")] + runs[:MAX_RUNS]:
+        when = f"{seconds[m.first]:.3f}" + ("" if m.last == m.first else f" – {seconds[m.last]:.3f}")
+        sample = str(m.first) + ("" if m.last == m.first else f" – {m.last}")
+        lines.append(f"| {m.what} | {when} | {sample} | {m.value} |")
+    if len(runs) > MAX_RUNS:
+        lines.append(f"\n{len(runs) - MAX_RUNS} more runs of samples without a pose (samples.parquet lists every sample).")
+    if not moments:
+        lines.append("| every sample converged | | | |")
+    return "\n".join(lines)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) of each run of True in `mask`."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), (np.flatnonzero(edges == -1) - 1).tolist()))
+
+
+def _position_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """|p - p_ref| in metres per sample; NaN where either is unknown."""
+    d = np.asarray(poses, dtype=float)[:, :2] - np.asarray(reference, dtype=float)[:, :2]
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+def _phi_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """phi - phi_ref wrapped to [-pi, pi), radians."""
+    d = np.asarray(poses, dtype=float)[:, 2] - np.asarray(reference, dtype=float)[:, 2]
+    return (d + np.pi) % (2 * np.pi) - np.pi
 
 
 class _Indexes:
@@ -111,29 +262,69 @@ class _Indexes:
         ]
 
 
-def _log_scene(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: _Indexes) -> None:
+def _log_scene(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: _Indexes, bounds: np.ndarray) -> None:
+    rec.log("scene", rr.Transform3D(scale=FLIP_Y), static=True, strict=True)
+    _log_frame_and_legend(rec, result, bounds)
     configs = np.asarray(result.q, dtype=float)[:, 4:]
     anchors = robot.anchors(configs)
-    _send_stay_cables(rec, robot, configs, indexes)
-    _send_batches(rec, "scene/anchors", indexes, rr.Points2D, "positions", anchors, _finite_rows(anchors))
+    stays = _stay_cables(robot, configs)
+    _send_known(rec, "scene/stay_cables", indexes, rr.LineStrips2D, "strips", stays)
+    _log_static(
+        rec,
+        "scene/stay_cables",
+        rr.LineStrips2D.from_fields(
+            colors=STAY_COLOUR, radii=_px(LINE_PX), labels=["stay cable alpha", "stay cable beta"], show_labels=False
+        ),
+    )
+    _send_known(rec, "scene/anchors", indexes, rr.Points2D, "positions", anchors)
     _log_static(
         rec,
         "scene/anchors",
-        rr.Points2D.from_fields(colors=ANCHOR_COLOUR, radii=POINT_RADIUS_M, labels=[f"A{i + 1}" for i in range(4)]),
+        rr.Points2D.from_fields(colors=ANCHOR_COLOUR, radii=_px(POINT_PX), labels=[f"A{i + 1}" for i in range(4)]),
     )
 
     driven = result.reference if result.reference is not None else result.cascade
-    attachments = _attachment_points(robot, driven)
-    cables = np.stack([anchors, attachments], axis=2)
-    _send_batches(rec, "scene/cables", indexes, rr.LineStrips2D, "strips", cables, _finite_rows(cables))
-    _log_static(rec, "scene/cables", rr.LineStrips2D.from_fields(colors=CABLE_COLOUR, radii=LINE_RADIUS_M / 2))
+    cables = np.stack([anchors, _attachment_points(robot, driven)], axis=2)
+    _send_known(rec, "scene/cables", indexes, rr.LineStrips2D, "strips", cables)
+    _log_static(rec, "scene/cables", rr.LineStrips2D.from_fields(colors=CABLE_COLOUR, radii=_px(LINE_PX / 2)))
 
     for name, poses in _estimates(result):
-        _send_estimate(rec, robot, name, np.asarray(poses, dtype=float), indexes, result)
+        _send_estimate(rec, robot, name, np.asarray(poses, dtype=float), indexes)
+    _send_no_pose(rec, result, indexes, _last_seen(result, bounds))
+    _send_suspects(rec, result, indexes, anchors)
 
 
-def _send_stay_cables(rec: rr.RecordingStream, robot: Robot, configs: np.ndarray, indexes: _Indexes) -> None:
-    """Each stay cable from its base point along its inclination, past its farthest anchor."""
+def _log_frame_and_legend(rec: rr.RecordingStream, result: ReplayResult, bounds: np.ndarray) -> None:
+    """The axes of {g} at its origin, and a legend of the estimates' colours in the overview's top left corner."""
+    _log_static(
+        rec,
+        "scene/frame",
+        rr.Arrows2D(
+            origins=[[0.0, 0.0], [0.0, 0.0]],
+            vectors=[[FRAME_ARROW_M, 0.0], [0.0, FRAME_ARROW_M]],
+            labels=["x", "y"],
+            colors=FRAME_COLOUR,
+            radii=_px(1.0),
+        ),
+    )
+    names = [name for name, _ in _estimates(result)]
+    (x0, _), (x1, y1) = bounds
+    step = 0.045 * (x1 - x0)
+    _log_static(
+        rec,
+        "scene/legend",
+        rr.Points2D(
+            [[x0 + step, y1 - step * (i + 1)] for i in range(len(names))],
+            colors=[ESTIMATE_COLOURS[name] for name in names],
+            labels=[ESTIMATE_LEGEND[name] for name in names],
+            radii=_px(POINT_PX * 1.5),
+            show_labels=True,
+        ),
+    )
+
+
+def _stay_cables(robot: Robot, configs: np.ndarray) -> np.ndarray:
+    """Each stay cable from its base point along its inclination, past its farthest anchor: (N, 2, 2, 2)."""
     strips = []
     for column in (0, 1):
         riders = robot.angle_column == column
@@ -143,27 +334,19 @@ def _send_stay_cables(rec: rr.RecordingStream, robot: Robot, configs: np.ndarray
         theta = configs[:, 4 + column]
         tip = base + reach * np.stack([-np.cos(theta), np.sin(theta)], axis=1)
         strips.append(np.stack([np.broadcast_to(base, tip.shape), tip], axis=1))
-    strips = np.stack(strips, axis=1)
-    _send_batches(rec, "scene/stay_cables", indexes, rr.LineStrips2D, "strips", strips, _finite_rows(strips))
-    _log_static(
-        rec,
-        "scene/stay_cables",
-        rr.LineStrips2D.from_fields(colors=STAY_COLOUR, radii=LINE_RADIUS_M, labels=["stay cable alpha", "stay cable beta"]),
-    )
+    return np.stack(strips, axis=1)
 
 
-def _send_estimate(
-    rec: rr.RecordingStream, robot: Robot, name: str, poses: np.ndarray, indexes: _Indexes, result: ReplayResult
-) -> None:
+def _send_estimate(rec: rr.RecordingStream, robot: Robot, name: str, poses: np.ndarray, indexes: _Indexes) -> None:
     """Platform outline and current position per sample, and the trajectory segment by segment."""
     known = np.all(np.isfinite(poses), axis=1)
-    colour = ESTIMATE_COLOURS[name]
-    outline = _outline(robot, poses)[:, None]
-    labels = _platform_labels(name, result)
-    _send_batches(rec, f"scene/{name}/platform", indexes, rr.LineStrips2D, "strips", outline, known, labels=labels)
-    _log_static(rec, f"scene/{name}/platform", rr.LineStrips2D.from_fields(colors=colour, radii=LINE_RADIUS_M))
+    colour, order = ESTIMATE_COLOURS[name], DRAW_ORDER[name]
+    _send_batches(rec, f"scene/{name}/platform", indexes, rr.LineStrips2D, "strips", _outline(robot, poses)[:, None], known)
+    _log_static(
+        rec, f"scene/{name}/platform", rr.LineStrips2D.from_fields(colors=colour, radii=_px(OUTLINE_PX[name]), draw_order=order)
+    )
     _send_batches(rec, f"scene/{name}/position", indexes, rr.Points2D, "positions", poses[:, None, :2], known)
-    _log_static(rec, f"scene/{name}/position", rr.Points2D.from_fields(colors=colour, radii=POINT_RADIUS_M / 2))
+    _log_static(rec, f"scene/{name}/position", rr.Points2D.from_fields(colors=colour, radii=_px(POINT_PX / 2), draw_order=order))
 
     ends = np.flatnonzero(known[1:] & known[:-1]) + 1
     if len(ends):
@@ -171,27 +354,80 @@ def _send_estimate(
         rec.send_columns(
             f"scene/{name}/trajectory", indexes=indexes.at(ends), columns=rr.LineStrips2D.columns(strips=segments), strict=True
         )
-    _log_static(rec, f"scene/{name}/trajectory", rr.LineStrips2D.from_fields(colors=colour, radii=LINE_RADIUS_M / 2))
+    _log_static(rec, f"scene/{name}/trajectory", rr.LineStrips2D.from_fields(colors=colour, radii=_px(LINE_PX / 2)))
 
 
-def _platform_labels(name: str, result: ReplayResult) -> np.ndarray | None:
-    """The network outline says where the cascade gave no pose, and why (its verdict)."""
-    if name != "network":
-        return None
-    names = {v.value: v.name for v in Verdict}
-    return np.array(
-        [
-            "network" if v == Verdict.CONVERGED else f"network (cascade {names.get(int(v), int(v))})"
-            for v in np.asarray(result.verdict)
-        ]
+def _last_seen(result: ReplayResult, bounds: np.ndarray) -> np.ndarray:
+    """Per sample the platform's position as last known (reference, else cascade, else network), (N, 2); before
+    anything is known, the first position known (or the workspace's centre)."""
+    seen = np.full((len(result), 2), np.nan)
+    for poses in (result.network, result.cascade, result.reference):
+        if poses is not None:
+            poses = np.asarray(poses, dtype=float)[:, :2]
+            known = np.all(np.isfinite(poses), axis=1)
+            seen[known] = poses[known]
+    known = np.flatnonzero(np.all(np.isfinite(seen), axis=1))
+    if not len(known):
+        return np.broadcast_to(bounds.mean(axis=0), seen.shape).copy()
+    carried = np.maximum.accumulate(np.where(np.all(np.isfinite(seen), axis=1), np.arange(len(seen)), 0))
+    carried[: known[0]] = known[0]
+    return seen[carried]
+
+
+def _send_no_pose(rec: rr.RecordingStream, result: ReplayResult, indexes: _Indexes, seen: np.ndarray) -> None:
+    """`scene/no_pose`: "no pose: <verdict>" where the platform was last seen, at every sample the cascade gave no
+    pose; `follow`: the transform that keeps the platform's last known position at the follow view's centre."""
+    verdict = np.asarray(result.verdict)
+    missing = verdict != Verdict.CONVERGED
+    labels = np.array([f"no pose: {Verdict(v).name.lower().replace('_', ' ')}" for v in verdict], dtype=object)
+    _send_batches(rec, "scene/no_pose", indexes, rr.Points2D, "positions", seen[:, None], missing, labels=labels)
+    _log_static(
+        rec,
+        "scene/no_pose",
+        rr.Points2D.from_fields(colors=ESTIMATE_COLOURS["cascade"], radii=_px(POINT_PX * 2), show_labels=True, draw_order=50.0),
     )
+    if len(result):
+        translation = np.column_stack([seen * FLIP_Y[:2], np.zeros(len(seen))])
+        rec.send_columns("follow", indexes=indexes.at(), columns=rr.Transform3D.columns(translation=translation), strict=True)
+
+
+def _send_suspects(rec: rr.RecordingStream, result: ReplayResult, indexes: _Indexes, anchors: np.ndarray) -> None:
+    """`scene/suspect_cable`: a ring on the anchor of the cable a failed sample named (kinematics' suspect cable)."""
+    suspects = _suspects(result)
+    named = (suspects > 0) & _finite_rows(anchors)
+    positions = anchors[np.arange(len(result)), np.clip(suspects - 1, 0, 3)][:, None]
+    labels = np.array([f"suspect cable {c}" for c in suspects], dtype=object)
+    _send_batches(rec, "scene/suspect_cable", indexes, rr.Points2D, "positions", positions, named, labels=labels)
+    _log_static(
+        rec,
+        "scene/suspect_cable",
+        rr.Points2D.from_fields(colors=SUSPECT_COLOUR, radii=_px(POINT_PX * 2.5), show_labels=True, draw_order=60.0),
+    )
+
+
+def _suspects(result: ReplayResult) -> np.ndarray:
+    """Per sample the suspect cable, 1-4, or 0 (none named, or not judged)."""
+    if result.suspect_cable is None:
+        return np.zeros(len(result), dtype=np.int64)
+    return np.asarray(result.suspect_cable, dtype=np.int64)
+
+
+def _send_known(
+    rec: rr.RecordingStream, entity: str, indexes: _Indexes, archetype: _Drawn, field: str, values: np.ndarray
+) -> None:
+    """A row per sample of `values` (N, k, ...) only where all of it is finite: elsewhere the viewer keeps the last."""
+    rows = np.flatnonzero(_finite_rows(values))
+    if len(rows):
+        fields: dict[str, Any] = {field: values[rows].reshape(-1, *values.shape[2:])}
+        columns = archetype.columns(**fields).partition(np.full(len(rows), values.shape[1]))
+        rec.send_columns(entity, indexes=indexes.at(rows), columns=columns, strict=True)
 
 
 def _send_batches(
     rec: rr.RecordingStream,
     entity: str,
     indexes: _Indexes,
-    archetype: type,
+    archetype: _Drawn,
     field: str,
     values: np.ndarray,
     shown: np.ndarray,
@@ -211,42 +447,29 @@ def _send_batches(
 
 def _log_series(rec: rr.RecordingStream, result: ReplayResult, indexes: _Indexes) -> None:
     if result.reference is not None:
-        reference = np.asarray(result.reference, dtype=float)
         for name, poses in _estimates(result):
             if name == "reference":
                 continue
-            error = np.asarray(poses, dtype=float) - reference
-            for column, axis in enumerate(AXES):
-                unit = UNITS[axis]
-                _send_series(
-                    rec,
-                    f"series/error/{axis}_{unit}/{name}",
-                    indexes,
-                    error[:, column] * PER_SI_UNIT[unit],
-                    ESTIMATE_COLOURS[name],
-                    name,
-                )
-    _send_series(
-        rec, "series/residual_m", indexes, np.asarray(result.residual, dtype=float), ESTIMATE_COLOURS["cascade"], "residual (m)"
-    )
-    _send_series(
-        rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float), ESTIMATE_COLOURS["cascade"], "iterations"
-    )
-    _send_series(
-        rec,
-        "series/solve_time_us",
-        indexes,
-        np.asarray(result.solve_seconds, dtype=float) * 1e6,
-        ESTIMATE_COLOURS["cascade"],
-        "solve time (µs)",
-    )
+            position, phi = _position_error(poses, result.reference), np.degrees(_phi_error(poses, result.reference))
+            colour = ESTIMATE_COLOURS[name]
+            if name == "cascade":
+                _send_series(rec, "series/cascade_error/position_um", indexes, position * 1e6, colour, "position (µm)")
+                _send_series(rec, "series/cascade_error/phi_mdeg", indexes, phi * 1e3, CASCADE_PHI_COLOUR, "phi (mdeg)")
+            else:
+                _send_series(rec, f"series/position_error_mm/{name}", indexes, position * 1e3, colour, name)
+                _send_series(rec, f"series/phi_error_deg/{name}", indexes, phi, colour, name)
+    cascade = ESTIMATE_COLOURS["cascade"]
+    _send_series(rec, "series/residual_um", indexes, np.asarray(result.residual, dtype=float) * 1e6, cascade, "residual (µm)")
+    _send_series(rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float), cascade, "iterations")
+    solve_us = np.asarray(result.solve_seconds, dtype=float) * 1e6
+    _send_series(rec, "series/solve_time_us", indexes, solve_us, cascade, "solve time (µs)")
     _send_series(
         rec,
         "series/verdict",
         indexes,
         np.asarray(result.verdict, dtype=float),
-        ESTIMATE_COLOURS["cascade"],
-        VERDICT_LEGEND,
+        cascade,
+        VERDICT_TITLE,
         rr.components.InterpolationMode.StepAfter,
     )
 
@@ -271,9 +494,20 @@ def _log_static(rec: rr.RecordingStream, entity: str, archetype: rr.AsComponents
     rec.log(entity, archetype, static=True, strict=True)
 
 
+def _px(points: float) -> np.ndarray:
+    """A radius in screen points (half a line's width), whatever the zoom."""
+    return np.asarray(rr.components.Radius.ui_points(points))
+
+
 def _estimates(result: ReplayResult) -> list[tuple[str, np.ndarray]]:
+    """The poses of each estimate, NaN where it has none: reference (if any), network, cascade, baseline (if run)."""
     pairs = [("network", result.network), ("cascade", result.cascade)]
-    return ([("reference", result.reference)] if result.reference is not None else []) + pairs
+    if result.reference is not None:
+        pairs.insert(0, ("reference", result.reference))
+    if result.baseline is not None:
+        converged = np.asarray(result.baseline_verdict) == Verdict.CONVERGED
+        pairs.append(("baseline", np.where(converged[:, None], np.asarray(result.baseline, dtype=float), np.nan)))
+    return pairs
 
 
 def _attachment_points(robot: Robot, poses: np.ndarray) -> np.ndarray:
@@ -298,8 +532,10 @@ def open_viewer(path: Path, *, spawn: bool, serve: bool) -> str | None:
     """Open a recording: `spawn` starts the native viewer on it (detached; it outlives the caller),
     `serve` hosts it on a web viewer bound to 127.0.0.1 and returns that viewer's URL.
 
-    Neither blocks. The web viewer runs in a child process until `stop_serving()` or the caller's
-    exit, so a caller that wants it kept up stays alive (the CLI waits for Ctrl-C).
+    Neither blocks. The web viewer runs in a child process, and the recording is served to it as a
+    file from a thread of ours, until `stop_serving()` or the caller's exit, so a caller that wants
+    it kept up stays alive (the CLI waits for Ctrl-C). Loaded as a file, the recording opens at its
+    first sample and plays (streamed through Rerun's proxy it would open at its last).
     """
     path = Path(path)
     if not path.is_file():
@@ -316,13 +552,12 @@ def open_viewer(path: Path, *, spawn: bool, serve: bool) -> str | None:
 
 
 def _serve(path: Path) -> str:
-    """Start `rerun FILE --serve-web` on loopback and wait until its web port accepts connections."""
+    """Start `rerun --serve-web` on loopback, wait until its web port accepts connections, and serve `path` to it."""
     grpc_port, web_port = _free_port(), _free_port()
     with tempfile.TemporaryFile() as output:
         process = subprocess.Popen(
             [
                 _rerun_binary(),
-                str(path),
                 "--serve-web",
                 "--bind",
                 "127.0.0.1",
@@ -343,26 +578,57 @@ def _serve(path: Path) -> str:
                 output.seek(0)
                 raise RuntimeError(f"rerun web viewer for {path} did not start: {output.read().decode(errors='replace')}")
             time.sleep(0.05)
-    proxy = quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
-    return f"http://127.0.0.1:{web_port}/?url={proxy}"
+    viewer = f"http://127.0.0.1:{web_port}"
+    files = _file_server(path, viewer)
+    _served.append(files)
+    recording = f"http://127.0.0.1:{files.server_address[1]}/{quote(path.name)}"
+    return f"{viewer}/?url={quote(recording, safe='')}"
+
+
+def _file_server(path: Path, origin: str) -> ThreadingHTTPServer:
+    """`path` alone, served at /<its name> on a free loopback port to the web viewer at `origin` (CORS)."""
+    name = "/" + quote(path.name)
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            if self.path != name:
+                self.send_error(404)
+                return
+            self.send_response(200)
+            self.send_header("Content-Type", "application/octet-stream")
+            self.send_header("Content-Length", str(path.stat().st_size))
+            self.send_header("Access-Control-Allow-Origin", origin)
+            self.end_headers()
+            with path.open("rb") as f:
+                shutil.copyfileobj(f, self.wfile)
+
+        def log_message(self, format: str, *args: object) -> None:
+            """Quiet: the CLI's console is the crew's."""
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
 
 
 def stop_serving() -> None:
-    """Stop every web viewer that `open_viewer(serve=True)` started (also done at interpreter exit)."""
+    """Stop every web viewer and file server that `open_viewer(serve=True)` started (also done at interpreter exit)."""
     while _served:
         _stop(_served.pop())
 
 
-def _stop(process: subprocess.Popen) -> None:
-    if process in _served:
-        _served.remove(process)
-    if process.poll() is None:
-        process.terminate()
+def _stop(served: subprocess.Popen | ThreadingHTTPServer) -> None:
+    if served in _served:
+        _served.remove(served)
+    if isinstance(served, ThreadingHTTPServer):
+        served.shutdown()
+        served.server_close()
+    elif served.poll() is None:
+        served.terminate()
         try:
-            process.wait(timeout=10)
+            served.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+            served.kill()
+            served.wait()
 
 
 atexit.register(stop_serving)

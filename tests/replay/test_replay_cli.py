@@ -19,7 +19,7 @@ from scipy.optimize import least_squares
 
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
-from recorder.log_format import TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE
+from recorder.log_format import POSE_FRAME, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import record_run
 from tests.replay.test_view import Recording
@@ -114,13 +114,14 @@ def test_estimates_mcap_overlays_the_reference(tracked):
     np.testing.assert_allclose(phi, converged["cascade_phi"], atol=1e-12)
     assert len(by_topic[TOPIC_REFERENCE]) == len(samples)
     assert len(by_topic[TOPIC_NETWORK]) == int(np.isfinite(samples["network_x"]).sum())
+    assert {m.header.frame_id for messages in by_topic.values() for m in messages} == {POSE_FRAME}
 
 
-def test_recording_shows_reference_network_and_cascade(tracked):
+def test_recording_shows_reference_network_cascade_and_the_baseline_asked_for(tracked):
     recording = Recording(tracked["out"] / "replay.rrd")
-    for entity in ("/scene/reference/platform", "/scene/network/platform", "/scene/cascade/platform", "/series/residual_m"):
-        assert entity in recording.entities
-    assert any(e.startswith("/series/error/") for e in recording.entities)
+    for name in ("reference", "network", "cascade", "baseline"):
+        assert f"/scene/{name}/platform" in recording.entities
+    assert {"/series/residual_um", "/series/position_error_mm/baseline", "/audit/worst_moments"} <= recording.entities
 
 
 def test_log_without_reference_is_labelled(model, logs, tmp_path):
@@ -130,7 +131,7 @@ def test_log_without_reference_is_labelled(model, logs, tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert not summary["has_reference"] and "cascade" not in summary and summary["cascade_convergence"] > 0.9
     recording = Recording(tmp_path / "out" / "replay.rrd")
-    assert not any("reference" in e or e.startswith("/series/error") for e in recording.entities)
+    assert not any("reference" in e or "error" in e for e in recording.entities)
 
 
 def test_log_with_a_damaged_tail_is_replayed_with_a_warning(model, logs, tmp_path):

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import socket
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
-from urllib.parse import urlsplit
+from urllib.parse import parse_qs, urlsplit
+from urllib.request import urlopen
 
 import matplotlib.image
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
@@ -17,11 +22,14 @@ from kinematics.fk import Verdict
 from kinematics.paper import PAPER_ROBOT, published_trajectory
 from kinematics.robot import Robot
 from replay import figure, view
+from replay.outputs import write_parquet
 from replay.results import ReplayResult
 
 NETWORK_OFFSET = np.array([0.002, -0.003, np.radians(1.5)])
 CASCADE_OFFSET = np.array([1e-4, -2e-4, np.radians(0.01)])
+BASELINE_OFFSET = np.array([-0.004, 0.0, 0.0])
 NOT_CONVERGED_ROWS = [7, 21]
+BASELINE_FAILED_ROWS = [3, 4]
 STEP = 10
 PERIOD_NS = 20_000_000
 
@@ -31,8 +39,9 @@ def paper_robot() -> Robot:
     return Robot.from_yaml(PAPER_ROBOT)
 
 
-def replay_result(robot: Robot, with_reference: bool = True) -> ReplayResult:
-    """The published trajectory in the published configuration, with known estimation errors."""
+def replay_result(robot: Robot, with_reference: bool = True, with_baseline: bool = False) -> ReplayResult:
+    """The published trajectory in the published configuration, with known estimation errors (and a random-start
+    baseline off by BASELINE_OFFSET that did not converge on BASELINE_FAILED_ROWS)."""
     poses = published_trajectory()
     n = len(poses)
     config = robot.nominal_configuration()
@@ -52,11 +61,15 @@ def replay_result(robot: Robot, with_reference: bool = True) -> ReplayResult:
         residual=np.linspace(1e-12, 1e-10, n),
         iterations=np.arange(n) % 7 + 1,
         solve_seconds=np.full(n, 25e-6),
-        start=network,
+        start=np.zeros(n, dtype=np.int8),
         covariance=np.where(verdict[:, None, None] == Verdict.CONVERGED, np.eye(3) * 1e-8, np.nan),
         statistic=np.linspace(0.0, 2.0, n),
         stage=np.zeros(n, dtype=np.int8),
         reference=poses if with_reference else None,
+        baseline=poses + BASELINE_OFFSET if with_baseline else None,
+        baseline_verdict=np.where(np.isin(np.arange(n), BASELINE_FAILED_ROWS), Verdict.SINGULAR, Verdict.CONVERGED)
+        if with_baseline
+        else None,
     )
 
 
@@ -123,16 +136,25 @@ def test_scene_and_series_entities_exist(recorded):
         "/scene/stay_cables",
         "/scene/anchors",
         "/scene/cables",
-        "/series/residual_m",
+        "/scene/no_pose",
+        "/scene/suspect_cable",
+        "/scene/legend",
+        "/scene/frame",
+        "/follow",
+        "/audit/worst_moments",
+        "/series/position_error_mm/network",
+        "/series/phi_error_deg/network",
+        "/series/cascade_error/position_um",
+        "/series/cascade_error/phi_mdeg",
+        "/series/residual_um",
         "/series/iterations",
         "/series/solve_time_us",
         "/series/verdict",
     }
     for name in ("reference", "network", "cascade"):
         expected |= {f"/scene/{name}/platform", f"/scene/{name}/trajectory", f"/scene/{name}/position"}
-    for name in ("network", "cascade"):
-        expected |= {f"/series/error/{axis}/{name}" for axis in ("x_mm", "y_mm", "phi_deg")}
     assert expected <= rec.entities
+    assert not [e for e in rec.entities if "baseline" in e]
 
 
 def test_timelines_are_seconds_and_samples(recorded):
@@ -180,52 +202,194 @@ def test_stay_cables_pass_every_anchor(recorded, paper_robot):
 
 
 def test_error_series_are_the_constructed_offsets(recorded):
+    """Position error norm and phi error, the network's in mm and deg, the cascade's in um and mdeg on its own axis."""
     result, rec = recorded
-    scale = np.array([1e3, 1e3, np.degrees(1.0)])
-    for name, offset, missing in (("network", NETWORK_OFFSET, []), ("cascade", CASCADE_OFFSET, NOT_CONVERGED_ROWS)):
-        for axis, expected in zip(("x_mm", "y_mm", "phi_deg"), offset * scale):
-            series = rec.series(f"/series/error/{axis}/{name}")
-            assert sorted(series) == [k for k in range(len(result)) if k not in missing]
-            np.testing.assert_allclose(list(series.values()), expected, atol=1e-6)
+    converged = [k for k in range(len(result)) if k not in NOT_CONVERGED_ROWS]
+    for entity, expected, rows in (
+        ("/series/position_error_mm/network", np.hypot(*NETWORK_OFFSET[:2]) * 1e3, list(range(len(result)))),
+        ("/series/phi_error_deg/network", np.degrees(NETWORK_OFFSET[2]), list(range(len(result)))),
+        ("/series/cascade_error/position_um", np.hypot(*CASCADE_OFFSET[:2]) * 1e6, converged),
+        ("/series/cascade_error/phi_mdeg", np.degrees(CASCADE_OFFSET[2]) * 1e3, converged),
+    ):
+        series = rec.series(entity)
+        assert sorted(series) == rows
+        np.testing.assert_allclose(list(series.values()), expected, rtol=1e-6)
 
 
 def test_solver_series_are_logged_per_sample(recorded):
     result, rec = recorded
-    assert rec.series("/series/residual_m")[STEP] == pytest.approx(result.residual[STEP])
+    assert rec.series("/series/residual_um")[STEP] == pytest.approx(result.residual[STEP] * 1e6)
     assert rec.series("/series/iterations")[STEP] == result.iterations[STEP]
     assert rec.series("/series/solve_time_us")[STEP] == pytest.approx(25.0)
     verdicts = rec.series("/series/verdict")
     assert [k for k, v in verdicts.items() if v != Verdict.CONVERGED] == NOT_CONVERGED_ROWS
 
 
-def test_no_cascade_pose_where_it_did_not_converge(recorded):
+def test_no_cascade_pose_where_it_did_not_converge_but_a_marker_where_the_platform_is(recorded):
     result, rec = recorded
     for k in NOT_CONVERGED_ROWS:
         assert rec.at("/scene/cascade/platform", "LineStrips2D:strips", k) == []
         assert rec.at("/scene/cascade/position", "Points2D:positions", k) == []
-        assert "NOT_CONVERGED" in rec.at("/scene/network/platform", "LineStrips2D:labels", k)[0]
-    assert rec.at("/scene/network/platform", "LineStrips2D:labels", STEP) == ["network"]
+        assert rec.at("/scene/no_pose", "Points2D:labels", k) == ["no pose: not converged"]
+        np.testing.assert_allclose(rec.at("/scene/no_pose", "Points2D:positions", k), [result.reference[k, :2]], atol=1e-6)
+    assert rec.at("/scene/no_pose", "Points2D:positions", STEP) == []
     segments = rec.temporal["/scene/cascade/trajectory"]
     assert not set(segments) & {k for r in NOT_CONVERGED_ROWS for k in (r, r + 1)}
     assert len(segments) == len(result) - 1 - 2 * len(NOT_CONVERGED_ROWS)
 
 
-def test_blueprint_puts_the_scene_beside_time_series(recorded):
+def views(rec: Recording) -> dict[str, dict]:
+    """Each view of the blueprint by its name: its class, origin and the blueprint rows of its properties."""
+    found = {row["path"]: row for row in rec.blueprint if "ViewBlueprint:class_identifier" in row}
+    return {
+        row["ViewBlueprint:display_name"][0]: {
+            "class": row["ViewBlueprint:class_identifier"][0],
+            "origin": row["ViewBlueprint:space_origin"][0],
+            **{k: v for other in rec.blueprint if other["path"].startswith(path + "/") for k, v in other.items() if v},
+        }
+        for path, row in found.items()
+    }
+
+
+def test_blueprint_an_overview_a_follow_view_the_worst_moments_and_five_rows_of_plots(recorded):
     _, rec = recorded
-    kind = "ViewBlueprint:class_identifier"
-    views = [row[kind][0] for row in rec.blueprint if kind in row]
-    assert views.count("2D") == 1 and views.count("TimeSeries") == 7
+    shown = views(rec)
+    assert sorted(v["class"] for v in shown.values()).count("2D") == 2
+    assert [v["origin"] for v in shown.values() if v["class"] == "TextDocument"] == ["audit/worst_moments"]
+    series = sorted(v["origin"] for v in shown.values() if v["class"] == "TimeSeries")
+    assert series == sorted(
+        [
+            "series/position_error_mm",
+            "series/phi_error_deg",
+            "series/cascade_error",
+            "series/residual_um",
+            "series/iterations",
+            "series/solve_time_us",
+            "series/verdict",
+        ]
+    )
+    right = [
+        row for row in rec.blueprint if row.get("ContainerBlueprint:contents") and len(row["ContainerBlueprint:contents"]) == 5
+    ]
+    assert len(right) == 1  # three error plots, the solver's series as one row of tabs, the verdict
+    assert all(not v["PlotLegend:visible"][0] for v in shown.values() if v["class"] == "TimeSeries")
     ranges = {row["path"].split("/overrides/")[1] for row in rec.blueprint if "VisibleTimeRanges:ranges" in row}
     assert ranges == {f"scene/{name}/trajectory/visualizers" for name in ("reference", "network", "cascade")}
+    panels = {row["path"]: row["PanelBlueprint:state"][0] for row in rec.blueprint if "PanelBlueprint:state" in row}
+    assert panels == {"/blueprint_panel": 2, "/selection_panel": 2}  # collapsed
+
+
+def test_verdict_plot_has_a_fixed_range_over_every_verdict(recorded):
+    _, rec = recorded
+    (verdict,) = [v for v in views(rec).values() if v["origin"] == "series/verdict"]
+    low, high = verdict["ScalarAxis:range"][0]
+    assert low < min(Verdict) and high > max(Verdict) and verdict["ScalarAxis:zoom_lock"] == [True]
+    assert all(f"{v.value} {v.name.lower().replace('_', ' ')}" in view.VERDICT_TITLE for v in Verdict)
+
+
+def test_scene_is_drawn_y_up_in_fixed_bounds_around_the_workspace(recorded, paper_robot):
+    """Rerun's 2D views draw +y down: the scene's transform mirrors y, and the overview's bounds (in the mirrored
+    space) hold every anchor and platform corner of the replay."""
+    result, rec = recorded
+    assert rec.static["/scene"]["Transform3D:scale"] == [[1.0, -1.0, 1.0]]
+    (overview,) = [v for v in views(rec).values() if v["origin"] == "/"]
+    bounds = overview["VisualBounds2D:range"][0]
+    (x0, x1), (y0, y1) = bounds["x_range"], bounds["y_range"]
+    anchors = paper_robot.anchors(result.q[:, 4:]).reshape(-1, 2)
+    corners = np.concatenate([outline(pose) for pose in result.reference])
+    for x, y in np.concatenate([anchors, corners]):
+        assert x0 < x < x1 and y0 < -y < y1
+    assert overview["ViewContents:query"] == ["/scene/**"]
+
+
+def test_follow_view_keeps_the_platform_at_its_centre(recorded, paper_robot):
+    result, rec = recorded
+    (follow,) = [v for v in views(rec).values() if v["origin"] == "/follow"]
+    half = view.FOLLOW_PLATFORM_RADII * paper_robot.platform_radius
+    assert follow["VisualBounds2D:range"][0] == {"x_range": [-half, half], "y_range": [-half, half]}
+    x, y = result.reference[STEP, :2]
+    np.testing.assert_allclose(rec.at("/follow", "Transform3D:translation", STEP), [[x, -y, 0.0]], atol=1e-6)
+
+
+def test_legend_names_each_estimate_in_its_colour(recorded):
+    _, rec = recorded
+    legend = rec.static["/scene/legend"]
+    assert legend["Points2D:labels"] == ["reference (tracker)", "network", "cascade"]
+    packed = [rec.static[f"/scene/{name}/platform"]["LineStrips2D:colors"][0] for name in ("reference", "network", "cascade")]
+    assert legend["Points2D:colors"] == packed
+
+
+def test_reference_is_drawn_widest_and_under_the_estimates(recorded):
+    """The reference's outline stays visible around an estimate drawn exactly on it."""
+    _, rec = recorded
+    width = {n: -rec.static[f"/scene/{n}/platform"]["LineStrips2D:radii"][0] for n in ("reference", "network", "cascade")}
+    order = {n: rec.static[f"/scene/{n}/platform"]["LineStrips2D:draw_order"][0] for n in ("reference", "network", "cascade")}
+    assert width["reference"] > max(width["network"], width["cascade"]) > 0  # negative radii: screen points
+    assert order["reference"] < min(order["network"], order["cascade"])
+
+
+def test_worst_moments_agree_with_the_parquet(paper_robot, tmp_path):
+    result = replay_result(paper_robot)
+    rng = np.random.default_rng(16)
+    result = dataclasses.replace(
+        result,
+        network=result.network + rng.normal(0.0, 1e-3, result.network.shape),
+        cascade=result.cascade + rng.normal(0.0, 1e-5, result.cascade.shape),
+    )
+    rec = Recording(view.write_recording(tmp_path / "replay.rrd", paper_robot, result))
+    samples = pq.read_table(write_parquet(tmp_path / "samples.parquet", result)).to_pandas()
+    (text,) = rec.static["/audit/worst_moments"]["TextDocument:text"]
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| ")]
+    table = {}
+    for what, when, sample, value in rows[1:]:
+        table.setdefault(what, []).append((when, sample, value))
+    seconds = (samples["time_ns"] - samples["time_ns"][0]) * 1e-9
+    for name in ("network", "cascade"):
+        error = np.hypot(samples[f"{name}_x"] - samples["reference_x"], samples[f"{name}_y"] - samples["reference_y"])
+        worst = error.dropna().sort_values(ascending=False).index[: view.LARGEST]
+        assert table[f"largest {name} position error"] == [
+            (f"{seconds[k]:.3f}", str(k), f"{error[k] * 1e3:.4g} mm") for k in worst
+        ]
+    runs = [(f"{seconds[k]:.3f}", str(k), "1 sample") for k in samples.index[samples["verdict"] != "converged"]]
+    assert table["no pose: not_converged"] == runs
+
+
+def test_suspect_cable_is_ringed_at_its_anchor_and_named_in_the_worst_moments(paper_robot, tmp_path):
+    result = replay_result(paper_robot)
+    suspects = np.zeros(len(result), dtype=np.int8)
+    suspects[NOT_CONVERGED_ROWS[0]] = 3
+    result = dataclasses.replace(result, suspect_cable=suspects)
+    rec = Recording(view.write_recording(tmp_path / "replay.rrd", paper_robot, result))
+    k = NOT_CONVERGED_ROWS[0]
+    anchor = paper_robot.anchors(result.q[k, 4:])[0, 2]
+    np.testing.assert_allclose(rec.at("/scene/suspect_cable", "Points2D:positions", k), [anchor], atol=1e-6)
+    assert rec.at("/scene/suspect_cable", "Points2D:labels", k) == ["suspect cable 3"]
+    assert rec.at("/scene/suspect_cable", "Points2D:positions", NOT_CONVERGED_ROWS[1]) == []
+    (text,) = rec.static["/audit/worst_moments"]["TextDocument:text"]
+    assert f"| no pose: not_converged, suspect cable 3 | {result.seconds[k]:.3f} | {k} | 1 sample |" in text
+
+
+def test_baseline_is_drawn_and_plotted_where_it_converged(paper_robot, tmp_path):
+    result = replay_result(paper_robot, with_baseline=True)
+    rec = Recording(view.write_recording(tmp_path / "replay.rrd", paper_robot, result))
+    (strip,) = rec.at("/scene/baseline/platform", "LineStrips2D:strips", STEP)
+    np.testing.assert_allclose(np.array(strip), outline(result.baseline[STEP]), atol=1e-6)
+    for k in BASELINE_FAILED_ROWS:
+        assert rec.at("/scene/baseline/platform", "LineStrips2D:strips", k) == []
+    series = rec.series("/series/position_error_mm/baseline")
+    assert sorted(series) == [k for k in range(len(result)) if k not in BASELINE_FAILED_ROWS]
+    np.testing.assert_allclose(list(series.values()), np.hypot(*BASELINE_OFFSET[:2]) * 1e3, rtol=1e-6)
+    assert "baseline (random-start NR)" in rec.static["/scene/legend"]["Points2D:labels"]
+    assert any("baseline" in name for name in views(rec))
 
 
 def test_without_reference_no_reference_entities_nor_errors_and_a_note(recorded_without_reference):
     _, rec = recorded_without_reference
     assert not [e for e in rec.entities if "reference" in e or e.startswith("/series/error")]
-    assert rec.static["/note"]["TextDocument:text"] == [view.NO_REFERENCE_NOTE]
+    assert rec.static["/audit/note"]["TextDocument:text"] == [view.NO_REFERENCE_NOTE]
     assert "/scene/cascade/platform" in rec.entities
     cables = rec.temporal["/scene/cables"]
-    assert all(cables[k]["LineStrips2D:strips"] == [] for k in NOT_CONVERGED_ROWS)
+    assert not set(cables) & set(NOT_CONVERGED_ROWS)  # no row: the viewer keeps the last cables
     assert len(cables[STEP]["LineStrips2D:strips"]) == 4
 
 
@@ -256,20 +420,40 @@ def test_error_figure_is_a_png(paper_robot, tmp_path, with_reference):
     assert matplotlib.image.imread(path).shape[:2] == (height, width)
 
 
-def test_serve_listens_on_loopback(paper_robot, tmp_path):
+def test_serve_listens_on_loopback_and_serves_the_recording_as_a_file(paper_robot, tmp_path):
     path = view.write_recording(tmp_path / "replay.rrd", paper_robot, replay_result(paper_robot))
     try:
         url = view.open_viewer(path, spawn=False, serve=True)
         parts = urlsplit(url)
-        assert parts.hostname == "127.0.0.1" and "rerun%2Bhttp%3A%2F%2F127.0.0.1" in parts.query
+        (recording,) = parse_qs(parts.query)["url"]
+        assert parts.hostname == "127.0.0.1" and recording.startswith("http://127.0.0.1:")
         with socket.create_connection((parts.hostname, parts.port), timeout=5):
             pass
+        with urlopen(recording, timeout=5) as response:
+            assert response.read() == path.read_bytes()
+            assert response.headers["Access-Control-Allow-Origin"] == f"http://127.0.0.1:{parts.port}"
     finally:
         view.stop_serving()
-    with pytest.raises(OSError), socket.create_connection((parts.hostname, parts.port), timeout=1):
-        pass
+    for port in (parts.port, urlsplit(recording).port):
+        with pytest.raises(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+            pass
 
 
 def test_neither_spawn_nor_serve_opens_nothing(paper_robot, tmp_path):
     path = view.write_recording(tmp_path / "replay.rrd", paper_robot, replay_result(paper_robot))
     assert view.open_viewer(path, spawn=False, serve=False) is None
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium (apt-get install chromium); CI has none")
+def test_a_browser_draws_the_scene(paper_robot, tmp_path):
+    """scripts/view_check.py in headless Chromium: the web viewer loads the recording and draws the reference."""
+    path = view.write_recording(tmp_path / "replay.rrd", paper_robot, replay_result(paper_robot))
+    script = Path(__file__).parents[2] / "scripts" / "view_check.py"
+    done = subprocess.run(
+        [sys.executable, str(script), str(path), "--out", str(tmp_path / "shots"), "--shots", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "shots" / "view-1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
