@@ -13,14 +13,24 @@ from rich.markup import escape
 from rich.table import Table
 
 from cablesquad import paths
-from cablesquad.cli import CONTEXT_SETTINGS, json_option, print_json, reported, robot_file_option, wide_console
+from cablesquad.cli import (
+    CONTEXT_SETTINGS,
+    home_folder_option,
+    json_option,
+    print_json,
+    reported,
+    robot_file_option,
+    wide_console,
+)
 from cablesquad.errors import UserError
 from cablesquad.version import software_version
 from kinematics.robot import Robot
 from recorder.calibration import Calibration
+from recorder.disk_guard import DEFAULT_MIN_FREE_MB, MB, DiskGuard
 from recorder.info import describe, log_files, state
 from recorder.ingest import Ingest
-from recorder.log_format import FORMAT_VERSION
+from recorder.live_process import LiveProcess
+from recorder.log_format import FORMAT_VERSION, LIVE_TOPIC_SCHEMAS, TOPIC_SCHEMAS
 from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
 from recorder.record import TCP_IDLE_TIMEOUT_S, UDP_BUFFER_BYTES, Listen, Recorder, default_stem, write_ready_file
 from recorder.salvage import Salvage, salvage, write_salvage
@@ -28,6 +38,7 @@ from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections,
 from recorder.wire import Kind, check_key
 
 console = wide_console(stderr=True)
+ESTIMATE_RATE_HZ = 20.0  # the tracker's default rate: one live estimate per reference pose
 
 
 def _imperfection_options(command):
@@ -186,6 +197,31 @@ def simulate(
 @click.option(
     "--split-duration", type=float, default=0, show_default=True, help="Start a new file past this many seconds (0: never)."
 )
+@click.option(
+    "--min-free-mb",
+    type=click.FloatRange(min=0),
+    default=DEFAULT_MIN_FREE_MB,
+    show_default=True,
+    help="Free space to keep on the log folder's disk: refuse to start below it; while recording, checked every second,"
+    " stop below it with the log closed properly (exit 1), and never start a --split-* file that would take the disk"
+    " below it. The default keeps room for the system and other tools on a field laptop's shared disk (a full disk"
+    " breaks more than the log) and is about 11 minutes at the rated 8,800 frames/s (0.75 MB/s). 0: no guard.",
+)
+@click.option(
+    "--estimate",
+    is_flag=True,
+    help="Run the cascaded estimator on the live streams (a process of its own; ingest never waits for it) and write"
+    " /squad/estimated_pose (CONVERGED samples) and /squad/estimator_status (every sample) into the log.",
+)
+@click.option("--model", default="champion", show_default=True, help="With --estimate: model version, unique prefix or alias.")
+@home_folder_option("--registry", "registry_dir", paths.models_dir, "With --estimate: the model registry folder.")
+@click.option(
+    "--estimate-rate",
+    type=click.FloatRange(min=0, min_open=True, max=1000),
+    default=ESTIMATE_RATE_HZ,
+    show_default=True,
+    help="With --estimate: estimates a second, each on the newest complete set of readings (the tracker's default rate).",
+)
 @click.option("--status/--no-status", default=True, show_default=True, help="Live status line on the terminal.")
 @click.option(
     "--ready-file",
@@ -209,6 +245,11 @@ def record(
     duration,
     split_size_mb,
     split_duration,
+    min_free_mb,
+    estimate,
+    model,
+    registry_dir,
+    estimate_rate,
     status,
     ready_file,
     key_file,
@@ -233,11 +274,16 @@ def record(
     ports = None if udp_port < 0 else udp_port, None if tcp_port < 0 else tcp_port
     listen = Listen(bind, *ports, allow=_allowed(allow), tcp_idle_timeout_s=tcp_idle_timeout)
     ingest = Ingest(Calibration(robot.config), key, warn=lambda line: click.echo(f"warning: {line}", err=True))
+    guard = DiskGuard(out, int(min_free_mb * MB)) if min_free_mb else None
+    if guard:
+        guard.refuse_start()
+    live = _live_estimator(Path(robot_yaml), registry_dir, model, estimate_rate) if estimate else None
+    topics = TOPIC_SCHEMAS | (LIVE_TOPIC_SCHEMAS if live else {})
     try:
-        series = LogSeries(
-            out, default_stem(start), Path(robot_yaml).read_bytes(), run, SplitPolicy(int(split_size_mb * 1e6), split_duration)
-        )
-        recorder = Recorder(listen, ingest, series)  # bound before the first file exists: a busy port leaves no log
+        policy = SplitPolicy(int(split_size_mb * 1e6), split_duration)
+        refuse_file = guard.refuse_file if guard else None
+        series = LogSeries(out, default_stem(start), Path(robot_yaml).read_bytes(), run, policy, refuse_file, topics)
+        recorder = Recorder(listen, ingest, series, guard, live)  # bound before the first file exists: a busy port leaves no log
         series.writer(time.time_ns())
     except OSError as exc:
         raise click.ClickException(f"cannot write logs to {out}: {exc.strerror or exc}") from None
@@ -250,13 +296,17 @@ def record(
             f" (raise it with `sysctl -w net.core.rmem_max={UDP_BUFFER_BYTES}`, or run as root)",
             err=True,
         )
-    click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
-    live = status and console.is_terminal
-    recorder.run(
-        duration, _status_line if live else None, None if ready_file is None else lambda: _write_ready(ready_file, recorder)
-    )
     if live:
+        click.echo(f"estimating live with model {live.version} at {estimate_rate:g} Hz", err=True)
+    click.echo(f"writing {out / default_stem(start)}_0.mcap", err=True)
+    shown = status and console.is_terminal
+    recorder.run(
+        duration, _status_line if shown else None, None if ready_file is None else lambda: _write_ready(ready_file, recorder)
+    )
+    if shown:
         console.print()
+    if live:
+        click.echo(f"estimated live: {live.samples} samples, {live.converged} converged", err=True)
     summary = recorder.ingest.summary()
     for name, counts in summary["sources"].items():
         click.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)
@@ -270,12 +320,21 @@ def record(
     written = {path: path.stat().st_size for path in series.paths}
     if as_json:
         files = [{"path": str(path), "bytes": size} for path, size in written.items()]
-        print_json(summary | {"files": files, "failure": recorder.failure})
+        estimated = {"samples": live.samples, "converged": live.converged, "model": live.version} if live else None
+        print_json(summary | {"files": files, "failure": recorder.failure, "stopped": recorder.stopped, "estimated": estimated})
     else:
         for path, size in written.items():
             click.echo(f"wrote {path} ({size / 1e6:.2f} MB)")
     if recorder.failure:
         raise click.ClickException(f"stopped recording: {recorder.failure}")
+
+
+def _live_estimator(robot_yaml: Path, registry: Path, model: str, rate_hz: float) -> LiveProcess:
+    """The estimator process for `--estimate`, once it has loaded the model (a model it cannot find, or one for
+    another robot, is refused here, before anything listens or is written)."""
+    live = LiveProcess(robot_yaml, registry, model, rate_hz, lambda line: click.echo(f"warning: {line}", err=True))
+    live.wait_ready()
+    return live
 
 
 def _allowed(hosts: tuple[str, ...]) -> frozenset[str]:
@@ -299,7 +358,13 @@ def _status_line(recorder: Recorder) -> None:
     rate = sum(s.received_this_second for s in stats)
     lost = sum(s.lost for s in stats)
     size = sum(p.stat().st_size for p in recorder.series.paths) / 1e6
-    console.print(f"\r{rate:6d} frames/s  lost {lost}  rejected {sum(recorder.ingest.rejected.values())}  {size:.1f} MB", end="")
+    minutes = recorder.guard.minutes_left() if recorder.guard else None
+    left = "" if minutes is None else f"  disk: {minutes:.0f} min left" if minutes < 6000 else "  disk: > 100 h left"
+    live = recorder.live
+    left += f"  poses {live.converged}/{live.samples} converged" if live else ""
+    console.print(
+        f"\r{rate:6d} frames/s  lost {lost}  rejected {sum(recorder.ingest.rejected.values())}  {size:.1f} MB{left}", end=""
+    )
 
 
 @main.command()

@@ -20,6 +20,7 @@ TOPIC_DIAGNOSTICS = "/diagnostics"
 TOPIC_EVENTS = "/squad/events"
 TOPIC_ESTIMATED = "/squad/estimated_pose"
 TOPIC_NETWORK = "/squad/network_pose"
+TOPIC_ESTIMATOR_STATUS = "/squad/estimator_status"  # `recorder record --estimate`: each live sample's verdict and residual
 
 JOINT_NAMES = INPUTS  # the joints of every JointState message, in this order
 
@@ -80,10 +81,16 @@ TOPIC_SCHEMAS = {
     TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
     TOPIC_EVENTS: "diagnostic_msgs/msg/DiagnosticArray",
 }
+LIVE_TOPIC_SCHEMAS = {  # the topics `recorder record --estimate` adds
+    TOPIC_ESTIMATED: "geometry_msgs/msg/PoseStamped",
+    TOPIC_ESTIMATOR_STATUS: "diagnostic_msgs/msg/DiagnosticArray",
+}
 
 
 # Replay output (`replay run`): the cascade's pose where it converged, the network's guess, and
-# the reference copied over, so one file overlays all three in Foxglove.
+# the reference copied over, so one file overlays all three in Foxglove. Every pose is in the one
+# frame {g} of the stay cables' base (POSE_FRAME); which estimate a pose is, its topic says.
+POSE_FRAME = "squad_base"
 ESTIMATE_TOPIC_SCHEMAS = {topic: "geometry_msgs/msg/PoseStamped" for topic in (TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE)}
 
 

@@ -15,7 +15,10 @@ from typing import cast
 from cablesquad.atomic import write_file
 from cablesquad.errors import CablesquadError, UserError
 from cablesquad.jsonfile import to_json
-from recorder.ingest import Ingest
+from recorder.disk_guard import DiskGuard
+from recorder.ingest import Ingest, event
+from recorder.live_process import LiveProcess
+from recorder.log_format import TOPIC_JOINTS
 from recorder.mcap_log import LogSeries, run_metadata
 from recorder.wire import Frame, Reason, Rejection, StreamDecoder
 
@@ -105,11 +108,15 @@ class LogWriteFailed(CablesquadError):
 
 
 class Recorder:
-    """The receive loop: one thread, non-blocking sockets, a flush and a diagnostics record
-    every second. Stops on SIGINT/SIGTERM, after `duration_s`, or when `stop()` says so."""
+    """The receive loop: one thread, non-blocking sockets, a flush, a diagnostics record and a check of
+    free space (`guard`) every second; with `live`, the configuration readings go to the live estimator's
+    process and its estimates into the log. Stops on SIGINT/SIGTERM, after `duration_s`, when `stop()` says so,
+    when free space falls below the guard's threshold, or when a write fails; `stopped` says which."""
 
-    def __init__(self, listen: Listen, ingest: Ingest, series: LogSeries) -> None:
-        self.ingest, self.series = ingest, series
+    def __init__(
+        self, listen: Listen, ingest: Ingest, series: LogSeries, guard: DiskGuard | None = None, live: LiveProcess | None = None
+    ) -> None:
+        self.ingest, self.series, self.guard, self.live = ingest, series, guard, live
         self.clock = SteadyClock()
         self.listen = listen
         self.selector = selectors.DefaultSelector()
@@ -118,7 +125,9 @@ class Recorder:
         self.addresses: list[Bound] = []
         self.running = False
         self.wakeups = 0
-        self.failure: str | None = None
+        self.failure: str | None = None  # why the run ended in error (the command exits non-zero)
+        self.stopped = "stopped"  # why the run ended, in the end-of-run metadata
+        self.write_failed = False
         self.udp_buffer_bytes = 0
         if listen.udp_port is None and listen.tcp_port is None:
             raise UserError("nothing to listen on: enable UDP (--udp-port), TCP (--tcp-port) or both")
@@ -164,21 +173,27 @@ class Recorder:
             start = time.monotonic()
             self._loop(start, start + FLUSH_PERIOD_S, duration_s, on_second)
         except LogWriteFailed as exc:
-            self.failure = f"cannot write the log ({exc}); what was flushed is kept: `recorder recover` it"
+            self.write_failed = True
+            self.stopped = self.failure = f"cannot write the log ({exc})"
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-            self.close()
+            try:
+                self.close()  # still under these handlers: a size limit met while sealing the file is an error too
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
 
     def _loop(self, start: float, next_flush: float, duration_s: float | None, on_second) -> None:
         next_sweep = start + SWEEP_PERIOD_S
         while self.running:
             now = time.monotonic()
             if duration_s is not None and now - start >= duration_s:
+                self.stopped = "duration reached"
                 break
             self.wakeups += 1
             for key, _ in self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1))):
                 key.data(key.fileobj)
+            if self.live is not None:
+                self._write_estimates()
             now = time.monotonic()
             if now >= next_sweep:
                 self._close_idle(now)
@@ -188,19 +203,48 @@ class Recorder:
                     on_second(self)
                 self._write(self.ingest.diagnostics(self.clock.now_ns()))
                 self._flush()
+                self._check_disk(now)
                 next_flush += FLUSH_PERIOD_S
 
+    def _check_disk(self, now_s: float) -> None:
+        """Stop (the file is then closed properly) when free space is below the guard's threshold, or when it
+        refused to start the next split file; the reason goes to /squad/events and the end-of-run metadata."""
+        low = self.series.refused or (self.guard.check(now_s, self.series.written_bytes()) if self.guard else None)
+        if low is None:
+            return
+        self.stopped = self.failure = f"low disk space: {low}"
+        self._write(event(self.clock.now_ns(), "recorder", "disk_low", self.stopped))
+        self.running = False
+
     def close(self) -> None:
-        """Drain and close the file properly; after a write failure only close the sockets
-        (the file ends at its last flush, which `recorder recover` reads)."""
+        """Drain and close the file properly; after a write failure, end it at its last flush (`LogSeries.seal`),
+        a valid log of everything flushed, or, where not even that fits, a file that `recorder recover` reads."""
         try:
-            if self.failure is None:
+            if not self.write_failed:
                 self._drain()
-                self.series.close(run_metadata(end_time_ns=str(self.clock.now_ns()), summary=self.ingest.summary()))
-        except OSError as exc:
-            self.failure = f"cannot finish the log ({exc.strerror or exc}); `recorder recover` it"
+            last = self.live.stop(self.clock.now_ns()) if self.live is not None else []  # after the drain: no backlog
+            if self.write_failed:
+                self._seal()
+            else:
+                for record in last:
+                    self._write(record)
+                self.series.close(self._end())
+        except (OSError, LogWriteFailed) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            self.stopped = self.failure = f"cannot finish the log ({reason})"
+            self._seal()
         finally:
             self._close_sockets()
+
+    def _end(self) -> dict[str, str]:
+        """The end-of-run metadata: end time, the counters and why the run stopped."""
+        return run_metadata(end_time_ns=str(self.clock.now_ns()), summary=self.ingest.summary(), stopped=self.stopped)
+
+    def _seal(self) -> None:
+        if self.series.seal(self._end()):
+            self.failure = f"{self.failure}; the log ends at its last flush, a valid MCAP of everything flushed"
+        else:
+            self.failure = f"{self.failure}; what was flushed is kept: `recorder recover` it"
 
     def _close_sockets(self) -> None:
         for key in list(self.selector.get_map().values()):
@@ -211,10 +255,18 @@ class Recorder:
         self.running = False
 
     def _on_signal(self, signum, frame) -> None:
+        self.stopped = f"stopped by {signal.Signals(signum).name}"
         self.running = False
+
+    def _write_estimates(self) -> None:
+        """Every LiveProcess.BATCH_S: the readings batched so far to the estimator, the estimates it finished to the log."""
+        for record in cast(LiveProcess, self.live).exchange(time.monotonic(), self.clock.now_ns()):
+            self._write(record)
 
     def _write(self, record: tuple) -> None:
         topic, message, log_time, publish_time = record
+        if self.live is not None and topic == TOPIC_JOINTS:
+            self.live.observe(publish_time, message["name"], message["position"])
         try:
             self.series.writer(log_time).write(topic, message, log_time, publish_time)
         except OSError as exc:
