@@ -14,6 +14,8 @@ from pipeline.sources import paper_text_samples
 from pipeline.store import Store
 from pipeline.table import INPUTS, TARGETS
 
+WEIGHT = "weight"  # the dataset column of training weights (docs/dataset-format.md)
+
 
 class DataError(UserError):
     """Data that cannot be trained or evaluated on, with what is wrong."""
@@ -21,10 +23,12 @@ class DataError(UserError):
 
 @dataclass(frozen=True)
 class Arrays:
-    """Samples as q (N, 10) in INPUTS order (l1..l4, u1..u4, alpha, beta) and poses (N, 3)."""
+    """Samples as q (N, 10) in INPUTS order (l1..l4, u1..u4, alpha, beta), poses (N, 3) and their training weights (N,)
+    (the dataset's `weight` column; None: every sample weighs 1, as in paper text)."""
 
     q: np.ndarray
     poses: np.ndarray
+    weights: np.ndarray | None = None
 
 
 def load_split(store: Store, dataset: str, split: str) -> Arrays:
@@ -40,7 +44,7 @@ def load_splits(store: Store, dataset: str) -> dict[str, Arrays]:
 
 
 def table_arrays(table: pa.Table, what: str) -> Arrays:
-    """Rows of a dataset table as arrays, refusing an empty table and non-finite values."""
+    """Rows of a dataset table as arrays, refusing an empty table, non-finite values and weights that are not above 0."""
     if not table.num_rows:
         raise DataError(f"{what} is empty")
     values = np.column_stack([table.column(c).to_numpy() for c in INPUTS + TARGETS]).astype(float)
@@ -48,7 +52,11 @@ def table_arrays(table: pa.Table, what: str) -> Arrays:
     if bad.any():
         column = (INPUTS + TARGETS)[int(np.flatnonzero(bad.any(axis=0))[0])]
         raise DataError(f"{what}: {int(bad.any(axis=1).sum())} rows have non-finite values (first in column {column!r})")
-    return Arrays(values[:, :10], values[:, 10:])
+    weights = table.column(WEIGHT).to_numpy().astype(float) if WEIGHT in table.column_names else None
+    if weights is not None and not (np.isfinite(weights) & (weights > 0)).all():
+        bad_weights = weights[~(np.isfinite(weights) & (weights > 0))]
+        raise DataError(f"{what}: {len(bad_weights)} rows have a weight that is not a finite number above 0 ({bad_weights[0]})")
+    return Arrays(values[:, :10], values[:, 10:], weights)
 
 
 def text_arrays(path: Path) -> Arrays:

@@ -32,7 +32,9 @@ from kinematics.robot import Robot
 from pipeline.arrays import split_for_robot, text_arrays
 from pipeline.store import Store
 from training.config import TrainConfig, load_train_config
+from training.history import History, Move, read_history
 from training.registry import WritableRegistry
+from training.stopping import stopped_summary
 
 console = wide_console(stderr=True)
 PROMOTE_WAIT_S = 10.0  # a promotion waits this long for a fit or another promotion to finish; a retraining takes longer
@@ -118,8 +120,16 @@ def fit(
         return
     if promote:
         with registry.locked():
-            registry.set_alias("champion", result.version)
-    _print_metrics(result.metrics, f"model {result.version} ({result.epochs} epochs, {result.seconds:.0f} s)")
+            registry.set_alias("champion", result.version, Move("training fit --promote"))
+    _print_metrics(result.metrics, f"model {result.version} ({stopped_summary(result.training)}, {result.seconds:.0f} s)")
+    if result.training["stopped"] == "max_minutes":
+        console.print(
+            f"warning: the time cap (trainer.max_minutes {config.trainer.max_minutes:g}) stopped training after "
+            f"{result.epochs} of {config.trainer.max_epochs} epochs: the same config and dataset can give another "
+            "version on a faster, slower or busier machine",
+            markup=False,
+            highlight=False,
+        )
     state = "registered" if result.new else "already registered (identical weights)"
     console.print(f"{state}: {result.folder}" + (" [bold](champion)[/bold]" if promote else ""))
     if as_json:
@@ -130,6 +140,7 @@ def fit(
                 "new": result.new,
                 "champion": promote,
                 "epochs": result.epochs,
+                "stopped": result.training["stopped"],
                 "seconds": result.seconds,
                 "metrics": result.metrics,
             }
@@ -236,20 +247,115 @@ def show(version, as_json, registry_dir) -> None:
 
 @main.command()
 @click.argument("version")
+@click.option("--reason", help="Why, in a few words, for the history (`training history`).")
 @registry_option
 @json_option
 @reported
-def promote(version, registry_dir, as_json) -> None:
-    """Make VERSION the champion (the alias moves atomically). Refused, with nothing changed, when the champion moved
-    between this command reading it and taking the registry's lock (another promotion won), or when the registry is busy."""
+def promote(version, reason, registry_dir, as_json) -> None:
+    """Make VERSION the champion (the alias moves atomically; the move is recorded in the history). Refused, with
+    nothing changed, when the champion moved between this command reading it and taking the registry's lock (another
+    promotion won), or when the registry is busy."""
     registry = WritableRegistry(registry_dir)
     PoseNetwork(registry.resolve(version))
     before = registry.aliases().get("champion")
     with registry.locked(timeout_s=PROMOTE_WAIT_S):
-        chosen = registry.move_alias("champion", version, expected=before)
+        chosen = registry.move_alias("champion", version, expected=before, move=Move("training promote", reason))
     console.print(f"champion is now {chosen} (was {before or 'unset'})")
     if as_json:
         print_json({"champion": chosen, "previous": before})
+
+
+@main.command()
+@click.option("--to", "target", help="Make this version (or unique prefix) the champion instead of the previous one.")
+@click.option("--reason", help="Why, in a few words, for the history (`training history`).")
+@registry_option
+@json_option
+@reported
+def rollback(target, reason, registry_dir, as_json) -> None:
+    """Put back the champion that the current one replaced (from the history), or the version given with --to, once it
+    loads and verifies (card, file hashes, weights, the champion's robot); recorded in the history. A second rollback
+    undoes the first. Refused, with nothing changed, when no earlier champion is recorded or the champion moved meanwhile."""
+    registry = WritableRegistry(registry_dir)
+    before = registry.aliases().get("champion")
+    history = read_history(registry.root)
+    _warn(history.problems)
+    folder = registry.resolve(target or _previous_champion(history, before))
+    if folder.name == before:
+        raise click.ClickException(f"{folder.name} is the champion already; nothing changed")
+    network = PoseNetwork(folder)
+    if before is not None and network.robot_hash != PoseNetwork(registry.resolve(before)).robot_hash:
+        raise click.ClickException(
+            f"{folder.name} was trained for another robot config than the champion {before}; nothing changed"
+        )
+    with registry.locked(timeout_s=PROMOTE_WAIT_S):
+        chosen = registry.move_alias("champion", folder.name, expected=before, move=Move("training rollback", reason))
+    console.print(f"champion is now {chosen} (rolled back from {before or 'unset'})")
+    if as_json:
+        print_json({"champion": chosen, "previous": before})
+
+
+def _previous_champion(history: History, champion: str | None) -> str:
+    """The champion that `champion` replaced according to the history; refused when there is none to go back to."""
+    if champion is None:
+        raise click.ClickException(f"{history.path.parent}: there is no champion to roll back; nothing changed")
+    previous = history.previous("champion", champion)
+    if previous is None:
+        raise click.ClickException(
+            f"{history.path}: no champion before {champion} is recorded; name one with --to VERSION; nothing changed"
+        )
+    return previous
+
+
+@main.command("history")
+@registry_option
+@json_option
+@reported
+def show_history(registry_dir, as_json) -> None:
+    """Every recorded move of an alias, oldest first: when (UTC), the version and the one before, the command and the
+    user that moved it, the reason given and the gates that justified it. A damaged line is named in a warning."""
+    registry = WritableRegistry(registry_dir)
+    history = read_history(registry.root)
+    _warn(history.problems)
+    champion, last = registry.aliases().get("champion"), history.last("champion")
+    if last is not None and last["version"] != champion:
+        _warn(
+            [
+                f"{registry.root / 'aliases.json'}: the champion is {champion or 'unset'}, but the last move recorded in "
+                f"{history.path} (line {last['line']}) put it on {last['version']}"
+            ]
+        )
+    if as_json:
+        print_json({"path": str(history.path), "moves": history.moves, "problems": history.problems})
+        return
+    if not history.moves:
+        console.print(f"no moves recorded in {history.path}")
+        return
+    table = Table("time (UTC)", "alias", "version", "previous", "command", "user", "reason", "gates")
+    for move in history.moves:
+        previous = move["previous"] or "unset"
+        table.add_row(
+            move["time"][:19],
+            move["alias"],
+            move["version"],
+            previous,
+            move["command"],
+            move["user"],
+            move["reason"] or "",
+            _gates(move["gates"]),
+        )
+    wide_console().print(table)
+
+
+def _gates(gates: dict | None) -> str:
+    """A move's gates in a cell: each gate's name and whether it passed."""
+    if not gates:
+        return ""
+    return ", ".join(f"{name} {'passed' if isinstance(g, dict) and g.get('passed') else 'FAILED'}" for name, g in gates.items())
+
+
+def _warn(problems: list[str]) -> None:
+    for problem in problems:
+        console.print(f"warning: {problem}", markup=False, highlight=False)
 
 
 @main.command()
@@ -295,22 +401,29 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
 @logs_option
 @click.option("--progress/--no-progress", default=False, show_default=True, help="Progress bar (off for schedulers).")
 @click.option("--strict", is_flag=True, help="Refuse a new log that cannot be used, or a damaged one, instead of skipping it.")
+@click.option(
+    "--bootstrap",
+    is_flag=True,
+    help="Registry without a champion: train a first one even without new logs, gated against the benchmark alone.",
+)
 @store_option
 @registry_option
 @json_option
 @reported
-def retrain(config_path, log_dir, progress, strict, store_dir, registry_dir, as_json) -> None:
+def retrain(config_path, log_dir, progress, strict, bootstrap, store_dir, registry_dir, as_json) -> None:
     """The scheduled job: new field logs -> new dataset -> challenger -> gates -> promotion.
 
-    Exits 0 with one line when there is nothing new, 0 after a run (promoted or not; the
+    Exits 0 with one line when there is nothing new (no new logs, or the last run trained on
+    exactly these logs and configs and was not promoted), 0 after a run (promoted or not; the
     report says which), 1 on an error or while another run holds the registry. A new log
     that cannot be used is skipped with a warning line (named in the report), or with
-    --strict refused (exit 1, nothing built)."""
+    --strict refused (exit 1, nothing built). --bootstrap gives an empty registry its first
+    champion from the recipe (and any logs) alone."""
     from training.retrain import load_retrain_config  # torch and Lightning, as in `fit`
     from training.retrain import retrain as run_retrain
 
     config = load_retrain_config(config_path)
-    outcome = run_retrain(config, store_dir, registry_dir, progress=progress, log_dir=log_dir, strict=strict)
+    outcome = run_retrain(config, store_dir, registry_dir, progress=progress, log_dir=log_dir, strict=strict, bootstrap=bootstrap)
     for path, reason in outcome.skipped.items():
         click.echo(f"warning: skipped {path}: {reason}", err=True)
     if as_json:

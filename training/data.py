@@ -1,7 +1,9 @@
 """Dataset versions as in-memory tensors, shuffled in batches without per-sample overhead.
 
 The whole paper dataset is 360k x 13 floats (37 MB), so it is held as tensors and sliced by a
-seeded permutation each epoch; under DDP each rank takes its share of that permutation.
+seeded permutation each epoch; under DDP each rank takes its share of that permutation. Each
+batch carries the samples' training weights (the dataset's `weight` column, `--field-weight`),
+divided by their mean over the training split so that the loss keeps its scale.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 
 from pipeline.arrays import Arrays, dataset_id, load_splits
@@ -19,9 +22,16 @@ class ShuffledBatches:
     """Batches of in-memory tensors in a fresh seeded order each epoch, one share per rank."""
 
     def __init__(
-        self, q: torch.Tensor, poses: torch.Tensor, batch_size: int, seed: int | None, rank: int = 0, world_size: int = 1
+        self,
+        q: torch.Tensor,
+        poses: torch.Tensor,
+        weights: torch.Tensor,
+        batch_size: int,
+        seed: int | None,
+        rank: int = 0,
+        world_size: int = 1,
     ) -> None:
-        self.q, self.poses, self.batch_size, self.seed = q, poses, batch_size, seed
+        self.q, self.poses, self.weights, self.batch_size, self.seed = q, poses, weights, batch_size, seed
         self.rank, self.world_size = rank, world_size
         self.epoch = 0
 
@@ -42,7 +52,7 @@ class ShuffledBatches:
         self.epoch += 1
         for start in range(0, len(order), self.batch_size):
             rows = order[start : start + self.batch_size]
-            yield self.q[rows], self.poses[rows]
+            yield self.q[rows], self.poses[rows], self.weights[rows]
 
 
 class DatasetModule(L.LightningDataModule):
@@ -55,9 +65,12 @@ class DatasetModule(L.LightningDataModule):
         self.batch_size, self.seed = batch_size, seed
         self.splits = load_splits(self.store, self.dataset)
         self.train, self.validation = self.splits["train"], self.splits["validation"]
+        self.weight_scale = float(np.mean(sample_weights(self.train)))
 
-    def _tensors(self, samples: Arrays) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.as_tensor(samples.q, dtype=torch.float32), torch.as_tensor(samples.poses, dtype=torch.float32)
+    def _tensors(self, samples: Arrays) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """q, poses and the weights relative to the training split's mean weight (all 1 when every sample weighs the same)."""
+        weights = sample_weights(samples) / self.weight_scale
+        return _float32(samples.q), _float32(samples.poses), _float32(weights)
 
     def _rank(self) -> tuple[int, int]:
         trainer = self.trainer
@@ -68,3 +81,12 @@ class DatasetModule(L.LightningDataModule):
 
     def val_dataloader(self) -> ShuffledBatches:
         return ShuffledBatches(*self._tensors(self.validation), 8192, None, *self._rank())
+
+
+def sample_weights(samples: Arrays) -> np.ndarray:
+    """The training weight of each sample (1 where the data carry none)."""
+    return np.ones(len(samples.q)) if samples.weights is None else samples.weights
+
+
+def _float32(values: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(values, dtype=torch.float32)

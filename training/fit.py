@@ -15,6 +15,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import Timer
 from safetensors.torch import load_file
 
 from cablesquad.errors import UserError
@@ -26,8 +27,8 @@ from pipeline.arrays import require_robot
 from pipeline.store import Store
 from training.artifact import WEIGHTS, write_artifact, write_card
 from training.config import TrainConfig
-from training.data import DatasetModule
-from training.model import PoseRegressor
+from training.data import DatasetModule, sample_weights
+from training.model import PoseRegressor, standardised_mse
 from training.registry import WritableRegistry
 
 
@@ -50,6 +51,7 @@ class FitResult:
     metrics: dict
     epochs: int
     seconds: float
+    training: dict  # the card's `training` section: epochs, max_epochs, why it stopped, weights and losses
 
 
 def train(
@@ -72,11 +74,14 @@ def train(
     module.net.set_statistics(data.train.q, data.train.poses)
     if init_from is not None:
         module.net.load_state_dict(_fine_tune_start(init_from, module, robot))
-    trainer = L.Trainer(**_trainer_options(config, log_dir, progress))
+    cap = config.trainer.max_minutes
+    timer = Timer(duration=datetime.timedelta(minutes=cap), interval="step") if cap else None  # Lightning's `max_time`
+    trainer = L.Trainer(**_trainer_options(config, log_dir, progress), callbacks=[timer] if timer else [])
     trainer.fit(module, datamodule=data)
     if not trainer.is_global_zero:
         return None
     module.net.eval()
+    weights = sample_weights(data.train)
     card = {
         "robot": {"name": robot.config.name, "content_hash": robot.content_hash},
         "dataset": {"id": data.dataset, "recipe": data.store.manifest(data.dataset)["recipe"]["name"]},
@@ -84,11 +89,34 @@ def train(
         "metrics": {},
         "training": {
             "epochs": trainer.current_epoch,
+            "max_epochs": config.trainer.max_epochs,
+            "stopped": _stop_reason(trainer, config, timer),
             "seconds": round(time.perf_counter() - started, 1),
             "fine_tuned_from": init_from.name if init_from else None,
+            "sample_weights": {"min": float(weights.min()), "max": float(weights.max()), "mean": data.weight_scale},
+            "loss": {name: _split_loss(module, data, name) for name in ("train", "validation")},
         },
     }
     return Trained(module, data, robot, card, trainer.current_epoch)
+
+
+def _stop_reason(trainer: L.Trainer, config: TrainConfig, timer: Timer | None) -> str:
+    """Why the fit ended (training/stopping.py): `max_epochs` (every epoch ran), `max_minutes` (the wall-clock cap
+    stopped it first: the result then depends on the machine's speed and load), or `other`."""
+    if trainer.current_epoch >= config.trainer.max_epochs:
+        return "max_epochs"
+    if timer is not None and timer.time_elapsed() >= config.trainer.max_minutes * 60:
+        return "max_minutes"
+    return "other"
+
+
+def _split_loss(module: PoseRegressor, data: DatasetModule, split: str) -> dict[str, float]:
+    """The trained network's standardised MSE on a split, plain and weighted by the training weights."""
+    samples = data.splits[split]
+    with torch.no_grad():
+        predicted = module.net(torch.as_tensor(samples.q, dtype=torch.float32)).double().numpy()
+    scale = module.net.output_std.double().numpy()
+    return standardised_mse(predicted, samples.poses, sample_weights(samples), scale)
 
 
 def export(trained: Trained, folder: Path) -> tuple[str, dict]:
@@ -129,7 +157,8 @@ def fit(
 
     with registry.locked():
         version, new = registry.add(write)
-    return FitResult(version, new, registry.resolve(version), metrics, trained.epochs, time.perf_counter() - started)
+    seconds = time.perf_counter() - started
+    return FitResult(version, new, registry.resolve(version), metrics, trained.epochs, seconds, trained.card["training"])
 
 
 def _check_finite(metrics: dict) -> None:
@@ -145,6 +174,7 @@ def _quiet_lightning() -> None:
 
 
 def _trainer_options(config: TrainConfig, log_dir: Path, progress: bool) -> dict:
+    """Everything but the callbacks: the time cap is a `Timer` that `train` keeps, to tell why the fit stopped."""
     t = config.trainer
     options = {
         "max_epochs": t.max_epochs,
@@ -161,8 +191,6 @@ def _trainer_options(config: TrainConfig, log_dir: Path, progress: bool) -> dict
         "num_sanity_val_steps": 0,
         "log_every_n_steps": 50,
     }
-    if t.max_minutes:
-        options["max_time"] = datetime.timedelta(minutes=t.max_minutes)
     return options
 
 

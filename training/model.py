@@ -85,38 +85,46 @@ class PoseNet(nn.Module):
 
 
 class PoseRegressor(L.LightningModule):
-    """Trains `PoseNet` on standardised targets; validation R^2 per epoch in the logs."""
+    """Trains `PoseNet` on standardised targets, each sample's squared error times its training weight; the train loss
+    weighted (what is minimised) and unweighted, and validation R^2 and MSE both ways, per epoch in the logs."""
 
     def __init__(self, model: ModelConfig, optim: OptimConfig) -> None:
         super().__init__()
         self.save_hyperparameters({"model": model.__dict__, "optim": optim.__dict__})
         self.optim = optim
         self.net = PoseNet(model)
-        self._val: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self._val: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
-    def _loss(self, batch) -> torch.Tensor:
-        q, pose = batch
+    def losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The configured loss of a batch (q, poses, weights), weighted and unweighted; equal when every weight is 1."""
+        q, pose, weight = batch
         target = (pose - self.net.output_mean) / self.net.output_std
         squared = (self.net.standardised(q) - target) ** 2
-        return 0.5 * squared.sum() if self.optim.loss == "half_sse" else squared.mean()
+        weighted = squared * weight[:, None]
+        if self.optim.loss == "half_sse":
+            return 0.5 * weighted.sum(), 0.5 * squared.sum()
+        return weighted.mean(), squared.mean()
 
     def training_step(self, batch, batch_idx: int) -> torch.Tensor:
-        loss = self._loss(batch)
+        loss, unweighted = self.losses(batch)
         self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, sync_dist=True)
+        self.log("train_loss_unweighted", unweighted, on_step=False, on_epoch=True, sync_dist=True)
         return loss
 
     def validation_step(self, batch, batch_idx: int) -> None:
-        q, pose = batch
-        self._val.append((self.net(q).double(), pose.double()))
+        q, pose, weight = batch
+        self._val.append((self.net(q).double(), pose.double(), weight.double()))
 
     def on_validation_epoch_end(self) -> None:
         if not self._val:
             return
-        predicted = torch.cat([p for p, _ in self._val]).cpu().numpy()
-        truth = torch.cat([t for _, t in self._val]).cpu().numpy()
+        predicted, truth, weight = (torch.cat(parts).cpu().numpy() for parts in zip(*self._val))
         self._val.clear()
         r2 = regression_metrics(predicted, truth)["r2"]
         self.log("val_r2", float("nan") if r2 is None else r2, prog_bar=True, sync_dist=True)
+        losses = standardised_mse(predicted, truth, weight, self.net.output_std.double().cpu().numpy())
+        self.log("val_mse", losses["weighted_mse"], sync_dist=True)
+        self.log("val_mse_unweighted", losses["mse"], sync_dist=True)
 
     def configure_optimizers(self):
         optimiser = torch.optim.Adam(self.parameters(), lr=self.optim.lr, weight_decay=self.optim.weight_decay)
@@ -128,3 +136,10 @@ class PoseRegressor(L.LightningModule):
         else:
             schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=steps)
         return {"optimizer": optimiser, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+
+
+def standardised_mse(predicted: np.ndarray, truth: np.ndarray, weight: np.ndarray, scale: np.ndarray) -> dict[str, float]:
+    """Mean squared error in standardised units (error / the training targets' std), plain and weighted by the samples'
+    training weights (sum of w |e|^2 over 3 sum of w): what the loss sees, comparable across datasets and weightings."""
+    squared = (((predicted - truth) / scale) ** 2).mean(axis=1)
+    return {"mse": float(squared.mean()), "weighted_mse": float(np.sum(weight * squared) / np.sum(weight))}

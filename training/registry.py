@@ -2,7 +2,8 @@
 
 A version is staged under a hidden name and renamed into place when complete; the alias file
 is replaced atomically; one lock file serialises every writer (fits, promotions, retraining), and
-a promotion is a compare-and-set under it. A full disk or a read-only registry is one line naming it.
+a promotion is a compare-and-set under it. Every move of an alias is recorded in the history
+(`training/history.py`) under the same lock. A full disk or a read-only registry is one line naming it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from cablesquad.atomic import publish, remove_abandoned, staged_folder, write_fi
 from cablesquad.errors import Busy, UserError
 from cablesquad.jsonfile import to_json
 from kinematics.registry import ALIASES, ModelRegistry
+from training.history import Move, history_bytes, record_move
 
 LOCK = ".lock"
 
@@ -56,15 +58,22 @@ class WritableRegistry(ModelRegistry):
             version = write(staging)
             return version, publish(staging, self.root / version)
 
-    def set_alias(self, alias: str, name: str) -> str:
-        """Call with the lock held. Point `alias` at a version (resolved from a name or prefix); atomic replace."""
+    def set_alias(self, alias: str, name: str, move: Move) -> str:
+        """Call with the lock held. Point `alias` at a version (resolved from a name or prefix; atomic replace) and record
+        the move in the history. A history that cannot be read is refused before the alias moves; pointing the alias
+        where it points already records nothing."""
         version = self.resolve(name).name
-        aliases = self.aliases() | {alias: version}
+        aliases = self.aliases()
+        previous = aliases.get(alias)
+        history = history_bytes(self.root)
+        if previous == version:
+            return version
         with writing_to(self.root):
-            write_file(self.root / ALIASES, to_json(aliases))
+            write_file(self.root / ALIASES, to_json(aliases | {alias: version}))
+            record_move(self.root, history, alias, version, previous, move)
         return version
 
-    def move_alias(self, alias: str, name: str, expected: str | None) -> str:
+    def move_alias(self, alias: str, name: str, expected: str | None, move: Move) -> str:
         """Call with the lock held. `set_alias` only while `alias` still points at `expected` (what the caller saw before
         it took the lock; None: unset), so of two promotions at once the later cannot silently undo the earlier."""
         current = self.aliases().get(alias)
@@ -73,7 +82,7 @@ class WritableRegistry(ModelRegistry):
                 f"{self.root}: {alias} changed meanwhile: it is now {current or 'unset'} "
                 f"(it was {expected or 'unset'} when this started); nothing changed"
             )
-        return self.set_alias(alias, name)
+        return self.set_alias(alias, name, move)
 
 
 def _take(handle: IO, wait: bool, timeout_s: float | None) -> bool:

@@ -5,6 +5,7 @@ report either way. The registry lock is held throughout; the champion alias move
 from __future__ import annotations
 
 import datetime
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import pyarrow.compute as pc
 
 from cablesquad.atomic import write_file
 from cablesquad.errors import UserError
-from cablesquad.jsonfile import to_json
+from cablesquad.jsonfile import from_json, to_json
 from cablesquad.paths import logs_dir
 from kinematics import yamlconfig as cfg
 from kinematics.accuracy import evaluate_estimator
@@ -27,7 +28,9 @@ from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
 from training.config import load_train_config
 from training.fit import export, train
+from training.history import Move
 from training.registry import WritableRegistry
+from training.stopping import stopped_summary
 
 REPORTS = "reports"
 
@@ -65,25 +68,41 @@ class Outcome:
 
 
 def retrain(
-    config: RetrainConfig, store_dir: Path, registry_dir: Path, *, progress: bool = True, log_dir: Path, strict: bool = False
+    config: RetrainConfig,
+    store_dir: Path,
+    registry_dir: Path,
+    *,
+    progress: bool = True,
+    log_dir: Path,
+    strict: bool = False,
+    bootstrap: bool = False,
 ) -> Outcome:
     """One scheduled run; refuses at once (RegistryBusy) while another run holds the registry. A new log that
-    cannot be used is skipped and named in the outcome and the report, or with `strict` refused before anything is built."""
+    cannot be used is skipped and named in the outcome and the report, or with `strict` refused before anything is built.
+    `bootstrap`, for a registry without a champion only: train even without new logs (on the recipe and the logs there
+    are), gated against the benchmark alone."""
     registry, store = WritableRegistry(registry_dir), Store(store_dir)
     with registry.locked(wait=False):
         champion = registry.aliases().get("champion")
+        if bootstrap and champion is not None:
+            raise UserError(f"{registry.root} has a champion ({champion}); --bootstrap is for a registry without one")
         known = _champion_inputs(registry, store, champion)
         folder = config.logs or logs_dir()
         if config.logs is not None and not folder.is_dir():
             raise UserError(f"log folder {folder} does not exist")
         logs = sorted(folder.glob("**/*.mcap"))
-        fresh = [p for p in logs if readable_sha256(p) not in known]
-        if not fresh:
-            return Outcome(f"nothing new: {len(logs)} logs in {folder}, all in the champion's dataset")
+        digests = {p: readable_sha256(p) for p in logs}
+        fresh = [p for p in logs if digests[p] not in known]
+        if not fresh and not bootstrap:
+            return Outcome(_nothing_new(logs, folder, champion))
+        inputs = _inputs_key(config, sorted(digests.values()), champion)
+        repeated = _repeated_run(registry.root / REPORTS, inputs)
+        if repeated:
+            return Outcome(repeated)
         recipe = load_recipe(config.recipe)
         skipped = _unusable(fresh, recipe.robot(), strict)
         fresh = [p for p in fresh if str(p) not in skipped]
-        if not fresh:
+        if skipped and not fresh and not bootstrap:
             return Outcome(f"nothing new usable: {len(skipped)} new logs in {folder}, all skipped", skipped=skipped)
         robot = Robot.from_yaml(config.robot)
         dataset, _ = store.build(recipe, BuildOptions(logs=tuple(logs), found_logs=frozenset(logs), strict=strict))
@@ -92,10 +111,9 @@ def retrain(
         trained = train(
             load_train_config(config.train), robot, store_dir, dataset["id"], log_dir=log_dir, progress=progress, init_from=start
         )
-        evaluation = {
-            "benchmark": load_split(store, benchmark["id"], config.benchmark_split),
-            "new logs": _new_log_samples(store, dataset["id"], fresh),
-        }
+        evaluation = {"benchmark": load_split(store, benchmark["id"], config.benchmark_split)}
+        if fresh:
+            evaluation["new logs"] = _new_log_samples(store, dataset["id"], fresh)
         report: dict = {}
 
         def write(folder: Path) -> str:
@@ -115,14 +133,52 @@ def retrain(
                 "new_logs": [str(p) for p in fresh],
                 "skipped_logs": skipped,
                 "start": config.start if start else "scratch",
+                "bootstrap": bootstrap,
+                "inputs": inputs,
+                "training": trained.card["training"],
             }
         )
         if report["promoted"]:
-            registry.set_alias("champion", report["challenger"])
+            move = Move(f"training retrain (config {config.name})", "every gate passed", report["gates"])
+            registry.set_alias("champion", report["challenger"], move)
         paths = _write_report(registry.root / REPORTS, report)
     verdict = "promoted" if report["promoted"] else "not promoted"
     also = f", {len(skipped)} skipped" if skipped else ""
     return Outcome(f"challenger {report['challenger']} {verdict} ({len(fresh)} new logs{also})", report, paths, skipped)
+
+
+def _nothing_new(logs: list[Path], folder: Path, champion: str | None) -> str:
+    """The one line of a run without new logs (without a champion every log is new, so there are none): without a
+    champion, how to get a first one."""
+    if champion is None:
+        return f"nothing new: no logs in {folder} and no champion yet; `training retrain --bootstrap` trains a first one"
+    return f"nothing new: {len(logs)} logs in {folder}, all in the champion's dataset"
+
+
+def _inputs_key(config: RetrainConfig, log_digests: list[str], champion: str | None) -> str:
+    """sha256 of what decides a run's challenger: the logs, the retraining config's recipe, training config, robot and
+    benchmark files, how it starts, and the champion it is judged against."""
+    files = [config.recipe, config.train, config.robot, config.benchmark_recipe]
+    key = {"logs": log_digests, "files": [file_sha256(p) for p in files], "start": config.start, "champion": champion}
+    return hashlib.sha256(to_json(key).encode()).hexdigest()
+
+
+def _repeated_run(reports: Path, inputs: str) -> str | None:
+    """The line to print when the latest report is of a run on exactly these inputs whose challenger was not promoted
+    (training again would give the same challenger and the same verdict); None otherwise."""
+    latest = max(reports.glob("retrain-*.json"), default=None)
+    if latest is None:
+        return None
+    try:
+        report = from_json(latest.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(report, dict) or report.get("inputs") != inputs or report.get("promoted") is not False:
+        return None
+    return (
+        f"nothing new: the last run ({latest.with_suffix('.md')}) trained on these same logs and configs, and its "
+        f"challenger {report.get('challenger')} was not promoted"
+    )
 
 
 def _unusable(fresh: list[Path], robot: Robot, strict: bool) -> dict[str, str]:
@@ -202,8 +258,16 @@ def _markdown(report: dict) -> str:
         f"# Retraining run {report['run']}, {report['created']}",
         "",
         f"Challenger **{report['challenger']}** ({report['start']}) trained on dataset `{report['dataset'][:16]}`; "
-        f"champion before: {report['champion_before'] or 'none'}. "
-        f"**{'Promoted' if report['promoted'] else 'Not promoted'}.**",
+        f"champion before: {report['champion_before'] or 'none'}"
+        + (" (a first champion: gated against the benchmark alone)" if report["champion_before"] is None else "")
+        + f". **{'Promoted' if report['promoted'] else 'Not promoted'}.**",
+        "",
+        f"Training: {stopped_summary(report['training'])} ({report['training']['seconds']:.0f} s)"
+        + (
+            "; the time cap decided where it stopped, so the same inputs can give another version on another machine."
+            if report["training"]["stopped"] == "max_minutes"
+            else "."
+        ),
         "",
         f"New logs ({len(report['new_logs'])}):",
         *[f"- `{p}`" for p in report["new_logs"]],

@@ -3,7 +3,8 @@
 name: nightly
 # logs: /some/folder            # field runs, searched recursively for *.mcap; default: the data home's logs/, where `recorder record` writes
 recipe: ../dataset/paper.yaml   # synthetic part of every new dataset; all logs of the folder are mixed in
-train: ../train/default.yaml
+train: ../train/default.yaml    # policy: 100 epochs capped at 10 minutes; a fit the cap stops depends on the machine's speed
+                                # and load, and the report and the card say so (training.stopped; docs/training.md, "Reproducibility")
 robot: ../robot/paper-table3.yaml
 start: scratch                  # scratch | fine-tune (from the champion's weights)
 benchmark:                      # frozen: the same recipe always builds the same dataset id

@@ -35,12 +35,48 @@ def test_fit_registers_a_complete_artifact(trained):
     assert validation["cascade_convergence"] == 1.0
     assert validation["r2"] > 0.9 and set(validation["axes"]) == {"x", "y", "phi"}
     assert validation["cascade_axes"]["x"]["error_max"] < 1e-6  # mm: converged on exact lengths
+    training_section = card["training"]
+    assert (training_section["epochs"], training_section["max_epochs"], training_section["stopped"]) == (20, 20, "max_epochs")
+    assert "(20 of 20 epochs, every epoch ran, " in trained["stderr"] and "time cap" not in trained["stderr"]
+    assert training_section["sample_weights"] == {"min": 1.0, "max": 1.0, "mean": 1.0}
+    assert all(loss["weighted_mse"] == loss["mse"] for loss in training_section["loss"].values())
 
 
 def test_training_curve_is_logged_as_csv(trained):
     rows = list(csv.DictReader(next(trained["logs"].glob("small/version_*/metrics.csv")).open()))
     r2 = [float(r["val_r2"]) for r in rows if r.get("val_r2")]
     assert len(r2) == 20 and r2[-1] > r2[0]
+    assert all(float(r["train_loss"]) == float(r["train_loss_unweighted"]) for r in rows if r.get("train_loss"))
+    assert all(float(r["val_mse"]) == float(r["val_mse_unweighted"]) for r in rows if r.get("val_mse"))
+
+
+def test_a_fit_stopped_by_the_time_cap_says_so(trained, tmp_path):
+    capped = training(
+        "fit",
+        "--dataset",
+        trained["dataset"],
+        "--config",
+        trained["config"],
+        "--max-epochs",
+        "1000000",
+        "--max-minutes",
+        "0.001",
+        "--store",
+        trained["store"],
+        "--registry",
+        tmp_path / "models",
+        "--logger",
+        "none",
+        "--no-progress",
+        "--json",
+    )
+    assert capped.returncode == 0, capped.stderr
+    result = json.loads(capped.stdout)
+    assert result["stopped"] == "max_minutes" and result["epochs"] < 1_000_000
+    card = json.loads((tmp_path / "models" / result["version"] / "card.json").read_text())
+    assert card["training"]["stopped"] == "max_minutes" and card["training"]["epochs"] == result["epochs"]
+    assert f"({result['epochs']} of 1000000 epochs, stopped by the time cap (trainer.max_minutes), " in capped.stderr
+    assert "warning: the time cap (trainer.max_minutes 0.001) stopped training after" in capped.stderr
 
 
 def test_numpy_runtime_matches_torch(trained):

@@ -38,6 +38,7 @@ def test_list_show_and_promote(trained, tmp_path):
     promoted = training("promote", version[:6], "--registry", registry)
     assert promoted.returncode == 0, promoted.stderr
     assert json.loads((registry / "aliases.json").read_text()) == {"champion": version}
+    assert json.loads((registry / "history.jsonl").read_text())["version"] == version
     shown = training("show", "champion", "--json", "--registry", registry)
     assert json.loads(shown.stdout)["version"] == version
     assert "champion" in training("list", "--registry", registry).stdout

@@ -15,6 +15,7 @@ from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import record_run, write_recipe
 from tests.pipeline.test_sources_hostile import foreign_mcap
 from tests.training.helpers import BIN, training, write_train_config
+from training.history import HISTORY, read_history
 from training.registry import WritableRegistry
 
 
@@ -63,10 +64,16 @@ def _state(job) -> tuple[list[str], dict]:
     return sorted(c["version"] for c in registry.versions()), registry.aliases()
 
 
+def _history(job) -> bytes:
+    return (job / "models" / HISTORY).read_bytes()
+
+
 def test_retraining_lifecycle(job):
     nothing = _retrain(job)
     assert nothing.returncode == 0
-    assert nothing.stdout.strip() == f"nothing new: 0 logs in {job / 'field'}, all in the champion's dataset"
+    assert nothing.stdout.strip() == (
+        f"nothing new: no logs in {job / 'field'} and no champion yet; `training retrain --bootstrap` trains a first one"
+    )
 
     record_run(job / "field" / "day1", "walk", 2.0, 11)
     first = _retrain(job)
@@ -77,6 +84,9 @@ def test_retraining_lifecycle(job):
     report = json.loads(next((job / "models" / "reports").glob("*.json")).read_text())
     assert report["start"] == "scratch" and report["gates"]["cascade_convergence_100"]["passed"]
     assert "r2_not_worse" not in report["gates"]  # no champion to compare against yet
+    (move,) = read_history(job / "models").moves
+    assert (move["version"], move["previous"], move["command"]) == (versions[0], None, "training retrain (config test)")
+    assert move["gates"] == report["gates"]
 
     again = _retrain(job)
     assert again.returncode == 0 and again.stdout.startswith("nothing new: 1 logs")
@@ -97,6 +107,7 @@ def test_retraining_lifecycle(job):
     versions, after = _state(job)
     assert len(versions) == 2
     assert after["champion"] == (report["challenger"] if report["promoted"] else aliases["champion"])
+    assert read_history(job / "models").last("champion")["version"] == after["champion"]
 
 
 def test_a_folder_of_unusable_logs_is_skipped_with_a_warning_each_or_refused_when_strict(job, tmp_path):
@@ -124,7 +135,7 @@ def test_a_second_run_refuses_while_one_holds_the_registry(job):
 
 
 def test_a_run_killed_halfway_leaves_the_registry_as_it_was(job):
-    before = _state(job)
+    before, history = _state(job), _history(job)
     record_run(job / "field" / "day3", "line", 2.0, 13)
     process = subprocess.Popen(
         [
@@ -150,8 +161,39 @@ def test_a_run_killed_halfway_leaves_the_registry_as_it_was(job):
     assert process.poll() is None, "the run finished before it could be killed"
     process.send_signal(signal.SIGKILL)
     process.communicate(timeout=30)
-    assert _state(job) == before
+    assert _state(job) == before and _history(job) == history
     (job / "models" / ".staging-left-by-a-crash").mkdir()
     finished = _retrain(job)
     assert finished.returncode == 0, finished.stderr
     assert not list((job / "models").glob(".staging-*"))
+
+
+def test_bootstrap_gives_an_empty_registry_a_first_champion_and_a_rejected_run_is_not_repeated(job, tmp_path):
+    config = yaml.safe_load((job / "nightly.yaml").read_text())
+    config.update(logs=str(tmp_path / "none"), recipe=str(job / config["recipe"]), train=str(job / config["train"]))
+    config["benchmark"]["recipe"] = str(job / config["benchmark"]["recipe"])
+    (tmp_path / "nightly.yaml").write_text(yaml.safe_dump(config))
+    (tmp_path / "none").mkdir()
+    command = ["retrain", "--config", tmp_path / "nightly.yaml", "--store", job / "store", "--registry", tmp_path / "models"]
+    first = training(*command, "--logs", tmp_path / "lightning", "--bootstrap", timeout=600)
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.startswith("challenger ") and "promoted (0 new logs)" in first.stdout
+    (path,) = (tmp_path / "models" / "reports").glob("*.json")
+    report = json.loads(path.read_text())
+    assert report["bootstrap"] and report["champion_before"] is None and list(report["evaluation"]) == ["benchmark"]
+    assert set(report["gates"]) == {"no_nans", "cascade_convergence_100"}
+    assert "a first champion: gated against the benchmark alone" in path.with_suffix(".md").read_text()
+    (move,) = read_history(tmp_path / "models").moves
+    assert move["version"] == report["challenger"] and move["gates"] == report["gates"]
+    again = training(*command, "--bootstrap")
+    assert again.returncode == 1 and again.stderr.strip() == (
+        f"Error: {tmp_path / 'models'} has a champion ({report['challenger']}); --bootstrap is for a registry without one"
+    )
+    # The same run, had its challenger been rejected: a second one would train the same challenger again.
+    path.write_text(json.dumps(report | {"promoted": False}))
+    (tmp_path / "models" / "aliases.json").write_text("{}")
+    repeated = training(*command, "--bootstrap")
+    assert repeated.returncode == 0 and repeated.stdout.strip() == (
+        f"nothing new: the last run ({path.with_suffix('.md')}) trained on these same logs and configs, and its "
+        f"challenger {report['challenger']} was not promoted"
+    )
