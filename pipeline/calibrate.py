@@ -198,17 +198,20 @@ def calibrate(
     poses: np.ndarray,
     input_std: np.ndarray,
     groups: tuple[str, ...] = tuple(GROUPS),
+    priors: dict[str, float] | None = None,
 ) -> Calibration:
     """The MAP fit of the parameters in `groups` (the rest held at `config`'s values) to samples
     (q (N, 6), recorded lengths (N, 4), reference poses (N, 3)) whose inputs have the standard
-    deviations `input_std` ((N, 13) or (13,), SI, in the paper's column order)."""
+    deviations `input_std` ((N, 13) or (13,), SI, in the paper's column order). `priors` replaces
+    some groups' tolerances (PRIOR_STD, in the parameters' units)."""
     if len(poses) < 8:
         raise UserError(f"calibration needs at least 8 samples with reference poses, got {len(poses)}")
     unknown = sorted(set(groups) - set(GROUPS))
     if unknown or not groups:
         raise UserError(f"calibration groups: choose from {', '.join(GROUPS)}, got {', '.join(unknown) or 'none'}")
+    tolerance = PRIOR_STD | check_priors(priors or {})
     drawing = parameters(config)
-    prior = np.array([PRIOR_STD[g] for g in GROUP_OF])
+    prior = np.array([tolerance[g] for g in GROUP_OF])
     free = np.array([g in groups for g in GROUP_OF])
     sigma = residual_noise(config, q, lengths, poses, input_std)
 
@@ -271,6 +274,17 @@ def calibrate(
         dof,
         _threshold(sigma.size, int(free.sum())),
     )
+
+
+def check_priors(priors: dict[str, float]) -> dict[str, float]:
+    """`priors` (group: standard deviation in the parameters' units), refused when a group is unknown or a
+    tolerance is not a positive finite number."""
+    for group, std in priors.items():
+        if group not in GROUPS:
+            raise UserError(f"calibration prior: unknown group {group!r}; choose from {', '.join(GROUPS)}")
+        if not (math.isfinite(std) and std > 0):
+            raise UserError(f"calibration prior of {group}: the tolerance must be a positive finite number, got {std}")
+    return priors
 
 
 def _threshold(residuals_n: int, free_n: int) -> float:

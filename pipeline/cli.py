@@ -20,7 +20,7 @@ from cablesquad.atomic import write_file
 from cablesquad.cli import CONTEXT_SETTINGS, ConfigFile, home_folder_option, json_option, print_json, reported, wide_console
 from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
-from pipeline.calibrate import GROUPS
+from pipeline.calibrate import GROUPS, check_priors
 from pipeline.calibrate import calibrate as fit_geometry
 from pipeline.calibrate import robot_yaml as calibrated_yaml
 from pipeline.calibration_report import as_json as report_json
@@ -263,13 +263,23 @@ def export(dataset_id, fmt, split, out, store_dir, as_json) -> None:
     show_default=True,
     help="Parameter groups to fit (comma-separated); the others are held at the drawing.",
 )
+@click.option(
+    "--prior",
+    "priors",
+    multiple=True,
+    metavar="GROUP=STD",
+    help="A group's tolerance around the drawing (one std): m for base, attachments and offsets, a fraction for "
+    "scales, deg for inclinometers; default base=1 attachments=0.1 offsets=0.005 scales=0.01 inclinometers=1. Repeatable.",
+)
 @click.option("--reference-noise-mm", default=0.5, show_default=True, help="Std of a log's reference positions (tracker).")
 @click.option("--reference-noise-deg", default=0.03, show_default=True, help="Std of a log's reference angles (tracker).")
 @click.option("--force", is_flag=True, help="Write the robot file even when the fit is refused (marked NOT ACCEPTED in it).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Calibrated robot file to write.")
 @json_option
 @reported
-def calibrate(robot_yaml, logs, papers, max_gap, groups, reference_noise_mm, reference_noise_deg, force, out, as_json) -> None:
+def calibrate(
+    robot_yaml, logs, papers, max_gap, groups, priors, reference_noise_mm, reference_noise_deg, force, out, as_json
+) -> None:
     """Fit the geometry and encoder constants of ROBOT_YAML (a file or a packaged name) to samples with
     reference poses: a MAP fit around the drawing's tolerances (base points 1 m, attachments 10 cm, length
     offsets 5 mm, encoder scales 1%, inclinometers 1 deg). The robot file is written only when the residual
@@ -277,6 +287,7 @@ def calibrate(robot_yaml, logs, papers, max_gap, groups, reference_noise_mm, ref
     if out.exists():
         raise click.ClickException(f"{out} exists; choose another --out")
     chosen = tuple(g.strip() for g in groups.split(",") if g.strip())
+    tolerances = _priors(priors)
     robot = Robot.from_yaml(robot_yaml)
     samples = [field_samples(p, robot, max_gap, strict=False) for p in _logs(logs)] + [paper_text_samples(p) for p in papers]
     usable = [s for s in samples if len(s.poses)]
@@ -285,7 +296,7 @@ def calibrate(robot_yaml, logs, papers, max_gap, groups, reference_noise_mm, ref
     log_std = _log_noise(robot, reference_noise_mm / 1e3, math.radians(reference_noise_deg))
     input_std = np.concatenate([_input_std(s, log_std) for s in usable])
     q, lengths, poses = (np.concatenate([getattr(s, k) for s in usable]) for k in ("q", "lengths", "poses"))
-    result = fit_geometry(robot.config, q, lengths, poses, input_std, chosen)
+    result = fit_geometry(robot.config, q, lengths, poses, input_std, chosen, tolerances)
     console.print(parameter_table(result, f"calibration of {robot.config.name} on {len(poses):,} samples"))
     residuals = {label: _residual(r) for label, r in (("before", result.residual_before), ("after", result.residual_after))}
     for label, residual in residuals.items():
@@ -308,6 +319,19 @@ def calibrate(robot_yaml, logs, papers, max_gap, groups, reference_noise_mm, ref
         raise click.ClickException(
             f"calibration refused: nothing written to {out} (--force writes it anyway, marked as not accepted)"
         )
+
+
+def _priors(options: tuple[str, ...]) -> dict[str, float]:
+    """`--prior GROUP=STD` options as tolerances in the parameters' units (inclinometers: deg to rad)."""
+    out = {}
+    for option in options:
+        group, _, value = option.partition("=")
+        try:
+            std = float(value)
+        except ValueError:
+            raise click.BadParameter(f"{option!r}: expected GROUP=STD, e.g. base=0.5", param_hint="--prior") from None
+        out[group.strip()] = math.radians(std) if group.strip() == "inclinometers" else std
+    return check_priors(out)
 
 
 def _input_std(samples, log_std: np.ndarray) -> np.ndarray:

@@ -166,6 +166,9 @@ def test_a_platform_that_barely_moved_leaves_parameters_poorly_determined():
     assert result.accepted
     unexplained = [name for name in result.poorly_determined if not result.partners(name)]
     assert len(unexplained) < len(result.poorly_determined)  # the correlations say what each is confused with
+    # A tighter stated tolerance holds the attachments to it: the posterior is never wider than the prior.
+    held = calibrate(nominal, q, lengths, poses, LENGTH_NOISE, priors={"attachments": 1e-4})
+    assert np.all(held.prior_std[4:12] == 1e-4) and np.all(held.std[4:12] <= 1e-4)
 
 
 def test_calibrate_command_writes_a_robot_file_that_fits(tmp_path):
@@ -208,6 +211,8 @@ def test_rows_no_geometry_fits_are_refused_and_nothing_is_written(tmp_path):
     assert "NOT ACCEPTED" in forced.stdout and "# NOT ACCEPTED" in out.read_text()
     held = load_robot_config(out)
     assert held.attachments_m == nominal.attachments_m  # --fit base,offsets holds the attachments at the drawing
+    unknown = run_calibrate(str(PAPER_YAML), "--paper-txt", str(text), "--out", str(tmp_path / "x.yaml"), "--prior", "wheels=1")
+    assert unknown.returncode != 0 and "unknown group 'wheels'" in unknown.stderr and "Traceback" not in unknown.stderr
 
 
 def test_paper_text_with_comments_tabs_and_windows_line_ends_is_read(tmp_path):
