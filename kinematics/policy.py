@@ -278,6 +278,11 @@ class RefinementPolicy:
         settled = self._tiny(statistic) and _well_determined(covariance) and tension > 0.0
         return x, residual, statistic, iterations, Verdict.CONVERGED, settled, covariance, tension
 
+    @property
+    def threshold(self) -> float | None:
+        """The largest accepted T of the chi-square test, None under the fixed-tolerance override."""
+        return None if self.residual_tol is not None else self._threshold
+
     def _passes(self, residual, statistic):
         return residual <= self.residual_tol if self.residual_tol is not None else statistic <= self._threshold
 

@@ -376,7 +376,9 @@ def evaluate(model, data, split, store_dir, as_json, out_dir, acceptance, robot_
     cascade = estimator.estimate(samples.q)
     report = evaluation_report(samples.poses, cascade.guesses, cascade)
     if out_dir is not None:
-        result = as_replay(name, np.arange(len(samples.q)), samples.q, cascade, samples.poses)
+        result = as_replay(
+            name, np.arange(len(samples.q)), samples.q, cascade, samples.poses, threshold=estimator.policy.threshold
+        )
         paths = _write_outputs(
             out_dir,
             lambda folder: {

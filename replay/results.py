@@ -42,6 +42,7 @@ class ReplayResult:
     baseline: np.ndarray | None = None
     baseline_verdict: np.ndarray | None = None
     suspect_cable: np.ndarray | None = None
+    threshold: float | None = None  # the largest T the estimator accepted; None under a fixed residual tolerance
 
     def __len__(self) -> int:
         return len(self.time_ns)
@@ -60,10 +61,11 @@ def as_replay(
     reference: np.ndarray | None,
     network: np.ndarray | None = None,
     baseline: FKResult | None = None,
+    threshold: float | None = None,
 ) -> ReplayResult:
     """The cascade's result on samples q as a replay, for the outputs written from one. `network`: the network's
     guess of every sample where the cascade warm-started (else the cascade's own guesses); `time_ns` stands in
-    for the times that dataset rows do not have."""
+    for the times that dataset rows do not have; `threshold` the acceptance test's, for the audit view."""
     return ReplayResult(
         name,
         np.asarray(time_ns, dtype=np.int64),
@@ -82,4 +84,5 @@ def as_replay(
         None if baseline is None else baseline.poses,
         None if baseline is None else baseline.verdict,
         cascade.suspect_cable,
+        threshold,
     )

@@ -149,4 +149,4 @@ def estimate(
         base = estimator.policy.judged(
             estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=math.inf), q[:, :4], q[:, 4:], spread
         )
-    return as_replay(name, times, q, cascade, reference, network, base)
+    return as_replay(name, times, q, cascade, reference, network, base, estimator.policy.threshold)

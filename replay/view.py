@@ -57,6 +57,8 @@ OUTLINE_PX = {"reference": 5.0, "baseline": 2.0, "network": 1.5, "cascade": 1.5}
 DRAW_ORDER = {"reference": 10.0, "baseline": 20.0, "network": 30.0, "cascade": 40.0}
 CASCADE_PHI_COLOUR = (240, 130, 0)
 SUSPECT_COLOUR = (255, 0, 200)
+THRESHOLD_COLOUR = (120, 120, 120)
+ACCEPTANCE_TITLE = "acceptance test: T (red), accepted up to its threshold (grey)"
 STAY_COLOUR = (150, 150, 150)
 ANCHOR_COLOUR = (230, 140, 0)
 CABLE_COLOUR = (90, 90, 90)
@@ -152,8 +154,10 @@ def _plots(result: ReplayResult) -> list[rrb.View | rrb.Container]:
             plot("series/phi_error_deg", f"phi error (deg): {others}"),
             plot("series/cascade_error", "cascade error: position (µm, red), phi (mdeg, orange)"),
         ]
+    acceptance = [plot("series/acceptance", ACCEPTANCE_TITLE)] if result.threshold is not None else []
     plots += [
         rrb.Tabs(
+            *acceptance,
             plot("series/residual_um", "residual (µm)"),
             plot("series/iterations", "iterations"),
             plot("series/solve_time_us", "solve time (µs)"),
@@ -459,6 +463,11 @@ def _log_series(rec: rr.RecordingStream, result: ReplayResult, indexes: _Indexes
                 _send_series(rec, f"series/position_error_mm/{name}", indexes, position * 1e3, colour, name)
                 _send_series(rec, f"series/phi_error_deg/{name}", indexes, phi, colour, name)
     cascade = ESTIMATE_COLOURS["cascade"]
+    if result.threshold is not None:
+        statistic = np.asarray(result.statistic, dtype=float)
+        _send_series(rec, "series/acceptance/statistic", indexes, statistic, cascade, "T")
+        threshold = np.full(len(result), result.threshold)
+        _send_series(rec, "series/acceptance/threshold", indexes, threshold, THRESHOLD_COLOUR, "threshold")
     _send_series(rec, "series/residual_um", indexes, np.asarray(result.residual, dtype=float) * 1e6, cascade, "residual (µm)")
     _send_series(rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float), cascade, "iterations")
     solve_us = np.asarray(result.solve_seconds, dtype=float) * 1e6

@@ -32,6 +32,7 @@ NOT_CONVERGED_ROWS = [7, 21]
 BASELINE_FAILED_ROWS = [3, 4]
 STEP = 10
 PERIOD_NS = 20_000_000
+THRESHOLD = 15.1  # the acceptance test's largest accepted T (chi-square(1) at a false alarm of 1e-4)
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +71,7 @@ def replay_result(robot: Robot, with_reference: bool = True, with_baseline: bool
         baseline_verdict=np.where(np.isin(np.arange(n), BASELINE_FAILED_ROWS), Verdict.SINGULAR, Verdict.CONVERGED)
         if with_baseline
         else None,
+        threshold=THRESHOLD,
     )
 
 
@@ -218,6 +220,9 @@ def test_error_series_are_the_constructed_offsets(recorded):
 
 def test_solver_series_are_logged_per_sample(recorded):
     result, rec = recorded
+    # The acceptance test: T of every sample beside the threshold it was held to.
+    assert rec.series("/series/acceptance/statistic") == pytest.approx(dict(enumerate(result.statistic)))
+    assert set(rec.series("/series/acceptance/threshold").values()) == {THRESHOLD}
     assert rec.series("/series/residual_um")[STEP] == pytest.approx(result.residual[STEP] * 1e6)
     assert rec.series("/series/iterations")[STEP] == result.iterations[STEP]
     assert rec.series("/series/solve_time_us")[STEP] == pytest.approx(25.0)
@@ -262,6 +267,7 @@ def test_blueprint_an_overview_a_follow_view_the_worst_moments_and_five_rows_of_
             "series/position_error_mm",
             "series/phi_error_deg",
             "series/cascade_error",
+            "series/acceptance",
             "series/residual_um",
             "series/iterations",
             "series/solve_time_us",
