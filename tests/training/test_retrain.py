@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -110,15 +111,22 @@ def test_retraining_lifecycle(job):
     assert read_history(job / "models").last("champion")["version"] == after["champion"]
 
 
-def test_a_folder_of_unusable_logs_is_skipped_with_a_warning_each_or_refused_when_strict(job, tmp_path):
+def nightly_with_logs(job: Path, folder: Path) -> Path:
+    """A copy of the job's nightly config, beside `folder` (made, empty), that reads its logs from there."""
     config = yaml.safe_load((job / "nightly.yaml").read_text())
-    config.update(logs=str(tmp_path / "bad"), recipe=str(job / config["recipe"]), train=str(job / config["train"]))
+    config.update(logs=str(folder), recipe=str(job / config["recipe"]), train=str(job / config["train"]))
     config["benchmark"]["recipe"] = str(job / config["benchmark"]["recipe"])
-    (tmp_path / "nightly.yaml").write_text(yaml.safe_dump(config))
-    (tmp_path / "bad").mkdir()
+    path = folder.parent / "nightly.yaml"
+    path.write_text(yaml.safe_dump(config))
+    folder.mkdir()
+    return path
+
+
+def test_a_folder_of_unusable_logs_is_skipped_with_a_warning_each_or_refused_when_strict(job, tmp_path):
+    nightly = nightly_with_logs(job, tmp_path / "bad")
     bad = [foreign_mcap(tmp_path / "bad" / "a-foreign.mcap"), tmp_path / "bad" / "b-short.mcap"]
     bad[1].write_bytes(b"\x89MCAP0\r\n")
-    command = ["retrain", "--config", tmp_path / "nightly.yaml", "--store", tmp_path / "store", "--registry", tmp_path / "models"]
+    command = ["retrain", "--config", nightly, "--store", tmp_path / "store", "--registry", tmp_path / "models"]
     skipped = training(*command, "--logs", tmp_path / "lightning")
     assert skipped.returncode == 0, skipped.stderr
     assert skipped.stdout.strip() == f"nothing new usable: 2 new logs in {tmp_path / 'bad'}, all skipped"
@@ -169,12 +177,8 @@ def test_a_run_killed_halfway_leaves_the_registry_as_it_was(job):
 
 
 def test_bootstrap_gives_an_empty_registry_a_first_champion_and_a_rejected_run_is_not_repeated(job, tmp_path):
-    config = yaml.safe_load((job / "nightly.yaml").read_text())
-    config.update(logs=str(tmp_path / "none"), recipe=str(job / config["recipe"]), train=str(job / config["train"]))
-    config["benchmark"]["recipe"] = str(job / config["benchmark"]["recipe"])
-    (tmp_path / "nightly.yaml").write_text(yaml.safe_dump(config))
-    (tmp_path / "none").mkdir()
-    command = ["retrain", "--config", tmp_path / "nightly.yaml", "--store", job / "store", "--registry", tmp_path / "models"]
+    nightly = nightly_with_logs(job, tmp_path / "none")
+    command = ["retrain", "--config", nightly, "--store", job / "store", "--registry", tmp_path / "models"]
     first = training(*command, "--logs", tmp_path / "lightning", "--bootstrap", timeout=600)
     assert first.returncode == 0, first.stderr
     assert first.stdout.startswith("challenger ") and "promoted (0 new logs)" in first.stdout
