@@ -135,7 +135,13 @@ def residuals(config: RobotConfig, theta: np.ndarray, q, lengths, poses) -> np.n
     """Model minus measurement per sample and cable (N, 4). Measured values are the recorded ones
     (converted with `config`'s constants); the model reads them with those in `theta`."""
     raw = lengths + parameters(config)[12:16]  # back to what the encoder read, in the file's metres
-    return model_lengths(Robot(config).angle_column, theta, q, poses) - (raw * theta[16:20] - theta[12:16])
+    return misfit(Robot(config).angle_column, theta, q, poses, raw)
+
+
+def misfit(columns: np.ndarray, theta: np.ndarray, q: np.ndarray, poses: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """The lengths the robot `theta` describes minus the encoders' readings `raw` (file metres) read with its
+    scales and offsets, (N, 4): what the fit drives to the noise."""
+    return model_lengths(columns, theta, q, poses) - (raw * theta[16:20] - theta[12:16])
 
 
 def model_lengths(columns: np.ndarray, theta: np.ndarray, q: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -229,9 +235,8 @@ def calibrate(
         """The whitened misfit and prior terms on `rows`, and their Jacobian, as functions of the freed values."""
 
         def weighted(x: np.ndarray) -> np.ndarray:
-            theta = theta_of(x)
-            misfit = model_lengths(columns, theta, q[rows], poses[rows]) - (raw[rows] * theta[16:20] - theta[12:16])
-            return np.concatenate([(misfit / sigma[rows]).ravel(), (x - drawing[free]) / prior[free]])
+            off = misfit(columns, theta_of(x), q[rows], poses[rows], raw[rows])
+            return np.concatenate([(off / sigma[rows]).ravel(), (x - drawing[free]) / prior[free]])
 
         def jacobian(x: np.ndarray) -> np.ndarray:
             jac = model_jacobian(columns, theta_of(x), q[rows], poses[rows], raw[rows])[:, :, free] / sigma[rows][:, :, None]
@@ -246,7 +251,8 @@ def calibrate(
 
     everything = np.arange(len(q))
     best = fit(drawing[free], everything)
-    if 2.0 * best.cost > _threshold(sigma.size, int(free.sum())) and "base" in groups:
+    threshold = _threshold(sigma.size, int(free.sum()))
+    if 2.0 * best.cost > threshold and "base" in groups:
         starts = _global_starts(free, q, lambda shift, rows: fit(drawing[free] + shift, rows, SCREEN_EVALUATIONS))
         best = min([best, *(fit(x, everything) for x in starts)], key=lambda f: f.cost)
     theta = theta_of(best.x)
@@ -272,7 +278,7 @@ def calibrate(
         weighted,
         float(weighted.sum()),
         dof,
-        _threshold(sigma.size, int(free.sum())),
+        threshold,
     )
 
 
