@@ -152,8 +152,7 @@ class RefinementPolicy:
         if rows.size:
             starts = np.where(np.isfinite(guesses[rows]), guesses[rows], np.nan)
             self._first(rows, lengths, configs, starts, spread, out)
-        for row in rows[self._unsettled(out, rows)]:
-            self._escalate(row, lengths[row], configs[row], guesses[row], None if spread is None else spread[row], out, None)
+        self._escalate(rows[self._unsettled(out, rows)], lengths, configs, guesses, spread, out, None)
         if times_s is not None:
             self._attribute(out, lengths, configs, spread, np.asarray(times_s, dtype=float))
         return out
@@ -230,7 +229,15 @@ class RefinementPolicy:
         if verdict == Verdict.CONVERGED:
             out.poses[0], out.covariance[0] = pose, covariance
         deadline = None if self.max_solve_s is None else began + self.max_solve_s
-        self._escalate(0, lengths, config, guess, spread, out, deadline)
+        self._escalate(
+            np.zeros(1, dtype=np.int64),
+            lengths[None],
+            config[None],
+            guess[None],
+            None if spread is None else spread[None],
+            out,
+            deadline,
+        )
         suspect = None
         if prior is not None and self._attributable(out.verdict[0], out.statistic[0]) and not _past(deadline):
             suspect = self.suspect(lengths, config, prior, spread)
@@ -343,56 +350,87 @@ class RefinementPolicy:
         tolerance, which says nothing of the noise)."""
         return self.residual_tol is not None or statistic <= TINY_STATISTIC
 
-    def _escalate(self, row, lengths, config, guess, extra, out: Solutions, deadline: float | None) -> None:
-        """Retries and the global search for one sample whose first solve failed or needs a
-        second look; writes its final outcome into row `row` of `out`."""
-        if out.verdict[row] != Verdict.CONVERGED and np.all(np.isfinite(guess)):
-            for stage, (radius_m, radius_deg) in ((NEAR, NEAR_RADIUS), (WIDE, WIDE_RADIUS)):
-                if _past(deadline):
-                    out.verdict[row] = Verdict.NOT_CONVERGED
-                    return
-                starts, screening = self._screened(guess + retry_offsets(radius_m, radius_deg), lengths, config)
-                out.iterations[row] += screening
-                if not len(starts):
-                    continue
-                found = self._solve_many(
-                    np.repeat(lengths[None], len(starts), 0),
-                    np.repeat(config[None], len(starts), 0),
-                    starts,
-                    None if extra is None else np.repeat(extra[None], len(starts), 0),
-                )
-                out.iterations[row] += int(found[3].sum())
-                hits = np.flatnonzero(found[4] == Verdict.CONVERGED)
-                if hits.size:
-                    self._take(out, row, found, hits[0], stage)
-                    break
-        if out.verdict[row] == Verdict.CONVERGED and not (out.stage[row] != FIRST or self._needs_second_look(out, row)):
+    def _escalate(self, rows, lengths, configs, guesses, spread, out: Solutions, deadline: float | None) -> None:
+        """Retries and the global search for the samples `rows` (of the arrays given) whose first
+        solve failed or needs a second look, each stage run over all the samples still in it at
+        once; writes their outcomes into `out`. Every such sample ends in the global search."""
+        if not rows.size:
             return
+        pending = rows[(out.verdict[rows] != Verdict.CONVERGED) & np.all(np.isfinite(guesses[rows]), axis=1)]
+        for stage, (radius_m, radius_deg) in ((NEAR, NEAR_RADIUS), (WIDE, WIDE_RADIUS)):
+            if not pending.size:
+                break
+            if _past(deadline):
+                out.verdict[pending] = Verdict.NOT_CONVERGED
+                return
+            offsets = retry_offsets(radius_m, radius_deg)
+            starts = (guesses[pending][:, None, :] + offsets).reshape(-1, 3)
+            owners, found = self._search(np.repeat(pending, len(offsets)), starts, lengths, configs, spread, out)
+            hits = np.flatnonzero(found[4] == Verdict.CONVERGED)
+            hit_rows, first = np.unique(owners[hits], return_index=True)
+            for row, k in zip(hit_rows, hits[first]):
+                self._take(out, row, found, k, stage)
+            pending = pending[~np.isin(pending, hit_rows)]
         if _past(deadline):
-            out.verdict[row], out.poses[row], out.covariance[row] = Verdict.NOT_CONVERGED, np.nan, np.nan
+            out.verdict[rows], out.poses[rows], out.covariance[rows] = Verdict.NOT_CONVERGED, np.nan, np.nan
             return
-        self._global(row, lengths, config, extra, out)
+        self._global(rows, lengths, configs, spread, out)
 
-    def _screened(self, starts: np.ndarray, lengths: np.ndarray, config: np.ndarray) -> tuple[np.ndarray, int]:
-        """The end points of a few LM steps from each start, in order, one per basin, keeping those
-        whose residual is within reach of the test (noisy lengths converge slowly: only these few
-        are then solved to the end); returns them and the iterations spent."""
-        kept: list[list[float]] = []
-        spent = 0
+    def _search(self, owners, starts, lengths, configs, spread, out: Solutions, max_iter: int | None = None):
+        """Screen `starts` (M, 3), each of the sample `owners` names, and solve the survivors to the
+        end, all together: returns the survivors' owners (in order) and `_solve_many`'s results;
+        the iterations spent are added to `out`."""
+        owners, starts, spent = self._screened(owners, starts, lengths, configs)
+        out.iterations += spent
+        found = self._solve_many(lengths[owners], configs[owners], starts, None if spread is None else spread[owners], max_iter)
+        np.add.at(out.iterations, owners, found[3])
+        return owners, found
+
+    def _screened(self, owners, starts, lengths, configs):
+        """The end points of a few LM steps from each start, in order, one per basin and sample,
+        keeping those whose residual is within reach of the test (noisy lengths converge slowly:
+        only these few are then solved to the end). Returns the kept ones' owners and end points,
+        and the iterations spent per sample (an array as long as `lengths`)."""
+        ends, residual, iterations, usable = self._screen_steps(owners, starts, lengths, configs)
+        spent = np.bincount(owners, weights=iterations, minlength=len(lengths)).astype(np.int64)
         floor = self.noise.length_m**2 * 4.0
-        for start in starts:
-            x, residual, iterations, verdict = levenberg_marquardt_one(
-                self.robot, lengths, config, start, math.inf, SCREEN_ITERATIONS
-            )
-            spent += iterations
-            if verdict in (Verdict.INVALID_INPUT, Verdict.SINGULAR) or residual**2 * 4.0 > SCREEN_REACH * floor:
-                continue
+        usable &= ~(residual**2 * 4.0 > SCREEN_REACH * floor)
+        kept: dict[int, list[np.ndarray]] = {}
+        chosen = []
+        for i in np.flatnonzero(usable):
+            x, basins = ends[i], kept.setdefault(int(owners[i]), [])
             if all(
                 abs(x[0] - y[0]) > SAME_BASIN[0] or abs(x[1] - y[1]) > SAME_BASIN[0] or abs(x[2] - y[2]) > SAME_BASIN[1]
-                for y in kept
+                for y in basins
             ):
-                kept.append(x)
-        return np.array(kept).reshape(-1, 3), spent
+                basins.append(x)
+                chosen.append(i)
+        chosen = np.array(chosen, dtype=np.int64)
+        return owners[chosen], ends[chosen].reshape(-1, 3), spent
+
+    def _screen_steps(self, owners, starts, lengths, configs):
+        """SCREEN_ITERATIONS of LM from each start: end points (M, 3), RMS residuals, iterations,
+        and whether each may go on (not singular). Few starts run one by one on the scalar path."""
+        m = len(starts)
+        if m <= SCALAR_BELOW:
+            ends, residual, iterations, usable = np.empty((m, 3)), np.empty(m), np.empty(m, dtype=np.int64), np.empty(m, bool)
+            geometries: dict[int, Geometry] = {}
+            for i, (owner, start) in enumerate(zip(owners.tolist(), starts)):
+                if owner not in geometries:
+                    geometries[owner] = Geometry(self.robot, configs[owner].tolist(), lengths[owner].tolist())
+                x, residual[i], iterations[i], verdict = levenberg_marquardt_one(
+                    self.robot, lengths[owner], configs[owner], start, math.inf, SCREEN_ITERATIONS, geometries[owner]
+                )
+                ends[i], usable[i] = x, verdict not in (Verdict.INVALID_INPUT, Verdict.SINGULAR)
+            return ends, residual, iterations, usable
+        anchors = self.robot.anchor_xy(configs[owners])
+        lo, hi = self.robot.bounds_of_anchors(anchors)
+        l = np.ascontiguousarray(lengths[owners].T)
+        xs, iterations, stationary, cost, normal = lm.levenberg_marquardt(
+            self.robot, l, anchors, np.ascontiguousarray(starts.T), lo, hi, SCREEN_ITERATIONS
+        )
+        verdict, residual = lm.verdicts(self.robot, xs, cost, normal, stationary, lo, hi, math.inf, bounded=True)
+        return xs.T.copy(), residual, iterations, verdict != Verdict.SINGULAR
 
     def _take(self, out: Solutions, row: int, found, k: int, stage: int) -> None:
         poses, residual, statistic, _, verdict, covariance, tension = found
@@ -400,20 +438,22 @@ class RefinementPolicy:
         out.poses[row], out.covariance[row], out.iterates[row] = poses[k], covariance[k], poses[k]
         out.residual[row], out.statistic[row], out.verdict[row], out.stage[row] = residual[k], statistic[k], verdict[k], stage
 
-    def _global(self, row, lengths, config, extra, out: Solutions) -> None:
-        """The global search: every pose within the limits that passes the test; one is the
-        answer, two or more distinct ones make the sample AMBIGUOUS, none leave it failed."""
-        out.stage[row] = GLOBAL
-        starts, spent = self._screened(global_starts(self.robot, lengths, config), lengths, config)
-        m = len(starts)
-        found = self._solve_many(
-            np.repeat(lengths[None], m, 0),
-            np.repeat(config[None], m, 0),
-            starts,
-            None if extra is None else np.repeat(extra[None], m, 0),
-            POLISH_ITERATIONS_FACTOR * self.max_iter,
+    def _global(self, rows, lengths, configs, spread, out: Solutions) -> None:
+        """The global search for the samples `rows`: every pose within the limits that passes the
+        test; one is the answer, two or more distinct ones make the sample AMBIGUOUS, none leave it
+        failed. The starts of all the samples are screened and solved together."""
+        out.stage[rows] = GLOBAL
+        starts = global_starts(self.robot, lengths[rows], configs[rows])
+        owners = np.repeat(rows, [len(s) for s in starts])
+        owners, found = self._search(
+            owners, np.concatenate(starts).reshape(-1, 3), lengths, configs, spread, out, POLISH_ITERATIONS_FACTOR * self.max_iter
         )
-        out.iterations[row] += spent + int(found[3].sum())
+        for row in rows:
+            mine = np.flatnonzero(owners == row)
+            self._conclude(row, tuple(values[mine] for values in found), out)
+
+    def _conclude(self, row: int, found, out: Solutions) -> None:
+        """One sample's verdict from the poses its global search solved (`_solve_many`'s results)."""
         poses, covariance = found[0], found[5]
         accepted = [k for k in np.argsort(found[2]) if found[4][k] == Verdict.CONVERGED]
         answers = [] if out.verdict[row] != Verdict.CONVERGED else [(out.poses[row].copy(), out.covariance[row].copy())]
@@ -424,47 +464,51 @@ class RefinementPolicy:
             out.verdict[row], out.poses[row], out.covariance[row], out.stage[row] = Verdict.AMBIGUOUS, np.nan, np.nan, GLOBAL
         elif answers and out.verdict[row] != Verdict.CONVERGED:
             self._take(out, row, found, accepted[0], GLOBAL)
-        elif not answers and m:
+        elif not answers and len(poses):
             best = int(np.argmin(found[1]))
             out.iterates[row], out.residual[row], out.statistic[row] = poses[best], found[1][best], found[2][best]
             out.verdict[row], out.stage[row] = found[4][best], GLOBAL
             out.poses[row], out.covariance[row] = np.nan, np.nan
-        elif not answers:
-            out.stage[row] = GLOBAL  # no start came near enough to fit: the earlier stage's verdict stands
 
 
-def global_starts(robot: Robot, lengths: np.ndarray, config: np.ndarray) -> np.ndarray:
-    """Starts (M, 3) for the global search: the local minima, lowest first, of the four-cable
-    residual along each branch of each cable pair's circle intersections over the phi grid."""
+def global_starts(robot: Robot, lengths: np.ndarray, configs: np.ndarray) -> list[np.ndarray]:
+    """Starts for the global search of each sample, lengths (R, 4) and configs (R, 6): per sample
+    (M, 3), the local minima, lowest first, of the four-cable residual along each branch of each
+    cable pair's circle intersections over the phi grid."""
     lo_phi, hi_phi = robot.phi_limits
     phi = np.linspace(lo_phi, hi_phi, math.ceil(math.degrees(hi_phi - lo_phi) / GLOBAL_PHI_STEP_DEG) + 1)
-    ax, ay = robot.anchor_xy(config[None])
-    anchors = np.stack([ax[:, 0], ay[:, 0]], axis=-1)  # (4, 2)
+    ax, ay = robot.anchor_xy(configs)
+    anchors = np.stack([ax.T, ay.T], axis=-1)[:, None]  # (R, 1, 4, 2)
     c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
     bx, by = robot.attachments[:, 0], robot.attachments[:, 1]
-    centres = np.stack([anchors[:, 0] - (c * bx - s * by), anchors[:, 1] - (s * bx + c * by)], axis=-1)  # (F, 4, 2)
+    centres = anchors - np.stack([c * bx - s * by, s * bx + c * by], axis=-1)  # (R, F, 4, 2)
+    l = lengths[:, None, :]  # (R, 1, 4)
     branches = []
     for i, j in PAIRS:
-        d = centres[:, j] - centres[:, i]
-        dist = np.linalg.norm(d, axis=1)
+        d = centres[:, :, j] - centres[:, :, i]
+        dist = np.linalg.norm(d, axis=-1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            a = (lengths[i] ** 2 - lengths[j] ** 2 + dist**2) / (2.0 * dist)
-            h = np.sqrt(np.maximum(lengths[i] ** 2 - a**2, 0.0))  # 0 where the circles miss: their nearest approach
-            unit = d / dist[:, None]
-        base = centres[:, i] + a[:, None] * unit
-        normal = np.stack([-unit[:, 1], unit[:, 0]], axis=-1)
-        branches += [base + h[:, None] * normal, base - h[:, None] * normal]
-    points = np.stack(branches, axis=1)  # (F, B, 2): B = 12 branches
-    distances = np.linalg.norm(centres[:, None, :, :] - points[:, :, None, :], axis=-1)  # (F, B, 4)
-    cost = np.sum((distances - lengths) ** 2, axis=-1)
+            a = (l[..., i] ** 2 - l[..., j] ** 2 + dist**2) / (2.0 * dist)
+            h = np.sqrt(np.maximum(l[..., i] ** 2 - a**2, 0.0))  # 0 where the circles miss: their nearest approach
+            unit = d / dist[..., None]
+        base = centres[:, :, i] + a[..., None] * unit
+        normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
+        branches += [base + h[..., None] * normal, base - h[..., None] * normal]
+    points = np.stack(branches, axis=2)  # (R, F, B, 2): B = 12 branches
+    distances = np.linalg.norm(centres[:, :, None] - points[:, :, :, None], axis=-1)  # (R, F, B, 4)
+    cost = np.sum((distances - l[:, :, None]) ** 2, axis=-1)
     cost = np.where(np.isfinite(cost), cost, np.inf)
-    before = np.vstack([np.full((1, cost.shape[1]), np.inf), cost[:-1]])
-    after = np.vstack([cost[1:], np.full((1, cost.shape[1]), np.inf)])
-    f, b = np.nonzero((cost <= before) & (cost <= after) & np.isfinite(cost))
-    order = np.argsort(cost[f, b], kind="stable")[:GLOBAL_STARTS]
-    starts = np.column_stack([points[f[order], b[order]], phi[f[order]]])
-    lo, hi = robot.pose_bounds(config[None])
-    return np.clip(starts, lo, hi)
+    edge = np.full_like(cost[:, :1], np.inf)
+    before, after = np.concatenate([edge, cost[:, :-1]], axis=1), np.concatenate([cost[:, 1:], edge], axis=1)
+    minima = np.where((cost <= before) & (cost <= after) & np.isfinite(cost), cost, np.inf).reshape(len(lengths), -1)
+    order = np.argsort(minima, axis=1, kind="stable")[:, :GLOBAL_STARTS]
+    lo, hi = robot.pose_bounds(configs)
+    starts = []
+    for k in range(len(lengths)):
+        chosen = order[k][np.isfinite(minima[k, order[k]])]
+        f, b = np.divmod(chosen, points.shape[2])
+        starts.append(np.clip(np.column_stack([points[k, f, b], phi[f]]), lo[k], hi[k]))
+    return starts
 
 
 def _distinct(pose, covariance, other, other_covariance) -> bool:
