@@ -109,7 +109,13 @@ class CascadeEstimator:
         self.robot = robot
         self.network = network
         self.policy = RefinementPolicy(
-            robot, noise or robot.noise, residual_tol=residual_tol, max_iter=max_iter, max_solve_s=max_solve_s, motion=motion
+            robot,
+            noise or robot.noise,
+            residual_tol=residual_tol,
+            max_iter=max_iter,
+            max_solve_s=max_solve_s,
+            motion=motion,
+            envelope=network.envelope,
         )
 
     @property

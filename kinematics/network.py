@@ -15,6 +15,7 @@ the exact pose, so a guess with float32 rounding (about 1e-6 m) loses nothing th
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,7 @@ class PoseNetwork:
         _check_architecture(card, [w.shape[0] for w, _ in layers[:-1]], folder)
         self.folder = folder
         self._card = card
+        self._envelope = _envelope(card, folder)
         self._activation = ACTIVATIONS[name]
         self._mean, folded = _fold(layers, norms, self._activation)
         folded = [(a.astype(self.dtype), c.astype(self.dtype)) for a, c in folded]
@@ -78,6 +80,12 @@ class PoseNetwork:
     @property
     def robot_hash(self) -> str:
         return self._card["robot"]["content_hash"]
+
+    @property
+    def envelope(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The training inputs' range per input (low, high), (10,) each in SI units, from the card's
+        `envelope`; None for a card written before it was recorded."""
+        return self._envelope
 
     @property
     def activation(self) -> str:
@@ -179,6 +187,22 @@ def _checked_tensors(tensors: dict[str, np.ndarray], path: Path):
         layers.append((w.astype(float), b.astype(float)))
         width = w.shape[0]
     return layers, {name: tensors[name].astype(float) for name in NORMALISATION}
+
+
+def _envelope(card: dict, folder: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """The card's `envelope` (low and high per input), checked: ten finite numbers each, low <= high."""
+    if "envelope" not in card:
+        return None
+    bounds = []
+    for side in ("low", "high"):
+        values = card_field(card, f"envelope.{side}", list, folder)
+        if len(values) != len(INPUTS) or not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+            raise ArtifactError(f"{folder / CARD}: envelope.{side} must be {len(INPUTS)} finite numbers, one per input")
+        bounds.append(np.array(values, dtype=float))
+    if np.any(bounds[0] > bounds[1]):
+        name = INPUTS[int(np.flatnonzero(bounds[0] > bounds[1])[0])]
+        raise ArtifactError(f"{folder / CARD}: envelope.low is above envelope.high for input {name!r}")
+    return bounds[0], bounds[1]
 
 
 def _check_architecture(card: dict, hidden: list[int], folder: Path) -> None:

@@ -14,9 +14,10 @@ same sample gets the same verdict and pose whichever way it comes in. Per sample
 A solve is accepted when it is stationary, of full rank, within the pose bounds (a pose on a
 bound that fits is a pose within the limits: noise can push the unbounded fit past them), and
 passes the noise model's chi-square test (`kinematics.noise`). Where the residual is not tiny (T above its
-99th percentile), the pose is poorly determined (WELL_DETERMINED), or a retry was needed, the global search also looks for a second
-pose that passes the test: if there is one, farther than the covariance allows, the sample is
-AMBIGUOUS and carries no pose.
+99th percentile), the pose is poorly determined (WELL_DETERMINED), a retry was needed, or the
+sample lies outside the network's training envelope (where its guess may start LM beside a wrong
+root), the global search also looks for a second pose that passes the test: if there is one,
+farther than the covariance allows, the sample is AMBIGUOUS and carries no pose.
 
 A sample that fails the test, given a prior (the previous accepted pose of its stream), names its
 suspect cable where one reading alone explains the failure (`kinematics.suspect`); it stays
@@ -56,6 +57,8 @@ SCREEN_ITERATIONS = 12  # LM steps each global start takes before the survivors 
 SCREEN_REACH = 1e4  # a screened start survives while its squared residual is within this many length variances
 SAME_BASIN = (1e-3, math.radians(0.1))  # screened end points this close (m, rad) are one start
 SCALAR_BELOW = 64  # starts that run one by one on the scalar path rather than vectorised
+TRAINED_MARGIN_SIGMA = 4.0  # an input this many of its noise std past the network's training range lies outside it
+GLOBAL_CHUNK = 64  # samples whose global starts are found together (the branch arrays stay in cache)
 
 
 @dataclass(slots=True)
@@ -115,7 +118,10 @@ class RefinementPolicy:
     `residual_tol` (m, RMS) is the expert override that replaces the chi-square test by a fixed
     tolerance; `max_solve_s` caps one sample's time in `solve_one` (a sample cut short is
     NOT_CONVERGED, never a guess); `motion` (m/s, rad/s) is the platform's motion per second that
-    grows a prior's covariance for the suspect cable (`kinematics.suspect`)."""
+    grows a prior's covariance for the suspect cable (`kinematics.suspect`); `envelope` (low,
+    high), (10,) each, the inputs' range the starts' network was trained on: a sample outside it
+    (by more than TRAINED_MARGIN_SIGMA of its noise) always gets the second look, since a network
+    guessing outside its training data may start LM beside a second pose that fits as well."""
 
     def __init__(
         self,
@@ -126,6 +132,7 @@ class RefinementPolicy:
         max_iter: int = 200,
         max_solve_s: float | None = None,
         motion: tuple[float, float] = PLATFORM_MOTION,
+        envelope: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.robot = robot
         self.noise = noise
@@ -134,6 +141,8 @@ class RefinementPolicy:
         self.max_solve_s = max_solve_s
         self.motion = motion
         self._threshold = noise.threshold
+        self._trained = None if envelope is None else _widened(envelope, noise)
+        self._trained_lists = None if self._trained is None else (self._trained[0].tolist(), self._trained[1].tolist())
 
     def solve_batch(
         self,
@@ -152,7 +161,7 @@ class RefinementPolicy:
         if rows.size:
             starts = np.where(np.isfinite(guesses[rows]), guesses[rows], np.nan)
             self._first(rows, lengths, configs, starts, spread, out)
-        self._escalate(rows[self._unsettled(out, rows)], lengths, configs, guesses, spread, out, None)
+        self._escalate(rows[self._unsettled(out, rows, lengths, configs)], lengths, configs, guesses, spread, out, None)
         if times_s is not None:
             self._attribute(out, lengths, configs, spread, np.asarray(times_s, dtype=float))
         return out
@@ -177,12 +186,15 @@ class RefinementPolicy:
         """The cable (1-4) whose reading alone explains a failed sample, judged against `prior`, or None."""
         return suspect_cable(self.robot, self.noise, lengths, config, prior, spread, self.motion)
 
-    def _unsettled(self, out: Solutions, rows: np.ndarray) -> np.ndarray:
-        """Which of `rows` failed their first solve or need a second look (vectorised `_needs_second_look`)."""
+    def _unsettled(self, out: Solutions, rows: np.ndarray, lengths: np.ndarray, configs: np.ndarray) -> np.ndarray:
+        """Which of `rows` failed their first solve or need a second look (vectorised `_scalar`'s `settled`)."""
         variances = np.diagonal(out.covariance[rows], axis1=1, axis2=2)
         well = np.all(variances <= np.square(WELL_DETERMINED), axis=1)
         tiny = np.full(len(rows), True) if self.residual_tol is not None else out.statistic[rows] <= TINY_STATISTIC
         held = out.tension[rows] > 0.0
+        if self._trained is not None:
+            q = np.column_stack([lengths[rows], configs[rows]])
+            held &= np.all((q >= self._trained[0]) & (q <= self._trained[1]), axis=1)
         return (out.verdict[rows] != Verdict.CONVERGED) | ~(tiny & well & held)
 
     def solve_one(
@@ -282,8 +294,15 @@ class RefinementPolicy:
         if not self._passes(residual, statistic):
             failed = Verdict.LEFT_WORKSPACE if _on_bound(x, geometry.lo, geometry.hi) else Verdict.NOT_CONVERGED
             return x, residual, statistic, iterations, failed, False, None, tension
-        settled = self._tiny(statistic) and _well_determined(covariance) and tension > 0.0
+        settled = self._tiny(statistic) and _well_determined(covariance) and tension > 0.0 and self._within_training(lengths, q)
         return x, residual, statistic, iterations, Verdict.CONVERGED, settled, covariance, tension
+
+    def _within_training(self, lengths: np.ndarray, q: list[float]) -> bool:
+        """Whether one sample's inputs lie within the network's training envelope (always so without one)."""
+        if self._trained is None:
+            return True
+        low, high = self._trained_lists
+        return all(a <= v <= b for a, v, b in zip(low, lengths.tolist() + q, high))
 
     @property
     def threshold(self) -> float | None:
@@ -341,9 +360,6 @@ class RefinementPolicy:
             if cov is not None:
                 covariance[k] = cov
         return poses, residual, statistic, its, verdict, covariance, tension
-
-    def _needs_second_look(self, out: Solutions, row: int) -> bool:
-        return not (self._tiny(out.statistic[row]) and _well_determined(out.covariance[row]) and out.tension[row] > 0.0)
 
     def _tiny(self, statistic: float) -> bool:
         """Whether the residual is too small to hint at a second pose (always so under a fixed
@@ -448,9 +464,10 @@ class RefinementPolicy:
         owners, found = self._search(
             owners, np.concatenate(starts).reshape(-1, 3), lengths, configs, spread, out, POLISH_ITERATIONS_FACTOR * self.max_iter
         )
-        for row in rows:
-            mine = np.flatnonzero(owners == row)
-            self._conclude(row, tuple(values[mine] for values in found), out)
+        order = np.argsort(owners, kind="stable")
+        first, last = np.searchsorted(owners[order], rows, "left"), np.searchsorted(owners[order], rows, "right")
+        for row, a, b in zip(rows, first, last):
+            self._conclude(row, tuple(values[order[a:b]] for values in found), out)
 
     def _conclude(self, row: int, found, out: Solutions) -> None:
         """One sample's verdict from the poses its global search solved (`_solve_many`'s results)."""
@@ -477,38 +494,59 @@ def global_starts(robot: Robot, lengths: np.ndarray, configs: np.ndarray) -> lis
     cable pair's circle intersections over the phi grid."""
     lo_phi, hi_phi = robot.phi_limits
     phi = np.linspace(lo_phi, hi_phi, math.ceil(math.degrees(hi_phi - lo_phi) / GLOBAL_PHI_STEP_DEG) + 1)
+    lo, hi = robot.pose_bounds(configs)
+    starts = []
+    for first in range(0, len(lengths), GLOBAL_CHUNK):
+        rows = slice(first, first + GLOBAL_CHUNK)
+        points, minima = _branch_minima(robot, lengths[rows], configs[rows], phi)
+        order = np.argsort(minima, axis=1, kind="stable")[:, :GLOBAL_STARTS]
+        for k, row in enumerate(range(len(lengths))[rows]):
+            chosen = order[k][np.isfinite(minima[k, order[k]])]
+            f, b = np.divmod(chosen, points.shape[3])
+            starts.append(np.clip(np.column_stack([points[0, k, f, b], points[1, k, f, b], phi[f]]), lo[row], hi[row]))
+    return starts
+
+
+def _branch_minima(robot: Robot, lengths: np.ndarray, configs: np.ndarray, phi: np.ndarray):
+    """The branch points (2, R, F, B) of every cable pair's circles over the phi grid, and the
+    four-cable residual (R, F * B) at those that are local minima along their branch, inf elsewhere."""
     ax, ay = robot.anchor_xy(configs)
-    anchors = np.stack([ax.T, ay.T], axis=-1)[:, None]  # (R, 1, 4, 2)
     c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
     bx, by = robot.attachments[:, 0], robot.attachments[:, 1]
-    centres = anchors - np.stack([c * bx - s * by, s * bx + c * by], axis=-1)  # (R, F, 4, 2)
+    cx = ax.T[:, None, :] - (c * bx - s * by)  # circle centres A_i - R(phi) B_i, (R, F, 4)
+    cy = ay.T[:, None, :] - (s * bx + c * by)
     l = lengths[:, None, :]  # (R, 1, 4)
-    branches = []
+    px, py, costs = [], [], []
     for i, j in PAIRS:
-        d = centres[:, :, j] - centres[:, :, i]
-        dist = np.linalg.norm(d, axis=-1)
+        dx, dy = cx[..., j] - cx[..., i], cy[..., j] - cy[..., i]
+        dist = np.hypot(dx, dy)
         with np.errstate(invalid="ignore", divide="ignore"):
             a = (l[..., i] ** 2 - l[..., j] ** 2 + dist**2) / (2.0 * dist)
             h = np.sqrt(np.maximum(l[..., i] ** 2 - a**2, 0.0))  # 0 where the circles miss: their nearest approach
-            unit = d / dist[..., None]
-        base = centres[:, :, i] + a[..., None] * unit
-        normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
-        branches += [base + h[..., None] * normal, base - h[..., None] * normal]
-    points = np.stack(branches, axis=2)  # (R, F, B, 2): B = 12 branches
-    distances = np.linalg.norm(centres[:, :, None] - points[:, :, :, None], axis=-1)  # (R, F, B, 4)
-    cost = np.sum((distances - l[:, :, None]) ** 2, axis=-1)
+            ux, uy = dx / dist, dy / dist
+        own = (np.hypot(a, h) - l[..., i]) ** 2 + (np.hypot(dist - a, h) - l[..., j]) ** 2  # the pair's own cables
+        base_x, base_y = cx[..., i] + a * ux, cy[..., i] + a * uy
+        for x, y in ((base_x - h * uy, base_y + h * ux), (base_x + h * uy, base_y - h * ux)):
+            cost = own.copy()
+            for k in set(range(4)) - {i, j}:
+                cost += (np.hypot(cx[..., k] - x, cy[..., k] - y) - l[..., k]) ** 2
+            px.append(x)
+            py.append(y)
+            costs.append(cost)
+    points = np.stack([np.stack(px, axis=-1), np.stack(py, axis=-1)])  # (2, R, F, B): B = 12 branches
+    cost = np.stack(costs, axis=-1)
     cost = np.where(np.isfinite(cost), cost, np.inf)
     edge = np.full_like(cost[:, :1], np.inf)
     before, after = np.concatenate([edge, cost[:, :-1]], axis=1), np.concatenate([cost[:, 1:], edge], axis=1)
-    minima = np.where((cost <= before) & (cost <= after) & np.isfinite(cost), cost, np.inf).reshape(len(lengths), -1)
-    order = np.argsort(minima, axis=1, kind="stable")[:, :GLOBAL_STARTS]
-    lo, hi = robot.pose_bounds(configs)
-    starts = []
-    for k in range(len(lengths)):
-        chosen = order[k][np.isfinite(minima[k, order[k]])]
-        f, b = np.divmod(chosen, points.shape[2])
-        starts.append(np.clip(np.column_stack([points[k, f, b], phi[f]]), lo[k], hi[k]))
-    return starts
+    minima = np.where((cost <= before) & (cost <= after) & np.isfinite(cost), cost, np.inf)
+    return points, minima.reshape(len(lengths), -1)
+
+
+def _widened(envelope: tuple[np.ndarray, np.ndarray], noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
+    """The training envelope grown by TRAINED_MARGIN_SIGMA of each input's noise: lengths, anchor
+    positions, inclinations."""
+    sigma = np.array([noise.length_m] * 4 + [noise.anchor_m] * 4 + [noise.inclination_rad] * 2)
+    return envelope[0] - TRAINED_MARGIN_SIGMA * sigma, envelope[1] + TRAINED_MARGIN_SIGMA * sigma
 
 
 def _distinct(pose, covariance, other, other_covariance) -> bool:

@@ -109,8 +109,22 @@ def _train(robot, hidden, activation, samples, steps, batch, lr, seed) -> dict[s
     return state | {k: torch.tensor(v, dtype=torch.float32) for k, v in stats.items()}
 
 
-def write_artifact(folder: Path, state: dict[str, torch.Tensor], activation: str, robot: Robot) -> Path:
-    """model.safetensors, model.pth and card.json in `folder` (created), as the contract says."""
+def nominal_envelope(robot: Robot, samples: int = 40_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The range per input (low, high) of `train`'s samples: the nominal configuration, and the
+    lengths its workspace gives."""
+    q, _ = nominal_samples(robot, samples, seed)
+    return q.min(axis=0), q.max(axis=0)
+
+
+def write_artifact(
+    folder: Path,
+    state: dict[str, torch.Tensor],
+    activation: str,
+    robot: Robot,
+    envelope: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Path:
+    """model.safetensors, model.pth and card.json in `folder` (created), as the contract says;
+    the card records the training `envelope` (low, high per input) where one is given."""
     folder.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().float().contiguous() for k, v in state.items()}
     save_file(state, folder / "model.safetensors")
@@ -136,6 +150,8 @@ def write_artifact(folder: Path, state: dict[str, torch.Tensor], activation: str
         "metrics": {},
         "files": hashes,
     }
+    if envelope is not None:
+        card["envelope"] = {"low": envelope[0].tolist(), "high": envelope[1].tolist()}
     (folder / "card.json").write_text(json.dumps(card, indent=2))
     return folder
 

@@ -87,6 +87,7 @@ def train(
         "dataset": {"id": data.dataset, "recipe": data.store.manifest(data.dataset)["recipe"]["name"]},
         "config": config.to_dict(),
         "metrics": {},
+        "envelope": {"low": data.train.q.min(axis=0).tolist(), "high": data.train.q.max(axis=0).tolist()},
         "training": {
             "epochs": trainer.current_epoch,
             "max_epochs": config.trainer.max_epochs,

@@ -8,7 +8,7 @@ import torch
 
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
-from testkit.quick_model import train, write_artifact
+from testkit.quick_model import nominal_envelope, train, write_artifact
 
 
 @pytest.fixture(scope="session")
@@ -24,8 +24,8 @@ def trained_state(robot) -> dict[str, torch.Tensor]:
 
 @pytest.fixture(scope="session")
 def artifact(trained_state, robot, tmp_path_factory):
-    """The trained network as a model artifact folder."""
-    return write_artifact(tmp_path_factory.mktemp("artifact") / "model", trained_state, "tanh", robot)
+    """The trained network as a model artifact folder, its card recording the nominal training envelope."""
+    return write_artifact(tmp_path_factory.mktemp("artifact") / "model", trained_state, "tanh", robot, nominal_envelope(robot))
 
 
 @pytest.fixture(scope="session")

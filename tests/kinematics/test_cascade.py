@@ -192,6 +192,7 @@ class FarGuesses:
 
     def __init__(self, robot: Robot, q: np.ndarray, guesses: np.ndarray) -> None:
         self.robot_hash, self.version, self.card = robot.content_hash, "far", {}
+        self.envelope = None  # no training range: every sample is judged on its solve alone
         self.by_row = {row.tobytes(): guess for row, guess in zip(q, guesses)}
 
     def predict(self, q: np.ndarray) -> np.ndarray:

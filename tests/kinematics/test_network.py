@@ -129,6 +129,9 @@ def test_card_properties(network, robot):
     assert network.robot_hash == robot.content_hash
     assert network.hidden == (64, 64) and network.activation == "tanh"
     assert network.version in repr(network)
+    low, high = network.envelope
+    assert low.tolist() == card["envelope"]["low"] and high.tolist() == card["envelope"]["high"]
+    assert np.all(low[4:] == robot.nominal_configuration()) and np.all(high[4:] == low[4:]), "trained at the nominal configuration"
 
 
 def test_loading_and_predicting_import_neither_torch_nor_scipy(artifact):
@@ -319,6 +322,10 @@ CARDS = {
     "weights not listed": (_delete("files", "model.safetensors"), "does not list model.safetensors"),
     "file outside the folder": (_set("0" * 64, "files", "../card.json"), "is not a file name in the artifact folder"),
     "listed file missing": (_set("0" * 64, "files", "extra.bin"), "extra.bin: listed in card.json but cannot be read"),
+    "envelope of nine inputs": (_set([0.0] * 9, "envelope", "low"), "envelope.low must be 10 finite numbers"),
+    "envelope not a number": (_set([0.0] * 9 + ["x"], "envelope", "high"), "envelope.high must be 10 finite numbers"),
+    "envelope upside down": (_set([9.0] * 10, "envelope", "low"), "envelope.low is above envelope.high for input 'l1'"),
+    "envelope without a side": (_delete("envelope", "high"), "missing field 'envelope.high'"),
 }
 
 

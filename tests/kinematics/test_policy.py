@@ -72,6 +72,7 @@ class FixedGuesses:
 
     def __init__(self, robot: Robot, q: np.ndarray, guesses: np.ndarray) -> None:
         self.robot_hash, self.version, self.card = robot.content_hash, "fixed", {}
+        self.envelope = None  # no training range: every sample is judged on its solve alone
         self.by_row = {row.tobytes(): guess for row, guess in zip(q, guesses)}
 
     def predict(self, q: np.ndarray) -> np.ndarray:
@@ -279,6 +280,28 @@ def test_a_first_solve_that_settles_on_a_second_minimum_is_not_trusted(robot):
     batch, one = policy.solve_batch(lengths[None], config[None], guess[None]), policy.solve_one(lengths, config, guess)
     for verdict, pose in ((Verdict(int(batch.verdict[0])), batch.poses[0]), (one.verdict, one.pose)):
         assert verdict == Verdict.AMBIGUOUS, f"{verdict!r} at {pose.tolist()}, {np.abs(pose - truth).tolist()} from the truth"
+
+
+def test_a_sample_outside_the_training_envelope_always_gets_the_second_look(robot):
+    """Row 536 of 20,000 wide samples (seed 101, 10 um noise): the published-architecture network,
+    trained at the nominal configuration only, guesses next to a second pose that fits the lengths
+    (T 0.002), 76 mm and 46 deg from the truth, whose own least-squares pose fits too (T 0.06). The
+    first solve settles there: tiny T, well determined. Only the network's envelope (this sample's
+    anchors and inclinations are far outside it) says that guess is not to be trusted."""
+    lengths = np.array([1.114584929044486, 0.1340719862087599, 0.19639699937607222, 0.440864056401514])
+    config = np.array([0.0, 1.1602021335443915, 1.0850298885853527, 1.454512418006388, 0.5224188929193709, 0.9469627111135722])
+    guess = np.array([-0.8367150402126817, 0.5482176072335789, 0.8494806650790809])
+    truth = np.array([-0.6527999393726848, 0.6185940712381627, -0.9751465021537803])
+    noise = NoiseModel(1e-5, 1e-9, 1e-9)
+    trusting = RefinementPolicy(robot, noise).solve_one(lengths, config, guess)
+    assert trusting.verdict == Verdict.CONVERGED and np.abs(trusting.pose - truth).max() > 0.05, "the case is no longer hard"
+    nominal = robot.nominal_configuration()
+    trained_at_nominal = (np.concatenate([[0.0] * 4, nominal]), np.concatenate([[2.0] * 4, nominal]))
+    policy = RefinementPolicy(robot, noise, envelope=trained_at_nominal)
+    batch, one = policy.solve_batch(lengths[None], config[None], guess[None]), policy.solve_one(lengths, config, guess)
+    for verdict in (Verdict(int(batch.verdict[0])), one.verdict):
+        assert verdict == Verdict.AMBIGUOUS, verdict
+    assert batch.stage[0] == GLOBAL and one.stage == GLOBAL
 
 
 def test_bad_input_gets_no_pose_on_every_path(robot, network):
