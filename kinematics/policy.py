@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -302,7 +303,8 @@ class RefinementPolicy:
         if self._trained is None:
             return True
         low, high = self._trained_lists
-        return all(a <= v <= b for a, v, b in zip(low, lengths.tolist() + q, high))
+        values = lengths.tolist() + q
+        return all(map(operator.le, low, values)) and all(map(operator.le, values, high))
 
     @property
     def threshold(self) -> float | None:

@@ -222,14 +222,13 @@ def test_every_path_gives_the_same_verdict_and_pose(robot, network):
 
 
 def test_verdicts_under_noise_are_honest(robot, network):
-    """1500 wide samples with 0.1 mm length noise, the noise model told so. Measured (seed 11):
-    1497 CONVERGED (99.8%), 2 AMBIGUOUS, both confirmed, 1 NOT_CONVERGED (row 991: LM crawls to
-    the least-squares pose, T 3.9, in 218 iterations, past max_iter); but 2 CONVERGED poses have
-    d^2 > 30 against the truth (rows 516: 30 cm and 58 deg off, d^2 1.8e7; 607: 5.5 mm off, d^2
-    4.4e3): the first solve settled on a second minimum that fits the noisy lengths (T 2.3 and
-    0.14, below TINY_STATISTIC, well determined), so the global search never looked for the true
-    one, whose least-squares pose also passes (T 0.018 and 1.65): those samples are AMBIGUOUS.
-    On 6000 other samples (seed 101) 1 such pose; the issue's goal is 1e-4."""
+    """1500 wide samples with 0.1 mm length noise, the noise model told so: at least 99% CONVERGED,
+    every AMBIGUOUS one confirmed (the truth's own least-squares pose passes the test and the global
+    search finds a second one), and no CONVERGED pose farther from the truth than its covariance
+    allows. The samples lie outside the network's training envelope (it was trained at the nominal
+    configuration), so each gets the second look: before that, 2 of these 1500 first solves settled
+    on a second minimum 30 cm / 58 deg and 5.5 mm off with a tiny T. Measured with the envelope on
+    20,000 samples of another seed: d^2 > 30 on none at 100 um and none at 10 um (the goal is 1e-4)."""
     sigma = 1e-4
     q, truth = noisy_q(robot, 1500, seed=11, sigma_m=sigma)
     noise = NoiseModel(sigma, 1e-9, 1e-9)
@@ -251,7 +250,7 @@ def test_verdicts_under_noise_are_honest(robot, network):
         f"{result.counts()}; d^2 > 30 on rows {far.tolist()} ({len(far) / ok.sum():.1e}), d^2 {np.round(d2[d2 > 30.0]).tolist()}"
     )
     # chi-square(3) exceeds 30 with p = 1.4e-6: every such pose is a wrong minimum, not noise.
-    assert len(far) <= 1e-3 * ok.sum(), f"CONVERGED poses far from the truth: rows {far.tolist()}, d^2 {d2[d2 > 30.0].tolist()}"
+    assert not len(far), f"CONVERGED poses far from the truth: rows {far.tolist()}, d^2 {d2[d2 > 30.0].tolist()}"
 
 
 def accepted_poses(policy: RefinementPolicy, lengths: np.ndarray, config: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
