@@ -23,7 +23,7 @@ from kinematics.network import PoseNetwork
 from kinematics.paper import PAPER_ROBOT
 from kinematics.robot import Robot
 from kinematics.workspace import random_poses
-from testkit.quick_model import nominal_samples, train, write_artifact
+from testkit.quick_model import nominal_envelope, nominal_samples, train, write_artifact
 
 PUBLISHED = (64, 128, 256, 512)
 
@@ -177,12 +177,39 @@ def bench_fallback(estimator: CascadeEstimator, n: int = 300) -> list[Row]:
     ]
 
 
+def bench_outside_envelope(estimator: CascadeEstimator, n: int = 2000) -> list[Row]:
+    """What the second look costs where the network was not trained: wide-envelope samples, every
+    one outside the nominal training envelope, so each gets the global search, in one batch.
+    Baseline: scipy's LM from the network's guess, per sample (timed on every tenth)."""
+    robot = estimator.robot
+    q, poses = wide_envelope(robot, n, seed=12)
+    result = estimator.estimate(q)
+    seconds = best_of(lambda: estimator.estimate(q), repeats=2)
+    right = result.converged & np.all(np.abs(result.poses - poses) < 1e-6, axis=1)
+    guesses = estimator.network.predict(q)
+    rows = range(0, n, 10)
+    start = time.perf_counter()
+    fits = [scipy_refine(robot, q[i, :4], q[i, 4:], guesses[i]) for i in rows]
+    base = len(rows) / (time.perf_counter() - start)
+    base_right = np.mean([np.abs(x - poses[i]).max() < 1e-6 for x, i in zip(fits, rows)])
+    return [
+        Row(
+            f"cascade, batch of {n} samples outside the training envelope (each gets the global search)",
+            f"{n / seconds:,.0f} samples/s; {right.mean():.2%} right pose, {result.counts()['ambiguous']} AMBIGUOUS",
+            f"scipy LM from the network's guess: {base:,.0f} samples/s, {base_right:.1%} right pose",
+            (n / seconds) / base,
+            "(reported)",
+            True,
+        )
+    ]
+
+
 def run() -> list[Row]:
     torch.set_num_threads(1)
     robot = Robot.from_yaml(PAPER_ROBOT)
     state = train(robot, hidden=PUBLISHED, activation="sigmoid", steps=8000, batch=512, lr=1e-2)
     with tempfile.TemporaryDirectory() as folder:
-        artifact = write_artifact(Path(folder) / "model", state, "sigmoid", robot)
+        artifact = write_artifact(Path(folder) / "model", state, "sigmoid", robot, nominal_envelope(robot))
         estimators = {
             name: CascadeEstimator(robot, PoseNetwork(artifact, dtype=dtype))
             for name, dtype in (("float32, default", np.float32), ("float64 opt-in", np.float64))
@@ -193,4 +220,5 @@ def run() -> list[Row]:
         *bench_one_sample(estimators, model, q[:5000], poses[:5000]),
         *bench_batch(estimators, model, q, poses),
         *bench_fallback(next(iter(estimators.values()))),
+        *bench_outside_envelope(next(iter(estimators.values()))),
     ]
