@@ -300,7 +300,7 @@ class RefinementPolicy:
 
     def _within_training(self, lengths: np.ndarray, q: list[float]) -> bool:
         """Whether one sample's inputs lie within the network's training envelope (always so without one)."""
-        if self._trained is None:
+        if self._trained_lists is None:
             return True
         low, high = self._trained_lists
         values = lengths.tolist() + q
