@@ -58,6 +58,11 @@ class NoiseModel:
         """The largest T accepted: the chi-square(1) quantile at 1 - false_alarm."""
         return NormalDist().inv_cdf(1.0 - self.false_alarm / 2.0) ** 2
 
+    def input_std(self) -> np.ndarray:
+        """One standard deviation of each estimator input (10,), in the order of `kinematics.names.INPUTS`:
+        four lengths, four anchor positions (m), two inclinations (rad)."""
+        return np.array([self.length_m] * 4 + [self.anchor_m] * 4 + [self.inclination_rad] * 2)
+
     def with_changes(self, **changes: float | None) -> NoiseModel:
         """A copy with the given fields replaced (command-line overrides); None keeps a field."""
         values = {k: getattr(self, k) for k in ("length_m", "anchor_m", "inclination_rad", "timing_s", "false_alarm")}

@@ -547,7 +547,7 @@ def _branch_minima(robot: Robot, lengths: np.ndarray, configs: np.ndarray, phi: 
 def _widened(envelope: tuple[np.ndarray, np.ndarray], noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
     """The training envelope grown by TRAINED_MARGIN_SIGMA of each input's noise: lengths, anchor
     positions, inclinations."""
-    sigma = np.array([noise.length_m] * 4 + [noise.anchor_m] * 4 + [noise.inclination_rad] * 2)
+    sigma = noise.input_std()
     return envelope[0] - TRAINED_MARGIN_SIGMA * sigma, envelope[1] + TRAINED_MARGIN_SIGMA * sigma
 
 

@@ -391,6 +391,50 @@ def evaluate(version, dataset, split, paper_txt, as_json, robot_path, store_dir,
 
 @main.command()
 @click.option(
+    "--logs",
+    "logs_folder",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Folder of field logs (*.mcap, searched recursively).",
+)
+@click.option("--model", "version", default="champion", show_default=True, help="Version, unique prefix or alias.")
+@click.option("--benchmark", help="Dataset version to compare with [default: the model's own dataset].")
+@click.option("--split", type=click.Choice(SPLITS), default="test", show_default=True, help="The benchmark's split.")
+@click.option("--figure", type=click.Path(dir_okay=False, path_type=Path), help="Write the figure (PNG) here.")
+@robot_option
+@store_option
+@registry_option
+@json_option
+@reported
+def drift(logs_folder, version, benchmark, split, figure, robot_path, store_dir, registry_dir, as_json) -> None:
+    """How the samples of the logs in LOGS sit against the model's training data: the share outside each input's
+    training range and far from every training sample, the network's error and the refinement's wide or global
+    retries against the benchmark, per bridge and cables, and a verdict in words. A log of another robot is refused;
+    one without a reference pose is skipped with a warning."""
+    from training.drift import drift_figure, drift_markdown, drift_report, read_logs, training_envelope
+
+    network = PoseNetwork(WritableRegistry(registry_dir).resolve(version))
+    robot, store = Robot.from_yaml(robot_path), Store(store_dir)
+    CascadeEstimator(robot, network)  # a model of another robot is refused before any log is read
+    logs, skipped = read_logs(logs_folder, robot)
+    for path, reason in skipped.items():
+        click.echo(f"warning: skipped {path}: {reason}", err=True)
+    envelope = training_envelope(store, network, robot)
+    reference = split_for_robot(store, benchmark or envelope.dataset, split, network.robot_hash)
+    report = drift_report(network, robot, envelope, logs, reference) | {
+        "benchmark_dataset": {"dataset": benchmark or envelope.dataset, "split": split},
+        "skipped_logs": skipped,
+    }
+    if figure:
+        report["figure"] = str(drift_figure(figure, report))
+    if as_json:
+        print_json(report)
+        return
+    click.echo("\n".join(drift_markdown(report, report.get("figure"))))
+
+
+@main.command()
+@click.option(
     "--config",
     "config_path",
     type=ConfigFile("retrain"),

@@ -9,6 +9,7 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.compute as pc
 
 from cablesquad.atomic import write_file
@@ -16,8 +17,8 @@ from cablesquad.errors import UserError
 from cablesquad.jsonfile import from_json, to_json
 from cablesquad.paths import logs_dir
 from kinematics import yamlconfig as cfg
-from kinematics.accuracy import evaluate_estimator
-from kinematics.cascade import CascadeEstimator
+from kinematics.accuracy import evaluation_report
+from kinematics.cascade import CascadeEstimator, CascadeResult
 from kinematics.network import PoseNetwork
 from kinematics.robot import Robot
 from kinematics.yamlconfig import load_yaml
@@ -27,12 +28,15 @@ from pipeline.sources import found_log_samples, readable_sha256
 from pipeline.store import BuildOptions, Store
 from pipeline.table import file_sha256
 from training.config import load_train_config
+from training.drift import LogSamples, drift_figure, drift_markdown, drift_report, joined, log_samples, training_envelope
 from training.fit import export, train
 from training.history import Move
+from training.paired import paired_gates
 from training.registry import WritableRegistry
 from training.stopping import stopped_summary
 
 REPORTS = "reports"
+HELD_OUT = "held-out field"  # field samples in the new dataset's validation and test splits that neither model trained on
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,7 +53,9 @@ class RetrainConfig:
     benchmark_recipe: Path = cfg.config_file("dataset", key="benchmark.recipe")
     benchmark_split: str = cfg.choice("validation", "test", key="benchmark.split")
     r2_tolerance: float = cfg.number(minimum=0.0, below=1.0, key="gates.r2_tolerance")
-    field_residual_tol_mm: float = cfg.number(positive=True)
+    error_margin_mm: float = cfg.number(minimum=0.0, key="gates.error_margin_mm")
+    convergence_margin: float = cfg.number(minimum=0.0, below=1.0, key="gates.convergence_margin")
+    field_residual_tol_mm: float | None = cfg.number(positive=True, default=None)  # expert override of the noise model's test
 
 
 def load_retrain_config(path: str | Path) -> RetrainConfig:
@@ -112,17 +118,25 @@ def retrain(
             load_train_config(config.train), robot, store_dir, dataset["id"], log_dir=log_dir, progress=progress, init_from=start
         )
         evaluation = {"benchmark": load_split(store, benchmark["id"], config.benchmark_split)}
-        if fresh:
-            evaluation["new logs"] = _new_log_samples(store, dataset["id"], fresh)
-        report: dict = {}
+        new_logs = _new_log_samples(store, dataset["id"], fresh)
+        if new_logs:
+            evaluation["new logs"] = joined(new_logs)
+        held_out = _held_out_field(store, dataset["id"], registry.resolve(champion)) if champion else None
+        if held_out is not None:
+            evaluation[HELD_OUT] = held_out
+        report: dict = {"drift": None}
+        estimates: dict[str, dict[str, CascadeResult]] = {}
 
         def write(folder: Path) -> str:
             version, metrics = export(trained, folder)
-            report.update(_judge(config, robot, folder, registry.resolve(champion) if champion else None, evaluation))
-            report.update({"challenger": version, "challenger_metrics": metrics})
+            judged, found = _judge(config, robot, folder, registry.resolve(champion) if champion else None, evaluation)
+            report.update(judged | {"challenger": version, "challenger_metrics": metrics})
+            estimates.update(found)
             return version
 
         registry.add(write)
+        if new_logs and champion:
+            report["drift"] = _drift(robot, store, registry.resolve(champion), new_logs, evaluation["benchmark"], estimates)
         report.update(
             {
                 "run": config.name,
@@ -196,30 +210,57 @@ def _champion_inputs(registry: WritableRegistry, store: Store, champion: str | N
     return {entry["sha256"] for entry in store.manifest(dataset)["inputs"] if entry.get("kind") == "log"}
 
 
-def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> Arrays:
-    """Every sample of the new logs in the new dataset (all splits: each log sits in one)."""
-    groups = [f"log-{file_sha256(p)[:16]}" for p in fresh]
+def _new_log_samples(store: Store, dataset: str, fresh: list[Path]) -> list[LogSamples]:
+    """Every sample of each new log in the new dataset (all splits: each log sits in one), with where it was recorded;
+    a log none of whose samples made it into the dataset is left out."""
     table = store.table(dataset)
-    return table_arrays(
-        table.filter(pc.is_in(table.column("group"), value_set=pc.cast(groups, "string"))), "the samples of the new logs"
-    )
+    found = [(p, table.filter(pc.equal(table.column("group"), f"log-{file_sha256(p)[:16]}"))) for p in fresh]
+    return [log_samples(p, table_arrays(rows, f"the samples of {p}")) for p, rows in found if rows.num_rows]
 
 
-def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path | None, evaluation: dict[str, Arrays]) -> dict:
-    """Metrics of both models on the benchmark (exact lengths) and on the new logs (measured
-    lengths: refined poses are trusted down to the encoders' noise), and the gates."""
-    tolerance = {"benchmark": None, "new logs": config.field_residual_tol_mm * 1e-3}
-    results = {}
+def _held_out_field(store: Store, dataset: str, champion: Path) -> Arrays | None:
+    """The new dataset's field samples in validation and test from logs the champion's train split does not hold, so
+    that neither model trained on them; None when there are none, or the champion's dataset is not in the store."""
+    try:
+        seen = store.table(PoseNetwork(champion).card["dataset"]["id"], "train").column("group").unique()
+    except UserError:
+        return None
+    table = pa.concat_tables([store.table(dataset, split) for split in ("validation", "test")])
+    field = pc.equal(table.column("source"), "field")
+    held = table.filter(pc.and_(field, pc.invert(pc.is_in(table.column("group"), value_set=seen))))
+    return table_arrays(held, "the held-out field samples") if held.num_rows else None
+
+
+def _drift(
+    robot: Robot, store: Store, champion: Path, logs: list[LogSamples], benchmark: Arrays, estimates: dict[str, dict]
+) -> dict:
+    """How the new logs' samples sit against the champion's training data (training.drift), from the champion's
+    estimates the gates made, or why that cannot be measured (its dataset is not in the store)."""
+    network = PoseNetwork(champion)
+    try:
+        envelope = training_envelope(store, network, robot)
+    except UserError as exc:  # a champion trained on a dataset of another store: the run goes on without drift
+        return {"unavailable": str(exc)}
+    found = (estimates["new logs"]["champion"], estimates["benchmark"]["champion"])
+    return drift_report(network, robot, envelope, logs, benchmark, estimates=found)
+
+
+def _judge(
+    config: RetrainConfig, robot: Robot, challenger: Path, champion: Path | None, evaluation: dict[str, Arrays]
+) -> tuple[dict, dict[str, dict[str, CascadeResult]]]:
+    """Metrics of both models on the benchmark (exact lengths) and on the field samples (measured lengths: a refined
+    pose is trusted when it passes the robot file's noise model's test, or, with `field_residual_tol_mm`, below that
+    RMS residual), and the gates; and the estimates, by set and model."""
+    results: dict[str, dict] = {}
+    estimates: dict[str, dict] = {}
     for name, samples in evaluation.items():
-        models = {"challenger": challenger, "champion": champion}
-        results[name] = {
-            label: evaluate_estimator(
-                CascadeEstimator(robot, PoseNetwork(folder), residual_tol=tolerance[name]), samples.q, samples.poses
-            )
-            if folder
-            else None
-            for label, folder in models.items()
-        }
+        tolerance = None if name == "benchmark" or config.field_residual_tol_mm is None else config.field_residual_tol_mm * 1e-3
+        results[name], estimates[name] = {"challenger": None, "champion": None}, {}
+        for label, folder in {"challenger": challenger, "champion": champion}.items():
+            if folder is not None:
+                found = CascadeEstimator(robot, PoseNetwork(folder), residual_tol=tolerance).estimate(samples.q)
+                results[name][label] = evaluation_report(samples.poses, found.guesses, found)
+                estimates[name][label] = found
     bench = results["benchmark"]
     nonfinite = sum(r["challenger"]["nonfinite_predictions"] for r in results.values())
     gates = {
@@ -234,7 +275,13 @@ def _judge(config: RetrainConfig, robot: Robot, challenger: Path, champion: Path
         floor = None if theirs is None else theirs - config.r2_tolerance
         passed = ours is not None and (floor is None or ours >= floor)
         gates["r2_not_worse"] = {"passed": passed, "value": ours, "threshold": floor, "tolerance": config.r2_tolerance}
-    return {"evaluation": results, "gates": gates, "promoted": all(g["passed"] for g in gates.values())}
+        for name in (n for n in ("benchmark", HELD_OUT) if n in estimates):
+            pair = estimates[name]
+            margins = {"error_margin_mm": config.error_margin_mm, "convergence_margin": config.convergence_margin}
+            gates |= paired_gates(name, evaluation[name].poses, pair["challenger"], pair["champion"], **margins)
+    failed = next((name for name, g in gates.items() if not g["passed"]), None)
+    judged = {"evaluation": results, "gates": gates, "promoted": failed is None, "decided_by": failed or "every gate passed"}
+    return judged, estimates
 
 
 def _number(value: float | None, spec: str) -> str:
@@ -248,6 +295,9 @@ def _now() -> str:
 def _write_report(folder: Path, report: dict) -> tuple[Path, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"retrain-{report['created'].replace(':', '')}-{report['challenger']}"
+    if report["drift"] is not None and "verdict" in report["drift"]:
+        figure = drift_figure(stem.parent / f"{stem.name}-drift.png", report["drift"])
+        report["drift"]["figure"] = figure.name
     write_file(stem.with_suffix(".json"), to_json(report))
     write_file(stem.with_suffix(".md"), _markdown(report))
     return stem.with_suffix(".md"), stem.with_suffix(".json")
@@ -295,4 +345,15 @@ def _markdown(report: dict) -> str:
                 lines.append(f"| {name} | {model} | {m['samples']:,} | {r2} | {axes} | {m['cascade_convergence']:.2%} |")
     lines += ["", "| gate | passed | value |", "| --- | --- | --- |"]
     lines += [f"| {name} | {'yes' if g['passed'] else 'NO'} | {g['value']} |" for name, g in report["gates"].items()]
+    decided = report["decided_by"]
+    lines += [
+        "",
+        f"Decided by: {decided}" + ("." if decided not in report["gates"] else f" ({report['gates'][decided]['value']})."),
+    ]
+    if report["champion_before"] is not None and HELD_OUT not in report["evaluation"]:
+        lines += ["", "No held-out field samples: every field log of the new dataset is in its train split or the champion's."]
+    if report["drift"] is not None and "verdict" in report["drift"]:
+        lines += ["", *drift_markdown(report["drift"], report["drift"]["figure"])]
+    elif report["drift"] is not None:
+        lines += ["", "## Drift and coverage", "", f"Not measured: {report['drift']['unavailable']}."]
     return "\n".join(lines) + "\n"

@@ -10,6 +10,10 @@ start: scratch                  # scratch | fine-tune (from the champion's weigh
 benchmark:                      # frozen: the same recipe always builds the same dataset id
   recipe: ../dataset/paper.yaml
   split: test
-field_residual_tol_mm: 1.0      # on the new logs' measured lengths, a refined pose is trusted below this RMS residual
+# field_residual_tol_mm: 1.0    # expert override: on the new logs' lengths, trust a refined pose below this RMS residual;
+                                # default: the chi-square test against the robot file's noise model, as replay does
 gates:
   r2_tolerance: 0.0005          # challenger's benchmark R^2 may be at most this much below the champion's
+  # paired bootstrap (95%) on the benchmark and the held-out field samples, challenger - champion per sample:
+  error_margin_mm: 0.1          # the network-alone position error's upper bound may be at most this much worse
+  convergence_margin: 0.001     # the cascade convergence's lower bound may be at most this much worse

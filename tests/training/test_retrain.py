@@ -38,8 +38,8 @@ def job(tmp_path_factory):
         "recipe": write_recipe(folder, "mix", configurations__count=20, poses__per_configuration=100, **narrow).name,
         "train": write_train_config(folder, trainer__max_epochs=30).name,
         "benchmark": {"recipe": write_recipe(folder, "bench", seed=7, configurations__count=10, **narrow).name, "split": "test"},
-        "field_residual_tol_mm": 1.0,
-        "gates": {"r2_tolerance": 0.5},
+        "field_residual_tol_mm": 1.0,  # the simulated encoders' tick of noise is more than the robot file's noise model states
+        "gates": {"r2_tolerance": 0.5, "error_margin_mm": 100.0, "convergence_margin": 0.5},
     }
     (folder / "nightly.yaml").write_text(yaml.safe_dump(config))
     return folder
@@ -85,6 +85,7 @@ def test_retraining_lifecycle(job):
     report = json.loads(next((job / "models" / "reports").glob("*.json")).read_text())
     assert report["start"] == "scratch" and report["gates"]["cascade_convergence_100"]["passed"]
     assert "r2_not_worse" not in report["gates"]  # no champion to compare against yet
+    assert report["drift"] is None  # nor training data the new logs could drift from
     (move,) = read_history(job / "models").moves
     assert (move["version"], move["previous"], move["command"]) == (versions[0], None, "training retrain (config test)")
     assert move["gates"] == report["gates"]
@@ -103,8 +104,19 @@ def test_retraining_lifecycle(job):
     assert len(report["new_logs"]) == 1 and f"`{foreign}`: " in reports[-1].with_suffix(".md").read_text()
     assert report["start"] == "fine-tune" and report["champion_before"] == aliases["champion"]
     assert report["evaluation"]["benchmark"]["champion"]["samples"] == report["evaluation"]["benchmark"]["challenger"]["samples"]
-    assert set(report["gates"]) == {"no_nans", "cascade_convergence_100", "r2_not_worse"}
+    paired = {"network_error_ci_benchmark", "convergence_ci_benchmark"}  # and on held-out field samples where there are
+    assert {"no_nans", "cascade_convergence_100", "r2_not_worse"} | paired <= set(report["gates"])
+    ci = report["gates"]["network_error_ci_benchmark"]["ci"]
+    assert ci["low"] <= ci["mean"] <= ci["high"] and ci["samples"] == report["evaluation"]["benchmark"]["champion"]["samples"]
+    failed = [name for name, gate in report["gates"].items() if not gate["passed"]]
+    assert report["decided_by"] == (failed[0] if failed else "every gate passed") and report["promoted"] == (not failed)
+    assert f"\nDecided by: {report['decided_by']}" in reports[-1].with_suffix(".md").read_text()
     assert (reports[-1].with_suffix(".md")).read_text().startswith("# Retraining run test")
+    drift = report["drift"]  # the new log against the champion's training data, beside the gates
+    assert drift["model"] == aliases["champion"] and drift["samples"] == report["evaluation"]["new logs"]["champion"]["samples"]
+    assert list(drift["groups"]) == ["bridge and cables not recorded"] and drift["verdict"]
+    assert f"## Drift and coverage\n\n{drift['verdict']}\n" in reports[-1].with_suffix(".md").read_text()
+    assert (reports[-1].parent / drift["figure"]).stat().st_size > 0
     versions, after = _state(job)
     assert len(versions) == 2
     assert after["champion"] == (report["challenger"] if report["promoted"] else aliases["champion"])
