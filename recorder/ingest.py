@@ -321,6 +321,25 @@ class Ingest:
         )
         return TOPIC_DIAGNOSTICS, {"header": {"stamp": stamp(now_ns), "frame_id": "recorder"}, "status": statuses}, now_ns, now_ns
 
+    def health(self, now_ns: int) -> list[tuple[str, int, int, float, float]]:
+        """Per source (name, frames this second, lost, seconds since its last frame, clock offset in ms; NaN where not
+        known yet), as `diagnostics` (call this first: it starts a new second) and the status line count them: the live
+        view's per-source health."""
+        rows = []
+        for source_id, stats in self.stats.items():
+            silent_s = math.nan if stats.last_receive_ns is None else (now_ns - stats.last_receive_ns) / 1e9
+            offset_ms = stats.offset_ns() / 1e6
+            rows.append(
+                (
+                    SOURCES[source_id].name,
+                    stats.received_this_second,
+                    stats.lost,
+                    silent_s,
+                    offset_ms if math.isfinite(offset_ms) else math.nan,
+                )
+            )
+        return rows
+
     def summary(self) -> dict:
         """Counters per source and rejections, for the end-of-run metadata and the printout."""
         return {

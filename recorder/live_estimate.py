@@ -29,7 +29,7 @@ from kinematics.network import PoseNetwork
 from kinematics.registry import ModelRegistry
 from kinematics.robot import Robot
 from kinematics.suspect import Prior
-from recorder.live_process import Frames, framed
+from recorder.live_process import Frames, write_item
 from recorder.log_format import JOINT_NAMES, POSE_FRAME, TOPIC_ESTIMATED, TOPIC_ESTIMATOR_STATUS, pose_message, stamp
 from recorder.reader import LogStreams, alignment_spread, forward_in_time, synchronise
 
@@ -173,10 +173,10 @@ def serve(robot_yaml: Path, registry: Path, model: str, rate_hz: float) -> None:
     try:
         estimator = load_estimator(Robot.from_yaml(robot_yaml), registry, model)
     except UserError as exc:
-        _write(("refused", str(exc)))
+        write_item(("refused", str(exc)))
         return
     live = LiveEstimator(estimator, rate_hz)
-    _write(("ready", live.version))
+    write_item(("ready", live.version))
     closed = threading.Event()
 
     def read() -> None:
@@ -189,14 +189,9 @@ def serve(robot_yaml: Path, registry: Path, model: str, rate_hz: float) -> None:
     threading.Thread(target=read, daemon=True).start()
     while not closed.wait(live.period_s):
         if records := live.records(live.step()):
-            _write(records)
+            write_item(records)
     if records := live.records(live.step()):
-        _write(records)
-
-
-def _write(item: object) -> None:
-    sys.stdout.buffer.write(framed(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)))
-    sys.stdout.buffer.flush()
+        write_item(records)
 
 
 if __name__ == "__main__":

@@ -50,6 +50,62 @@ def framed(data: bytes) -> bytes:
     return LENGTH.pack(len(data)) + data
 
 
+def write_item(item: object) -> None:
+    """`item` to stdout as one frame, flushed: a helper process's answer to the recorder."""
+    sys.stdout.buffer.write(framed(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)))
+    sys.stdout.buffer.flush()
+
+
+def start_helper(module: str, *args: str) -> subprocess.Popen:
+    """`python -m module args` as a helper process (`_as_helper`), its stdin and stdout non-blocking pipes of
+    PIPE_BYTES."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", module, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=_as_helper
+    )
+    for pipe in (process.stdin, process.stdout):
+        fd = cast(IO[bytes], pipe).fileno()
+        with contextlib.suppress(OSError):  # a smaller pipe only means more waits in memory here
+            fcntl.fcntl(fd, F_SETPIPE_SZ, PIPE_BYTES)
+        os.set_blocking(fd, False)
+    return process
+
+
+def first_answer(process: subprocess.Popen, option: str, what: str, timeout_s: float) -> tuple[tuple[str, str], Frames]:
+    """A helper's first frame, ("ready" or "refused", a line), and the frames after it, waiting at most `timeout_s`; a UserError naming
+    `option` and `what` when it exits first or takes longer (it is then killed)."""
+    out = cast(IO[bytes], process.stdout)
+    deadline, frames, hello = time.monotonic() + timeout_s, Frames(), None
+    while hello is None and time.monotonic() < deadline:
+        if not select.select([out], [], [], max(0.0, deadline - time.monotonic()))[0]:
+            continue
+        data = os.read(out.fileno(), READ_BYTES)
+        if not data:
+            raise UserError(f"{option}: {what} exited with status {process.wait()} as it started")
+        hello = next(iter(frames.feed(data)), None)
+    if hello is None:
+        process.kill()
+        raise UserError(f"{option}: {what} did not start within {timeout_s:g} s")
+    return cast(tuple[str, str], pickle.loads(hello)), frames
+
+
+def drain(fd: int, sending: deque[memoryview]) -> int:
+    """Write the frames waiting in `sending` to `fd` as far as it takes them now; returns the bytes written
+    (BrokenPipeError when the reader is gone)."""
+    total = 0
+    while sending:
+        head = sending[0]
+        try:
+            written = os.write(fd, head)
+        except BlockingIOError:
+            return total
+        total += written
+        if written == len(head):
+            sending.popleft()
+        else:
+            sending[0] = head[written:]
+    return total
+
+
 class Frames:
     """Splits a byte stream back into the frames of `framed`."""
 
@@ -74,13 +130,8 @@ class LiveProcess:
 
     def __init__(self, robot_yaml: Path, registry: Path, model: str, rate_hz: float, warn: Callable[[str], None]) -> None:
         self.warn, self.version = warn, ""
-        argv = [sys.executable, "-m", "recorder.live_estimate", str(robot_yaml), str(registry), model, str(rate_hz)]
-        self.process = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=_as_helper)
+        self.process = start_helper("recorder.live_estimate", str(robot_yaml), str(registry), model, str(rate_hz))
         self._in, self._out = cast(IO[bytes], self.process.stdin), cast(IO[bytes], self.process.stdout)
-        for pipe in (self._in, self._out):
-            with contextlib.suppress(OSError):  # a smaller pipe only means more waits in memory here
-                fcntl.fcntl(pipe.fileno(), F_SETPIPE_SZ, PIPE_BYTES)
-            os.set_blocking(pipe.fileno(), False)
         self._batch: list[tuple[int, list[str], list[float]]] = []
         self._sending: deque[memoryview] = deque()
         self._held = 0
@@ -95,23 +146,11 @@ class LiveProcess:
         """Wait until the estimator has loaded its model (its first frame says which version), so that the first
         readings are estimated; a UserError with its reason when it refuses the model (none in the registry, one for
         another robot), exits, or takes longer than START_S."""
-        deadline, frames, hello = time.monotonic() + START_S, Frames(), None
-        while hello is None and time.monotonic() < deadline:
-            if not select.select([self._out], [], [], max(0.0, deadline - time.monotonic()))[0]:
-                continue
-            data = os.read(self._out.fileno(), READ_BYTES)
-            if not data:
-                raise UserError(f"--estimate: the live estimator exited with status {self.process.wait()} as it started")
-            hello = next(iter(frames.feed(data)), None)
-        if hello is None:
-            self.process.kill()
-            raise UserError(f"--estimate: the live estimator did not load within {START_S:g} s")
-        kind, text = pickle.loads(hello)
+        (kind, text), self._frames = first_answer(self.process, "--estimate", "the live estimator", START_S)
         if kind != "ready":
             self.process.wait()
             raise UserError(text)
         self.version = text
-        self._frames = frames  # what came after the first frame
 
     def observe(self, stamp_ns: int, names: list[str], positions: list[float]) -> None:
         """One JointState's readings as the receive loop writes them (its header stamp: the source clock aligned)."""
@@ -142,20 +181,12 @@ class LiveProcess:
         self._send()
 
     def _send(self) -> None:
-        while self._sending and not self.failed:
-            head = self._sending[0]
-            try:
-                written = os.write(self._in.fileno(), head)
-            except BlockingIOError:
-                return
-            except BrokenPipeError:
-                self._failed()
-                return
-            self._held -= written
-            if written == len(head):
-                self._sending.popleft()
-            else:
-                self._sending[0] = head[written:]
+        if self.failed:
+            return
+        try:
+            self._held -= drain(self._in.fileno(), self._sending)
+        except BrokenPipeError:
+            self._failed()
 
     def _read(self) -> None:
         """Collect what the estimator has written, without waiting."""

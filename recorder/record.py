@@ -20,6 +20,7 @@ from recorder.ingest import Ingest, event
 from recorder.live_process import LiveProcess
 from recorder.log_format import TOPIC_JOINTS
 from recorder.mcap_log import LogSeries, run_metadata
+from recorder.view_feed import ViewFeed
 from recorder.wire import Frame, Reason, Rejection, StreamDecoder
 
 FLUSH_PERIOD_S = 1.0
@@ -110,13 +111,21 @@ class LogWriteFailed(CablesquadError):
 class Recorder:
     """The receive loop: one thread, non-blocking sockets, a flush, a diagnostics record and a check of
     free space (`guard`) every second; with `live`, the configuration readings go to the live estimator's
-    process and its estimates into the log. Stops on SIGINT/SIGTERM, after `duration_s`, when `stop()` says so,
-    when free space falls below the guard's threshold, or when a write fails; `stopped` says which."""
+    process and its estimates into the log; with `view`, the live view's process gets the readings (without `live`),
+    the estimates and each second's per-source health. Stops on SIGINT/SIGTERM, after `duration_s`, when `stop()`
+    says so, when free space falls below the guard's threshold, or when a write fails; `stopped` says which."""
 
     def __init__(
-        self, listen: Listen, ingest: Ingest, series: LogSeries, guard: DiskGuard | None = None, live: LiveProcess | None = None
+        self,
+        listen: Listen,
+        ingest: Ingest,
+        series: LogSeries,
+        guard: DiskGuard | None = None,
+        live: LiveProcess | None = None,
+        view: ViewFeed | None = None,
     ) -> None:
-        self.ingest, self.series, self.guard, self.live = ingest, series, guard, live
+        self.ingest, self.series, self.guard, self.live, self.view = ingest, series, guard, live, view
+        self._observe = live.observe if live is not None else view.observe if view is not None else None  # the readings
         self.clock = SteadyClock()
         self.listen = listen
         self.selector = selectors.DefaultSelector()
@@ -195,13 +204,18 @@ class Recorder:
             if self.live is not None:
                 self._write_estimates()
             now = time.monotonic()
+            if self.view is not None:
+                self.view.exchange(now, self.clock.now_ns())
             if now >= next_sweep:
                 self._close_idle(now)
                 next_sweep = now + SWEEP_PERIOD_S
             if now >= next_flush:
                 if on_second:
                     on_second(self)
-                self._write(self.ingest.diagnostics(self.clock.now_ns()))
+                now_ns = self.clock.now_ns()
+                if self.view is not None:
+                    self.view.health(now_ns, self.ingest.health(now_ns))
+                self._write(self.ingest.diagnostics(now_ns))
                 self._flush()
                 self._check_disk(now)
                 next_flush += FLUSH_PERIOD_S
@@ -223,6 +237,8 @@ class Recorder:
             if not self.write_failed:
                 self._drain()
             last = self.live.stop(self.clock.now_ns()) if self.live is not None else []  # after the drain: no backlog
+            if self.view is not None:
+                self.view.estimated(last)
             if self.write_failed:
                 self._seal()
             else:
@@ -235,6 +251,8 @@ class Recorder:
             self._seal()
         finally:
             self._close_sockets()
+            if self.view is not None:  # the log first: the view may take a while to flush
+                self.view.stop(self.clock.now_ns())
 
     def _end(self) -> dict[str, str]:
         """The end-of-run metadata: end time, the counters and why the run stopped."""
@@ -260,13 +278,16 @@ class Recorder:
 
     def _write_estimates(self) -> None:
         """Every LiveProcess.BATCH_S: the readings batched so far to the estimator, the estimates it finished to the log."""
-        for record in cast(LiveProcess, self.live).exchange(time.monotonic(), self.clock.now_ns()):
+        records = cast(LiveProcess, self.live).exchange(time.monotonic(), self.clock.now_ns())
+        for record in records:
             self._write(record)
+        if self.view is not None and records:
+            self.view.estimated(records)
 
     def _write(self, record: tuple) -> None:
         topic, message, log_time, publish_time = record
-        if self.live is not None and topic == TOPIC_JOINTS:
-            self.live.observe(publish_time, message["name"], message["position"])
+        if self._observe is not None and topic == TOPIC_JOINTS:
+            self._observe(publish_time, message["name"], message["position"])
         try:
             self.series.writer(log_time).write(topic, message, log_time, publish_time)
         except OSError as exc:
