@@ -19,12 +19,21 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from recorder.cdr import ENCODERS
-from recorder.log_format import ATTACHMENT_ROBOT, METADATA_END, METADATA_RUN, SCHEMAS, TOPIC_SCHEMAS
+from recorder.log_format import (
+    ATTACHMENT_ROBOT,
+    METADATA_END,
+    METADATA_RUN,
+    SCHEMAS,
+    TOPIC_SCHEMAS,
+    TOPIC_TF_STATIC,
+    static_transforms,
+)
 
 
 class LogWriter:
-    """One MCAP file (ros2 profile, CDR messages). `flush()` closes the open chunk and fsyncs,
-    bounding what a crash or power loss can take to what arrived since."""
+    """One MCAP file (ros2 profile, CDR messages) with the channels `topics` names (topic: message type) and
+    their schemas; with /tf_static among them, the static transforms are its first message. `flush()` closes the
+    open chunk and fsyncs, bounding what a crash or power loss can take to what arrived since."""
 
     def __init__(
         self, path: Path, robot_yaml: bytes, run: dict[str, str], start_ns: int, topics: dict[str, str] = TOPIC_SCHEMAS
@@ -33,7 +42,12 @@ class LogWriter:
         self.file = open(path, "xb")  # noqa: SIM115 (the writer owns its file; close() closes it)
         self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self.mcap.start(profile="ros2", library=f"cablesquad recorder, mcap {mcap.__version__}")
-        schema_ids = {name: self.mcap.register_schema(name, SchemaEncoding.ROS2, text.encode()) for name, text in SCHEMAS.items()}
+        used = set(topics.values())
+        schema_ids = {
+            name: self.mcap.register_schema(name, SchemaEncoding.ROS2, text.encode())
+            for name, text in SCHEMAS.items()
+            if name in used
+        }
         self.channels = {
             topic: (self.mcap.register_channel(topic, MessageEncoding.CDR, schema_ids[schema]), ENCODERS[schema])
             for topic, schema in topics.items()
@@ -42,11 +56,17 @@ class LogWriter:
         self.mcap.add_metadata(METADATA_RUN, run)
         self.messages = 0
         self.flushed_bytes = 0
+        if TOPIC_TF_STATIC in topics:  # in every file, so each one places its frames alone
+            self.write(TOPIC_TF_STATIC, static_transforms(start_ns), start_ns, start_ns)
         self.flush()
 
     def write(self, topic: str, message: dict, log_time_ns: int, publish_time_ns: int) -> None:
         channel, encode = self.channels[topic]
-        self.mcap.add_message(channel, log_time_ns, encode(message), publish_time_ns, self.messages)
+        self.write_encoded(channel, encode(message), log_time_ns, publish_time_ns)
+
+    def write_encoded(self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """A message already in CDR (recorder/cdr.py `encode_columns`) on a channel of `channels`."""
+        self.mcap.add_message(channel, log_time_ns, data, publish_time_ns, self.messages)
         self.messages += 1
 
     def flush(self) -> None:

@@ -1,4 +1,4 @@
-"""What a replay leaves behind besides the Rerun recording: the estimated poses as MCAP (to
+"""What a replay leaves behind besides the Rerun recording: the estimated poses and the scene as MCAP (to
 overlay in Foxglove), a Parquet row per sample, and the summary a crew reads first."""
 
 from __future__ import annotations
@@ -14,18 +14,25 @@ from cablesquad.jsonfile import to_json
 from kinematics.accuracy import AXES, axis_errors, std_summary
 from kinematics.fk import Verdict
 from kinematics.names import INPUTS
+from kinematics.robot import Robot
+from recorder.cdr import encode_columns, layout
 from recorder.log_format import (
     ESTIMATE_TOPIC_SCHEMAS,
     POSE_FRAME,
     TOPIC_ESTIMATED,
     TOPIC_NETWORK,
     TOPIC_REFERENCE,
+    TOPIC_SCENE,
+    pose_floats,
     pose_message,
 )
 from recorder.mcap_log import LogWriter
+from replay.foxglove_scene import encoded, scene
 from replay.results import ReplayResult
 
 STAGES = ("first", "near", "wide", "global")  # kinematics.policy FIRST .. GLOBAL
+POSE_SCHEMA = "geometry_msgs/msg/PoseStamped"
+ROW_GROUP = 65_536  # samples per Parquet row group (about an hour at the tracker's 20 Hz)
 COVARIANCE_ENTRIES = tuple((a, b) for a, b in itertools.combinations_with_replacement(enumerate(("x", "y", "phi")), 2))
 
 
@@ -35,6 +42,7 @@ def summary(result: ReplayResult) -> dict:
     converged = result.verdict == Verdict.CONVERGED
     out: dict = {
         "name": result.name,
+        "solve": result.solve,
         "samples": len(result),
         "has_reference": result.reference is not None,
         "cascade_convergence": float(converged.mean()) if len(result) else 0.0,
@@ -81,41 +89,69 @@ def write_parquet(path: Path, result: ReplayResult) -> Path:
     """One row per sample: time, q, network and cascade poses, verdict, residual, iterations,
     solve time, start used, the acceptance test's T, the policy stage, the suspect cable (1-4,
     null where none was named), the pose covariance (`cov_xx` ... `cov_phiphi`, SI units; NaN
-    unless converged), and reference and baseline where present."""
-    columns: dict[str, np.ndarray | pa.Array] = {"time_ns": result.time_ns}
-    columns |= {name: result.q[:, k] for k, name in enumerate(INPUTS)}
+    unless converged), and reference and baseline where present. Built and written ROW_GROUP samples
+    at a time, so a long replay's table is never held whole."""
+    writer = None
+    try:
+        for first in range(0, max(len(result), 1), ROW_GROUP):
+            table = pa.table(_sample_columns(result, slice(first, first + ROW_GROUP)))
+            writer = writer or pq.ParquetWriter(path, table.schema, compression="zstd")
+            writer.write_table(table)
+    finally:
+        if writer is not None:
+            writer.close()
+    return path
+
+
+def _sample_columns(result: ReplayResult, rows: slice) -> dict[str, np.ndarray | pa.Array]:
+    """The Parquet columns of the samples `rows`."""
+    columns: dict[str, np.ndarray | pa.Array] = {"time_ns": result.time_ns[rows]}
+    columns |= {name: result.q[rows, k] for k, name in enumerate(INPUTS)}
     estimates = {"network": result.network, "cascade": result.cascade, "reference": result.reference, "baseline": result.baseline}
     for label, poses in estimates.items():
         if poses is not None:
-            columns |= {f"{label}_{axis}": poses[:, k] for k, axis in enumerate(AXES)}
+            columns |= {f"{label}_{axis}": poses[rows, k] for k, axis in enumerate(AXES)}
+    suspects = _suspects(result)[rows]
     columns |= {
-        "verdict": np.array([Verdict(v).name.lower() for v in result.verdict], dtype=object),
-        "residual_m": result.residual,
-        "iterations": result.iterations,
-        "solve_us": result.solve_seconds * 1e6,
-        "start": np.where(result.start == 1, "warm", "network").astype(object),
-        "statistic": result.statistic,
-        "stage": np.array([STAGES[s] for s in result.stage], dtype=object),
-        "suspect_cable": pa.array(_suspects(result), type=pa.int8(), mask=_suspects(result) == 0),
+        "verdict": pa.array([Verdict(v).name.lower() for v in result.verdict[rows]], type=pa.string()),
+        "residual_m": result.residual[rows],
+        "iterations": result.iterations[rows],
+        "solve_us": result.solve_seconds[rows] * 1e6,
+        "start": pa.array(np.where(result.start[rows] == 1, "warm", "network").astype(object), type=pa.string()),
+        "statistic": result.statistic[rows],
+        "stage": pa.array([STAGES[s] for s in result.stage[rows]], type=pa.string()),
+        "suspect_cable": pa.array(suspects, type=pa.int8(), mask=suspects == 0),
     }
-    columns |= {f"cov_{a}{b}": result.covariance[:, i, j] for (i, a), (j, b) in COVARIANCE_ENTRIES}
-    pq.write_table(pa.table(columns), path, compression="zstd")
-    return path
+    columns |= {f"cov_{a}{b}": result.covariance[rows, i, j] for (i, a), (j, b) in COVARIANCE_ENTRIES}
+    return columns
 
 
-def write_mcap(path: Path, result: ReplayResult, robot_yaml: bytes, run: dict[str, str]) -> Path:
+def write_mcap(path: Path, robot: Robot, result: ReplayResult, robot_yaml: bytes, run: dict[str, str]) -> Path:
     """The poses as PoseStamped, all in the one frame POSE_FRAME so Foxglove overlays them: the cascade's on
     /squad/estimated_pose only where it converged, the network's guess on /squad/network_pose, and the reference
-    copied over."""
+    copied over; /tf_static first, and per sample the scene on /squad/scene (replay/foxglove_scene.py). Each topic's
+    messages are encoded as columns (recorder/cdr.py `encode_columns`) and written sample by sample."""
     start = int(result.time_ns[0]) if len(result) else 0
     writer = LogWriter(path, robot_yaml, run, start, topics=ESTIMATE_TOPIC_SCHEMAS)
     converged = result.verdict == Verdict.CONVERGED
+    poses = {TOPIC_NETWORK: result.network, TOPIC_ESTIMATED: np.where(converged[:, None], result.cascade, np.nan)}
+    if result.reference is not None:
+        poses[TOPIC_REFERENCE] = result.reference
+    streams = [(writer.channels[topic][0], _pose_columns(result.time_ns, values)) for topic, values in poses.items()]
+    streams.append((writer.channels[TOPIC_SCENE][0], encoded(scene(robot, result))))
     for k, t in enumerate(result.time_ns.tolist()):
-        if np.all(np.isfinite(result.network[k])):
-            writer.write(TOPIC_NETWORK, pose_message(t, POSE_FRAME, *result.network[k].tolist()), t, t)
-        if converged[k]:
-            writer.write(TOPIC_ESTIMATED, pose_message(t, POSE_FRAME, *result.cascade[k].tolist()), t, t)
-        if result.reference is not None:
-            writer.write(TOPIC_REFERENCE, pose_message(t, POSE_FRAME, *result.reference[k].tolist()), t, t)
+        for channel, messages in streams:
+            if messages[k] is not None:
+                writer.write_encoded(channel, messages[k], t, t)
     writer.close({"samples": str(len(result)), "converged": str(int(converged.sum()))})
     return path
+
+
+def _pose_columns(times_ns: np.ndarray, poses: np.ndarray) -> list[bytes | None]:
+    """Per sample its pose as PoseStamped in POSE_FRAME, or None where the pose is not finite (none is written)."""
+    out: list[bytes | None] = [None] * len(times_ns)
+    known = np.flatnonzero(np.all(np.isfinite(poses), axis=1))
+    shape = layout(POSE_SCHEMA, pose_message(0, POSE_FRAME, 0.0, 0.0, 0.0))
+    for k, data in zip(known.tolist(), encode_columns(shape, times_ns[known, None], pose_floats(poses[known]))):
+        out[k] = data
+    return out

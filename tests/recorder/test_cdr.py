@@ -15,13 +15,40 @@ from mcap_ros2.decoder import DecoderFactory
 
 from recorder.batch import MessageBatch
 from recorder.cdr import ENCODERS
-from recorder.cdr_decode import FLOAT_BLOCKS, MAX_LAYOUTS, decode_columns, decoder_for, joint_state
+from recorder.cdr_decode import DECODERS, FLOAT_BLOCKS, MAX_LAYOUTS, decode_columns, decoder_for, joint_state
 from recorder.log_format import SCHEMAS
 
 text = st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=12)
 stamp = st.fixed_dictionaries({"sec": st.integers(-(2**31), 2**31 - 1), "nanosec": st.integers(0, 2**32 - 1)})
 header = st.fixed_dictionaries({"stamp": stamp, "frame_id": text})
 number = st.floats(allow_nan=False)
+single = st.floats(allow_nan=False, width=32)
+xyz = st.fixed_dictionaries({k: number for k in "xyz"})
+xyzw = st.fixed_dictionaries({k: number for k in "xyzw"})
+color = st.fixed_dictionaries({k: single for k in "rgba"})
+MARKER = st.fixed_dictionaries(
+    {
+        "header": header,
+        "ns": text,
+        "id": st.integers(-(2**31), 2**31 - 1),
+        "type": st.integers(0, 11),
+        "action": st.sampled_from([0, 2, 3]),
+        "pose": st.fixed_dictionaries({"position": xyz, "orientation": xyzw}),
+        "scale": xyz,
+        "color": color,
+        "lifetime": stamp,
+        "frame_locked": st.booleans(),
+        "points": st.lists(xyz, max_size=3),
+        "colors": st.lists(color, max_size=2),
+        "texture_resource": text,
+        "texture": st.fixed_dictionaries({"header": header, "format": text, "data": st.binary(max_size=9)}),
+        "uv_coordinates": st.lists(st.fixed_dictionaries({"u": single, "v": single}), max_size=2),
+        "text": text,
+        "mesh_resource": text,
+        "mesh_file": st.fixed_dictionaries({"filename": text, "data": st.binary(max_size=9)}),
+        "mesh_use_embedded_materials": st.booleans(),
+    }
+)
 MESSAGES = {
     "cablesquad_msgs/msg/RawFrame": st.fixed_dictionaries(
         {"receive_stamp": stamp, "transport": text, "sender": text, "reason": text, "data": st.binary(max_size=80)}
@@ -38,12 +65,7 @@ MESSAGES = {
     "geometry_msgs/msg/PoseStamped": st.fixed_dictionaries(
         {
             "header": header,
-            "pose": st.fixed_dictionaries(
-                {
-                    "position": st.fixed_dictionaries({k: number for k in "xyz"}),
-                    "orientation": st.fixed_dictionaries({k: number for k in "xyzw"}),
-                }
-            ),
+            "pose": st.fixed_dictionaries({"position": xyz, "orientation": xyzw}),
         }
     ),
     "diagnostic_msgs/msg/DiagnosticArray": st.fixed_dictionaries(
@@ -63,6 +85,21 @@ MESSAGES = {
             ),
         }
     ),
+    "tf2_msgs/msg/TFMessage": st.fixed_dictionaries(
+        {
+            "transforms": st.lists(
+                st.fixed_dictionaries(
+                    {
+                        "header": header,
+                        "child_frame_id": text,
+                        "transform": st.fixed_dictionaries({"translation": xyz, "rotation": xyzw}),
+                    }
+                ),
+                max_size=3,
+            )
+        }
+    ),
+    "visualization_msgs/msg/MarkerArray": st.fixed_dictionaries({"markers": st.lists(MARKER, max_size=3)}),
 }
 
 
@@ -96,7 +133,7 @@ def schema_of(name: str, text: str | None = None) -> Schema:
     return Schema(id=1, name=name, encoding="ros2msg", data=(SCHEMAS[name] if text is None else text).encode())
 
 
-@pytest.mark.parametrize("name", list(SCHEMAS))
+@pytest.mark.parametrize("name", list(DECODERS))
 def test_fixed_decoder_reads_what_mcap_ros2_support_reads(name):
     encode = serialize_dynamic(name, SCHEMAS[name])[name]
     reference = DecoderFactory().decoder_for("cdr", schema_of(name))
@@ -139,7 +176,7 @@ def test_columns_of_many_layouts_read_what_each_message_holds():
         }
         for k, name in enumerate(names)
     ]
-    batch = MessageBatch.joined([(1, encode(m)) for m in messages])
+    batch = MessageBatch.joined([(1, 0, encode(m)) for m in messages])
     block = FLOAT_BLOCKS["sensor_msgs/msg/JointState"]
     seen = {}
     for rows, template, stamps, values in decode_columns(batch.buffer, batch.starts, batch.lengths, block, joint_state):
