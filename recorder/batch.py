@@ -13,12 +13,13 @@ BATCH = 8192  # messages decoded together: enough to make numpy's per-call cost 
 
 @dataclass(frozen=True)
 class MessageBatch:
-    """Messages in file order: each one's channel id, and where its data lies in `buffer`."""
+    """Messages in file order: each one's channel id, log time, and where its data lies in `buffer`."""
 
     buffer: bytes
     channels: np.ndarray  # int64, one per message
     starts: np.ndarray  # int64 offsets into buffer
     lengths: np.ndarray  # int64 byte counts
+    log_times: np.ndarray  # int64 ns, the message records' log time
 
     def __len__(self) -> int:
         return len(self.channels)
@@ -29,12 +30,13 @@ class MessageBatch:
             yield channel, self.buffer[start : start + length]
 
     @classmethod
-    def joined(cls, messages: list[tuple[int, bytes]]) -> MessageBatch:
-        """A batch of (channel id, data) messages given one by one."""
-        lengths = np.array([len(data) for _, data in messages], dtype=np.int64)
+    def joined(cls, messages: list[tuple[int, int, bytes]]) -> MessageBatch:
+        """A batch of (channel id, log time, data) messages given one by one."""
+        lengths = np.array([len(data) for _, _, data in messages], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-        channels = np.array([channel for channel, _ in messages], dtype=np.int64)
-        return cls(b"".join(data for _, data in messages), channels, starts, lengths)
+        channels = np.array([channel for channel, _, _ in messages], dtype=np.int64)
+        log_times = np.array([t for _, t, _ in messages], dtype=np.int64)
+        return cls(b"".join(data for _, _, data in messages), channels, starts, lengths, log_times)
 
     @classmethod
     def merged(cls, batches: list[MessageBatch]) -> MessageBatch:
@@ -45,4 +47,5 @@ class MessageBatch:
             np.concatenate([b.channels for b in batches]),
             np.concatenate([b.starts + shift for b, shift in zip(batches, shifts.tolist())]),
             np.concatenate([b.lengths for b in batches]),
+            np.concatenate([b.log_times for b in batches]),
         )

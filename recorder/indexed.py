@@ -22,7 +22,7 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, ChunkIndex, Metadata, Schema
+from mcap.records import Attachment, Channel, ChunkIndex, Metadata, Schema, Statistics
 
 from recorder.batch import BATCH, MessageBatch
 from recorder.salvage import CHUNK_HEAD, MAGIC, RECORD_HEAD, UNREADABLE
@@ -30,6 +30,7 @@ from recorder.salvage import CHUNK_HEAD, MAGIC, RECORD_HEAD, UNREADABLE
 FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, summary CRC
 DATA_END = struct.Struct("<BQI")  # opcode, length, data section CRC
 MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel id, sequence, log time, publish time
+LOG_TIME_AT = 1 + 8 + 2 + 4  # a message record's log time, after its opcode, length, channel id and sequence
 INDEX_HEAD = struct.Struct("<BQHI")  # a message index record: opcode, length, channel id, entries length
 CRC_BLOCK = 1 << 20
 
@@ -44,9 +45,15 @@ class IndexedLog:
     metadata: list[Metadata]
     attachments: list[Attachment]
     chunk_indexes: list[ChunkIndex]
+    statistics: Statistics | None
 
     def damage(self) -> list[str]:
         return []
+
+    def holds(self, topic: str) -> bool:
+        """Whether any message of `topic` is in the log (its chunks' message indexes name its channel)."""
+        ids = {c.id for c in self.channels.values() if c.topic == topic}
+        return any(ids & index.message_index_offsets.keys() for index in self.chunk_indexes)
 
     def batches(self, channel_ids: set[int]) -> Iterator[MessageBatch]:
         """The messages of those channels in file order, as salvage gives them, the chunks' taken together
@@ -81,6 +88,7 @@ def open_indexed(path: Path) -> IndexedLog | None:
                 list(reader.iter_metadata()),
                 list(reader.iter_attachments()),
                 sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset),
+                summary.statistics,
             )
     except (OSError, *UNREADABLE):
         return None
@@ -127,8 +135,14 @@ def _chunk_messages(stream: BinaryIO, index: ChunkIndex, channel_ids: set[int]) 
     order = np.argsort(offsets, kind="stable")
     offsets, channels = offsets[order], channels[order]
     raw = np.frombuffer(records, dtype=np.uint8)
-    lengths = raw[offsets[:, None] + np.arange(1, 9)].copy().view("<u8").ravel().astype(np.int64)
-    return MessageBatch(records, channels, offsets + MESSAGE_HEAD, lengths - (MESSAGE_HEAD - RECORD_HEAD.size))
+    lengths = _fields(raw, offsets, 1)
+    log_times = _fields(raw, offsets, LOG_TIME_AT)
+    return MessageBatch(records, channels, offsets + MESSAGE_HEAD, lengths - (MESSAGE_HEAD - RECORD_HEAD.size), log_times)
+
+
+def _fields(raw: np.ndarray, offsets: np.ndarray, at: int) -> np.ndarray:
+    """The little-endian 8-byte field `at` bytes into each record starting at `offsets`, as int64."""
+    return raw[offsets[:, None] + np.arange(at, at + 8)].copy().view("<u8").ravel().astype(np.int64)
 
 
 def _decompressed(stream: BinaryIO, index: ChunkIndex) -> bytes:

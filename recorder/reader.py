@@ -10,7 +10,7 @@ from array import array
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from mcap.records import Attachment, Channel, Metadata, Schema
@@ -33,6 +33,9 @@ from recorder.log_format import (
 )
 from recorder.salvage import Salvage, salvage
 
+REFERENCE = "reference"  # the reference tracker's poses, beside the joint streams
+STREAMS = (*JOINT_NAMES, REFERENCE)
+T = TypeVar("T")
 BACKWARDS_TOLERANCE_NS = CLOCK_JUMP_NS  # a step back in time smaller than a clock jump is network reordering
 
 
@@ -62,34 +65,14 @@ class LogStreams:
 def read_log(path: str | Path) -> LogStreams:
     """Open a log; a damaged one is read as far as it is intact, with a DamagedLogWarning. Only the
     joint and reference topics are decoded, some thousands of messages at a time, into arrays."""
-    path = Path(path)
-    log = open_log_file(path)
-    damage = log.damage()
-    if isinstance(log, Salvage) and damage:
-        warnings.warn(f"{path}: {'; '.join(damage)}; {len(log.messages)} messages read", DamagedLogWarning, stacklevel=2)
-    run = next((m.metadata for m in log.metadata if m.name == METADATA_RUN), None)
-    if not run or "robot_config_hash" not in run:
-        raise UserError(
-            f"{path}: no run metadata naming its robot config (not a log written by `recorder record`, or damaged "
-            "before its metadata; docs/log-format.md)"
-        )
-    joints = {name: _Pieces() for name in JOINT_NAMES}
-    reference = _Pieces(width=3)
+    log, run, damage = open_recorded(Path(path))
+    read = stream_pieces()
     for batch in iter_columns(log, (TOPIC_JOINTS, TOPIC_REFERENCE)):
-        for topic, (rows, template, stamps, values) in batch:
-            if topic == TOPIC_REFERENCE:
-                reference.add(rows, stamps, np.column_stack([values[:, :2], 2.0 * np.arctan2(values[:, 5], values[:, 6])]))
-                continue
-            for k, name in enumerate(template.name[: values.shape[1]]):
-                if name in joints:
-                    joints[name].add(rows, stamps, values[:, k])
-        for pieces in [*joints.values(), reference]:
-            pieces.end_batch()
-    robot_yaml = next((a.data for a in log.attachments if a.name == ATTACHMENT_ROBOT), b"")
+        add_batch(batch, read)
     backwards: dict[str, tuple[int, float]] = {}
     streams: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for name in [*JOINT_NAMES, "reference"]:
-        pieces = joints.pop(name) if name in joints else reference
+    for name in STREAMS:
+        pieces = read.pop(name)
         t, values = pieces.arrays()
         del pieces  # a stream copied below is then held twice at most, not every stream
         keep, step = forward_in_time(t)
@@ -97,17 +80,57 @@ def read_log(path: str | Path) -> LogStreams:
             backwards[name] = (int((~keep).sum()), step)
             t, values = t[keep], values[keep]
         streams[name] = _sorted(t, values)
-    ref_times, ref_poses = streams.pop("reference")
+    ref_times, ref_poses = streams.pop(REFERENCE)
     return LogStreams(
-        path,
-        dict(run),
-        robot_yaml,
+        log.path,
+        run,
+        robot_yaml(log),
         streams,
         ref_times,
         ref_poses.reshape(-1, 3),
         bool(damage),
         backwards,
     )
+
+
+def stream_pieces() -> dict[str, _Pieces]:
+    """Where each stream's readings gather as batches decode: JOINT_NAMES, and REFERENCE (x, y, phi)."""
+    return {name: _Pieces() for name in JOINT_NAMES} | {REFERENCE: _Pieces(width=3)}
+
+
+def add_batch(batch: list[tuple[str, Columns]], pieces: dict[str, _Pieces]) -> None:
+    """One batch's joint and reference readings (from `iter_columns`) added to each stream's pieces, in log order."""
+    for topic, (rows, template, stamps, values) in batch:
+        if topic == TOPIC_REFERENCE:
+            pose = np.column_stack([values[:, :2], 2.0 * np.arctan2(values[:, 5], values[:, 6])])
+            pieces[REFERENCE].add(rows, stamps, pose)
+            continue
+        for k, name in enumerate(template.name[: values.shape[1]]):
+            if name in JOINT_NAMES:
+                pieces[name].add(rows, stamps, values[:, k])
+    for stream in pieces.values():
+        stream.end_batch()
+
+
+def open_recorded(path: Path) -> tuple[LogFile, dict[str, str], list[str]]:
+    """A log written by `recorder record`, its run metadata and its damage (also warned of, as a DamagedLogWarning);
+    refused by name when no run metadata names its robot config."""
+    log = open_log_file(path)
+    damage = log.damage()
+    if isinstance(log, Salvage) and damage:
+        warnings.warn(f"{path}: {'; '.join(damage)}; {len(log.messages)} messages read", DamagedLogWarning, stacklevel=3)
+    run = next((m.metadata for m in log.metadata if m.name == METADATA_RUN), None)
+    if not run or "robot_config_hash" not in run:
+        raise UserError(
+            f"{path}: no run metadata naming its robot config (not a log written by `recorder record`, or damaged "
+            "before its metadata; docs/log-format.md)"
+        )
+    return log, dict(run), damage
+
+
+def robot_yaml(log: LogFile) -> bytes:
+    """The robot file attached to the log (empty when there is none)."""
+    return next((a.data for a in log.attachments if a.name == ATTACHMENT_ROBOT), b"")
 
 
 class LogFile(Protocol):
@@ -129,6 +152,8 @@ class LogFile(Protocol):
     def attachments(self) -> list[Attachment]: ...
 
     def damage(self) -> list[str]: ...
+
+    def holds(self, topic: str) -> bool: ...
 
     def batches(self, channel_ids: set[int]) -> Iterator[MessageBatch]: ...
 
@@ -152,10 +177,15 @@ def forward_in_time(t_ns: np.ndarray, tolerance_ns: int = BACKWARDS_TOLERANCE_NS
 
 def read_log_noting_damage(path: str | Path) -> tuple[LogStreams, list[str]]:
     """`read_log`, with the damage warnings returned as messages for the caller to report."""
+    return noting_damage(read_log, Path(path))
+
+
+def noting_damage(read: Callable[[Path], T], path: Path) -> tuple[T, list[str]]:
+    """`read(path)` (a log opened), with the damage warnings returned as messages for the caller to report."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DamagedLogWarning)
-        streams = read_log(path)
-    return streams, [str(w.message) for w in caught if issubclass(w.category, DamagedLogWarning)]
+        opened = read(path)
+    return opened, [str(w.message) for w in caught if issubclass(w.category, DamagedLogWarning)]
 
 
 def raw_frames(path: str | Path) -> list[tuple[int, bytes]]:
@@ -253,6 +283,12 @@ class _Pieces:
         self.values.frombytes(np.ascontiguousarray(values[order], dtype=float).tobytes())
         self.batch = []
 
+    def take(self) -> tuple[np.ndarray, np.ndarray]:
+        """The readings of the batches ended since the last `take`, in log order, no longer held here."""
+        out = self.arrays()
+        self.stamps, self.values = array("q"), array("d")
+        return out
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """All stamps and values, in log order."""
         values = np.frombuffer(self.values, dtype=float)
@@ -285,22 +321,27 @@ def alignment_spread(streams: LogStreams, times_ns: np.ndarray, timing_s: float)
     out = np.full((len(times_ns), len(JOINT_NAMES)), np.nan)
     for k, name in enumerate(JOINT_NAMES):
         t, v = streams.joints[name]
-        if len(t) < 2:
-            continue
-        v = np.where(np.isfinite(v), v, np.nan)  # an infinite reading counts as missing, like NaN
-        seconds = (t - t[0]) * 1e-9
-        slope = np.diff(v) / np.maximum(np.diff(seconds), 1e-9)  # of each bracket
-        change = np.abs(np.diff(slope)) / np.maximum((seconds[2:] - seconds[:-2]) / 2, 1e-9)  # at each inner reading
-        curvature = np.concatenate([[0.0], change, [0.0]])  # per reading; none known at the ends
-        after = np.clip(np.searchsorted(t, times_ns, side="right"), 1, len(t) - 1)
-        before = after - 1
-        a = np.nan_to_num(np.fmax(curvature[before], curvature[after]), nan=0.0)  # a NaN reading: the other end's
-        query = (times_ns - t[0]) * 1e-9
-        tau0 = np.clip(query - seconds[before], 0.0, None)
-        tau1 = np.clip(seconds[after] - query, 0.0, None)
-        speed = np.abs(np.nan_to_num(slope[before], nan=0.0))
-        out[:, k] = np.hypot(a * tau0 * tau1 / 2.0, speed * timing_s)
+        if len(t) >= 2:
+            out[:, k] = stream_spread(t, v, times_ns, timing_s, int(t[0]))
     return out
+
+
+def stream_spread(t: np.ndarray, v: np.ndarray, times_ns: np.ndarray, timing_s: float, origin_ns: int) -> np.ndarray:
+    """`alignment_spread` of one stream (at least two readings, in time order) at `times_ns`, its times counted from
+    `origin_ns` (its first reading: a stretch of the stream given with its origin gives the whole stream's values)."""
+    v = np.where(np.isfinite(v), v, np.nan)  # an infinite reading counts as missing, like NaN
+    seconds = (t - origin_ns) * 1e-9
+    slope = np.diff(v) / np.maximum(np.diff(seconds), 1e-9)  # of each bracket
+    change = np.abs(np.diff(slope)) / np.maximum((seconds[2:] - seconds[:-2]) / 2, 1e-9)  # at each inner reading
+    curvature = np.concatenate([[0.0], change, [0.0]])  # per reading; none known at the ends
+    after = np.clip(np.searchsorted(t, times_ns, side="right"), 1, len(t) - 1)
+    before = after - 1
+    a = np.nan_to_num(np.fmax(curvature[before], curvature[after]), nan=0.0)  # a NaN reading: the other end's
+    query = (times_ns - origin_ns) * 1e-9
+    tau0 = np.clip(query - seconds[before], 0.0, None)
+    tau1 = np.clip(seconds[after] - query, 0.0, None)
+    speed = np.abs(np.nan_to_num(slope[before], nan=0.0))
+    return np.hypot(a * tau0 * tau1 / 2.0, speed * timing_s)
 
 
 def _sorted(t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -318,18 +359,23 @@ def synchronise(streams: LogStreams, times_ns: np.ndarray, max_gap_s: float = 0.
     times_ns = np.asarray(times_ns, dtype=np.int64)
     q = np.full((len(times_ns), len(JOINT_NAMES)), np.nan)
     valid = np.ones(len(times_ns), dtype=bool)
-    gap_ns = max_gap_s * 1e9
     for k, name in enumerate(JOINT_NAMES):
         t, v = streams.joints[name]
         if len(t) < 2:
             valid[:] = False
             continue
-        after = np.searchsorted(t, times_ns, side="right")
-        before = np.clip(after - 1, 0, len(t) - 1)
-        has_before = after > 0
-        exact = has_before & (t[before] == times_ns)
-        bracketed = has_before & (after < len(t)) & (t[np.minimum(after, len(t) - 1)] - t[before] <= gap_ns)
-        valid &= exact | bracketed
-        q[:, k] = np.interp(times_ns, t, v)
+        q[:, k], bracketed = interpolated(t, v, times_ns, max_gap_s)
+        valid &= bracketed
     q[~valid] = np.nan
     return q, valid
+
+
+def interpolated(t: np.ndarray, v: np.ndarray, times_ns: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """One stream (at least two readings, in time order) linearly interpolated at `times_ns`, and where that is
+    valid: a reading at the time, or readings on both sides at most `max_gap_s` apart."""
+    after = np.searchsorted(t, times_ns, side="right")
+    before = np.clip(after - 1, 0, len(t) - 1)
+    has_before = after > 0
+    exact = has_before & (t[before] == times_ns)
+    bracketed = has_before & (after < len(t)) & (t[np.minimum(after, len(t) - 1)] - t[before] <= max_gap_s * 1e9)
+    return np.interp(times_ns, t, v), exact | bracketed

@@ -77,9 +77,13 @@ class Salvage:
 
     def batches(self, channel_ids: set[int]) -> Iterator[MessageBatch]:
         """The messages read of those channels, in file order, BATCH at a time."""
-        wanted = [(m.channel_id, m.data) for m in self.messages if m.channel_id in channel_ids]
+        wanted = [(m.channel_id, m.log_time, m.data) for m in self.messages if m.channel_id in channel_ids]
         for first in range(0, len(wanted), BATCH):
             yield MessageBatch.joined(wanted[first : first + BATCH])
+
+    def holds(self, topic: str) -> bool:
+        """Whether any message of `topic` was read."""
+        return self.count(topic) > 0
 
     def count(self, topic: str) -> int:
         ids = {c.id for c in self.channels.values() if c.topic == topic}

@@ -26,12 +26,21 @@ def write_field_log(
 ) -> Path:
     """A log as `recorder record` writes it of a `duration_s` run of `trajectory` sent over UDP."""
     robot = Robot.from_yaml(robot_yaml)
-    epoch = time.time_ns()
     truth = there_and_back(make_truth(robot, trajectory, min(duration_s, PERIOD_S), seed), duration_s)
+    return write_truth_log(path, robot_yaml, truth, seed=seed, imperfections=imperfections)
+
+
+def write_truth_log(
+    path: Path, robot_yaml: Path, truth: Truth, *, seed: int = 0, imperfections: Imperfections, **run: str
+) -> Path:
+    """A log as `recorder record` writes it of the motion `truth` sent over UDP, with `run` metadata besides the
+    robot's (`bridge_id`, `cable_ids`, ...)."""
+    robot = Robot.from_yaml(robot_yaml)
+    epoch = time.time_ns()
     frames = schedule(robot, truth, imperfections, DEFAULT_RATES, seed, epoch)
     ingest = Ingest(Calibration(robot.config))
-    run = run_metadata(robot_name=robot.config.name, robot_config_hash=robot.content_hash, log_format=FORMAT_VERSION)
-    writer = LogWriter(path, robot_yaml.read_bytes(), run, epoch)
+    metadata = run_metadata(robot_name=robot.config.name, robot_config_hash=robot.content_hash, log_format=FORMAT_VERSION, **run)
+    writer = LogWriter(path, robot_yaml.read_bytes(), metadata, epoch)
     next_flush = epoch + FLUSH_NS
     for item in frames:
         receive_ns = epoch + int(item.send_s * 1e9)

@@ -9,9 +9,12 @@ import sys
 from pathlib import Path
 
 from kinematics.robot import Robot
+from recorder import info as recorder_info
+from recorder.indexed import open_indexed
 from recorder.info import describe
 from recorder.log_format import TOPIC_JOINTS, stamp
 from recorder.mcap_log import LogWriter, run_metadata
+from recorder.salvage import MAGIC, salvage
 from tests.conftest import PAPER_YAML
 
 BIN = Path(sys.executable).parent
@@ -86,3 +89,30 @@ def test_info_describes_each_log_and_reports_an_unreadable_one_by_name(tmp_path)
     assert [d["path"] for d in json.loads(listed.stdout)] == [str(first), str(second)]
     one = recorder("info", "--json", first)
     assert one.returncode == 0 and json.loads(one.stdout)["path"] == str(first)
+
+
+def without_summary_crc(log: Path) -> Path:
+    """A copy of `log` whose footer carries no summary CRC (0, allowed by MCAP): it cannot prove itself intact at
+    little cost, so it is salvaged, record by record."""
+    data = bytearray(log.read_bytes())
+    data[-len(MAGIC) - 4 : -len(MAGIC)] = bytes(4)
+    copy = log.with_name(f"{log.stem}_nocrc.mcap")
+    copy.write_bytes(bytes(data))
+    return copy
+
+
+def test_an_intact_log_is_described_through_its_index_as_salvage_describes_it(tmp_path, monkeypatch):
+    log = write_log(tmp_path / "run.mcap")
+    salvaged = without_summary_crc(log)
+    assert open_indexed(salvaged) is None and salvage(salvaged).intact
+    by_salvage = describe(salvaged)
+    cut = describe(truncated(log, 0.6))
+    assert cut["state"].startswith("damaged") and not cut["intact"]
+
+    def refused(path):
+        raise AssertionError(f"{path} was salvaged")
+
+    monkeypatch.setattr(recorder_info, "salvage", refused)
+    by_index = describe(log)
+    assert by_index == by_salvage | {"path": str(log)}
+    assert by_index["messages"] == 1030 and by_index["chunks"] == 10 and by_index["duration_s"] == 9.99
