@@ -41,11 +41,11 @@ sys.exit(code)
 """
 
 
-def replayed(log: Path, registry: Path, out: Path) -> tuple[float, int]:
+def replayed(log: Path, registry: Path, out: Path, *options: str) -> tuple[float, int]:
     """`replay run` of one log with every output written, as a user runs it: wall seconds and peak RSS (kB).
     It is started from a small launcher: a child forked from this process would count this process's memory
     (which holds a trained model) as its own peak, since the peak RSS survives exec."""
-    argv = [str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out)]
+    argv = [str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out), *options]
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-c", LAUNCHER, *argv], capture_output=True, text=True)
     took = time.perf_counter() - start
@@ -91,11 +91,12 @@ def run() -> list[Row]:
             for d in (SHORT_S, LONG_S)
         }
         runs = {d: replayed(log, registry, folder / f"out{d:.0f}") for d, log in logs.items()}
+        streamed = {d: replayed(log, registry, folder / f"stream{d:.0f}", "--solve", "stream")[0] for d, log in logs.items()}
         ours_read = {d: timed(read_log, log)[0] for d, log in logs.items()}
         before = {d: timed(read_as_before, log)[0] for d, log in logs.items()}
         mcap_s, messages = timed(read_with_mcap_ros2, logs[LONG_S])
     (short_s, short_kb), (long_s, long_kb) = runs[SHORT_S], runs[LONG_S]
-    hour = per_hour(short_s, long_s)
+    hour, stream_hour = per_hour(short_s, long_s), per_hour(streamed[SHORT_S], streamed[LONG_S])
     read_hour, before_hour = per_hour(ours_read[SHORT_S], ours_read[LONG_S]), per_hour(before[SHORT_S], before[LONG_S])
     growth_kb_per_s = (long_kb - short_kb) / (LONG_S - SHORT_S)
     eight_hours_mb = (long_kb + growth_kb_per_s * (8 * HOUR_S - LONG_S)) / 1024
@@ -108,6 +109,14 @@ def run() -> list[Row]:
             before_hour / hour,
             "<= 10 s per hour",
             hour <= 10.0,
+        ),
+        Row(
+            "replay run, one more hour of log, --solve batch (the default) vs --solve stream",
+            f"{hour:.1f} s/h",
+            f"{stream_hour:.1f} s/h (one sample at a time, warm starts)",
+            stream_hour / hour,
+            "(reported)",
+            True,
         ),
         Row(
             "replay run, peak memory, 10-min vs 2-min log",

@@ -30,11 +30,12 @@ from recorder.disk_guard import DEFAULT_MIN_FREE_MB, MB, DiskGuard
 from recorder.info import describe, log_files, state
 from recorder.ingest import Ingest
 from recorder.live_process import LiveProcess
-from recorder.log_format import FORMAT_VERSION, LIVE_TOPIC_SCHEMAS, TOPIC_SCHEMAS
+from recorder.log_format import FORMAT_VERSION, LIVE_TOPIC_SCHEMAS, STATIC_TOPIC_SCHEMAS, TOPIC_SCHEMAS
 from recorder.mcap_log import LogSeries, SplitPolicy, run_metadata
 from recorder.record import TCP_IDLE_TIMEOUT_S, UDP_BUFFER_BYTES, Listen, Recorder, default_stem, write_ready_file
 from recorder.salvage import Salvage, salvage, write_salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, TRAJECTORIES, Imperfections, make_truth, schedule, send
+from recorder.view_feed import TARGETS, ViewFeed
 from recorder.wire import Kind, check_key
 
 console = wide_console(stderr=True)
@@ -222,6 +223,15 @@ def simulate(
     show_default=True,
     help="With --estimate: estimates a second, each on the newest complete set of readings (the tracker's default rate).",
 )
+@click.option(
+    "--view",
+    "view_target",
+    metavar="spawn|serve|FILE.rrd",
+    callback=lambda ctx, param, value: _view_target(value),
+    help="A live Rerun view of the squad (the replay's scene, with --estimate its platform, residual and verdict) and"
+    " each source's health: `spawn` the viewer, `serve` a web viewer on 127.0.0.1, or write FILE.rrd. Fed from a"
+    " process of its own; a view that cannot open or stops is a warning, and the recording goes on.",
+)
 @click.option("--status/--no-status", default=True, show_default=True, help="Live status line on the terminal.")
 @click.option(
     "--ready-file",
@@ -250,6 +260,7 @@ def record(
     model,
     registry_dir,
     estimate_rate,
+    view_target,
     status,
     ready_file,
     key_file,
@@ -278,12 +289,14 @@ def record(
     if guard:
         guard.refuse_start()
     live = _live_estimator(Path(robot_yaml), registry_dir, model, estimate_rate) if estimate else None
-    topics = TOPIC_SCHEMAS | (LIVE_TOPIC_SCHEMAS if live else {})
+    view = _live_view(view_target, Path(robot_yaml), estimate) if view_target else None
+    topics = TOPIC_SCHEMAS | STATIC_TOPIC_SCHEMAS | (LIVE_TOPIC_SCHEMAS if live else {})
     try:
         policy = SplitPolicy(int(split_size_mb * 1e6), split_duration)
         refuse_file = guard.refuse_file if guard else None
         series = LogSeries(out, default_stem(start), Path(robot_yaml).read_bytes(), run, policy, refuse_file, topics)
-        recorder = Recorder(listen, ingest, series, guard, live)  # bound before the first file exists: a busy port leaves no log
+        # bound before the first file exists: a busy port leaves no log
+        recorder = Recorder(listen, ingest, series, guard, live, view)
         series.writer(time.time_ns())
     except OSError as exc:
         raise click.ClickException(f"cannot write logs to {out}: {exc.strerror or exc}") from None
@@ -307,6 +320,8 @@ def record(
         console.print()
     if live:
         click.echo(f"estimated live: {live.samples} samples, {live.converged} converged", err=True)
+    if view:
+        click.echo(f"live view: {view.sent} updates sent, {view.dropped} dropped (view updates only)", err=True)
     summary = recorder.ingest.summary()
     for name, counts in summary["sources"].items():
         click.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)
@@ -321,7 +336,9 @@ def record(
     if as_json:
         files = [{"path": str(path), "bytes": size} for path, size in written.items()]
         estimated = {"samples": live.samples, "converged": live.converged, "model": live.version} if live else None
-        print_json(summary | {"files": files, "failure": recorder.failure, "stopped": recorder.stopped, "estimated": estimated})
+        viewed = {"target": view_target, "updates": view.sent, "dropped": view.dropped} if view else None
+        ending = {"files": files, "failure": recorder.failure, "stopped": recorder.stopped, "estimated": estimated}
+        print_json(summary | ending | {"view": viewed})
     else:
         for path, size in written.items():
             click.echo(f"wrote {path} ({size / 1e6:.2f} MB)")
@@ -335,6 +352,26 @@ def _live_estimator(robot_yaml: Path, registry: Path, model: str, rate_hz: float
     live = LiveProcess(robot_yaml, registry, model, rate_hz, lambda line: click.echo(f"warning: {line}", err=True))
     live.wait_ready()
     return live
+
+
+def _view_target(value: str | None) -> str | None:
+    """`--view`'s value: spawn, serve or a FILE.rrd; anything else is refused by name."""
+    if value is None or value in TARGETS or value.endswith(".rrd"):
+        return value
+    raise click.BadParameter(f"{value!r}: expected spawn, serve or a FILE.rrd", param_hint="'--view'")
+
+
+def _live_view(target: str, robot_yaml: Path, estimate: bool) -> ViewFeed | None:
+    """The view process for `--view`, once it has opened its target; one that cannot (no viewer to spawn, a file it
+    cannot create) is a warning, and the recording goes on without it."""
+    warn = lambda line: click.echo(f"warning: {line}", err=True)
+    view = ViewFeed(target, robot_yaml, estimate, warn)
+    try:
+        click.echo(view.wait_ready(), err=True)
+    except UserError as exc:
+        warn(f"{exc}; recording without the live view")
+        return None
+    return view
 
 
 def _allowed(hosts: tuple[str, ...]) -> frozenset[str]:
@@ -362,6 +399,7 @@ def _status_line(recorder: Recorder) -> None:
     left = "" if minutes is None else f"  disk: {minutes:.0f} min left" if minutes < 6000 else "  disk: > 100 h left"
     live = recorder.live
     left += f"  poses {live.converged}/{live.samples} converged" if live else ""
+    left += f"  view updates dropped {recorder.view.dropped}" if recorder.view and recorder.view.dropped else ""
     console.print(
         f"\r{rate:6d} frames/s  lost {lost}  rejected {sum(recorder.ingest.rejected.values())}  {size:.1f} MB{left}", end=""
     )

@@ -40,7 +40,7 @@ from replay.outputs import summary, write_mcap, write_parquet, write_summary
 from replay.paper import paper_experiment
 from replay.parallel import each_log
 from replay.results import as_replay
-from replay.run import LogReplay, ReplayError, replay_log
+from replay.run import SOLVES, WINDOW_S, LogReplay, ReplayError, replay_log
 from replay.view import open_viewer, write_recording
 
 console = wide_console(stderr=True)
@@ -141,13 +141,29 @@ def main() -> None:
     "[$CABLESQUAD_HOME/replays].",
 )
 @click.option(
-    "--warm-start/--no-warm-start",
-    default=True,
+    "--solve",
+    type=click.Choice(SOLVES),
+    default="batch",
     show_default=True,
-    help="Start each solve from the previous pose (the network's guess when that fails).",
+    help="batch: every sample of the log refined together, vectorised; stream: one at a time in order, as the control "
+    "loop runs them, each solve timed. The verdicts and poses are the same; batch is many times faster.",
+)
+@click.option(
+    "--warm-start/--no-warm-start",
+    default=None,
+    help="With --solve stream: start each solve from the previous pose (the network's guess when that fails) "
+    "[default: warm start].",
 )
 @click.option("--baseline", is_flag=True, help="Also run the random-start Newton-Raphson baseline.")
 @click.option("--max-gap", default=0.25, show_default=True, help="Longest encoder gap (s) interpolated across.")
+@click.option(
+    "--window-s",
+    default=WINDOW_S,
+    show_default=True,
+    type=click.FloatRange(0.0, min_open=True),
+    help="Seconds of log read and synchronised at a time, so a long log is held a window at a time (the samples are "
+    "the same for any window).",
+)
 @click.option("--strict", is_flag=True, help="With several logs: stop at the first that cannot be replayed, writing none.")
 @click.option(
     "--workers",
@@ -173,9 +189,11 @@ def run(
     logs,
     model,
     out_dir,
+    solve,
     warm_start,
     baseline,
     max_gap,
+    window_s,
     strict,
     workers,
     spawn,
@@ -188,7 +206,15 @@ def run(
     """Replay LOG through the network alone and the cascade; write .rrd, MCAP, Parquet, summary and figure. Several
     LOGs (or a FOLDER of them) are replayed one by one into subfolders of --out named by each log, a bad one skipped."""
     estimator = _estimator(robot_path, registry_dir, model, acceptance)
-    options = {"warm_start": warm_start, "baseline": baseline, "max_gap_s": max_gap}
+    if warm_start is not None and solve != "stream":
+        raise UserError("--warm-start and --no-warm-start choose the start of each solve in --solve stream")
+    options = {
+        "solve": solve,
+        "warm_start": warm_start is not False,
+        "baseline": baseline,
+        "max_gap_s": max_gap,
+        "window_s": window_s,
+    }
     if len(logs) == 1 and not logs[0].is_dir():
         _run_one(logs[0], out_dir or replays_dir() / logs[0].stem, estimator, options, spawn, serve, as_json)
         return
@@ -243,7 +269,11 @@ def _replay_outputs(folder: Path, log: Path, estimator: CascadeEstimator, replay
     return {
         "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
         "estimates": write_mcap(
-            folder / "estimates.mcap", result, replayed.streams.robot_yaml, {"log": str(log), "model": estimator.network.version}
+            folder / "estimates.mcap",
+            estimator.robot,
+            result,
+            replayed.robot_yaml,
+            {"log": str(log), "model": estimator.network.version},
         ),
         "samples": write_parquet(folder / "samples.parquet", result),
         "figure": error_figure(folder / "errors.png", result),
@@ -491,9 +521,11 @@ def _print_summary(report: dict, title: str) -> None:
             f"cascade converged on {report['cascade_convergence']:.2%}"
         )
     latency = report["latency_us"]
+    timed = f"p50 {latency['p50']:.0f} us, p99 {latency['p99']:.0f} us"
+    if report["solve"] == "batch":
+        timed = f"{latency['p50']:.0f} us, a batch's share"
     out.print(
-        f"cascade solve time per sample: p50 {latency['p50']:.0f} us, p99 {latency['p99']:.0f} us; "
-        f"verdicts: {', '.join(f'{k} {v}' for k, v in report['verdicts'].items() if v)}"
+        f"cascade solve time per sample: {timed}; verdicts: {', '.join(f'{k} {v}' for k, v in report['verdicts'].items() if v)}"
     )
     suspects = ", ".join(f"cable {cable}: {count}" for cable, count in report["suspect_cables"].items() if count)
     out.print(f"suspect cables (failed samples whose one inconsistent reading was named): {suspects or 'none'}")

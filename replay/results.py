@@ -43,6 +43,7 @@ class ReplayResult:
     baseline_verdict: np.ndarray | None = None
     suspect_cable: np.ndarray | None = None
     threshold: float | None = None  # the largest T the estimator accepted; None under a fixed residual tolerance
+    solve: str = "batch"  # how the cascade ran: "batch" (all samples together) or "stream" (one at a time, each timed)
 
     def __len__(self) -> int:
         return len(self.time_ns)
@@ -62,6 +63,7 @@ def as_replay(
     network: np.ndarray | None = None,
     baseline: FKResult | None = None,
     threshold: float | None = None,
+    solve: str = "batch",
 ) -> ReplayResult:
     """The cascade's result on samples q as a replay, for the outputs written from one. `network`: the network's
     guess of every sample where the cascade warm-started (else the cascade's own guesses); `time_ns` stands in
@@ -85,4 +87,5 @@ def as_replay(
         None if baseline is None else baseline.verdict,
         cascade.suspect_cable,
         threshold,
+        solve,
     )

@@ -131,7 +131,9 @@ def test_card_properties(network, robot):
     assert network.version in repr(network)
     low, high = network.envelope
     assert low.tolist() == card["envelope"]["low"] and high.tolist() == card["envelope"]["high"]
-    assert np.all(low[4:] == robot.nominal_configuration()) and np.all(high[4:] == low[4:]), "trained at the nominal configuration"
+    assert np.all(low[4:] == robot.nominal_configuration()) and np.all(high[4:] == low[4:]), (
+        "trained at the nominal configuration"
+    )
 
 
 def test_loading_and_predicting_import_neither_torch_nor_scipy(artifact):

@@ -14,14 +14,14 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 from scipy.optimize import least_squares
 
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
-from recorder.log_format import POSE_FRAME, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE
+from recorder.log_format import POSE_FRAME, TOPIC_ESTIMATED, TOPIC_NETWORK, TOPIC_REFERENCE, TOPIC_TF_STATIC
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import record_run
+from tests.replay.test_outputs import POSE_TOPICS, assert_frames_connected, assert_scene_is_the_kinematics, read_back
 from tests.replay.test_view import Recording
 from tests.training.helpers import training
 
@@ -102,10 +102,7 @@ def test_cascade_matches_the_least_squares_solution_of_the_measured_lengths(trac
 
 def test_estimates_mcap_overlays_the_reference(tracked):
     samples = tracked["samples"]
-    by_topic: dict[str, list] = {}
-    with open(tracked["out"] / "estimates.mcap", "rb") as f:
-        for _, channel, _, message in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
-            by_topic.setdefault(channel.topic, []).append(message)
+    by_topic, schemas = read_back(tracked["out"] / "estimates.mcap")
     converged = samples[samples["verdict"] == "converged"]
     estimated = by_topic[TOPIC_ESTIMATED]
     assert len(estimated) == len(converged)
@@ -114,7 +111,29 @@ def test_estimates_mcap_overlays_the_reference(tracked):
     np.testing.assert_allclose(phi, converged["cascade_phi"], atol=1e-12)
     assert len(by_topic[TOPIC_REFERENCE]) == len(samples)
     assert len(by_topic[TOPIC_NETWORK]) == int(np.isfinite(samples["network_x"]).sum())
-    assert {m.header.frame_id for messages in by_topic.values() for m in messages} == {POSE_FRAME}
+    assert {m.header.frame_id for topic in POSE_TOPICS.values() for m in by_topic[topic]} == {POSE_FRAME}
+    assert_frames_connected(by_topic, schemas)
+
+
+def test_estimates_mcap_carries_the_scene_of_the_replayed_log(tracked):
+    """The markers of a real replay against the kinematics at its samples' configurations and poses (samples.parquet)."""
+    samples = tracked["samples"]
+    by_topic, _ = read_back(tracked["out"] / "estimates.mcap")
+    q = samples[["l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta"]].to_numpy()
+    poses = {name: samples[[f"{name}_x", f"{name}_y", f"{name}_phi"]].to_numpy() for name in ("reference", "network", "cascade")}
+    assert_scene_is_the_kinematics(by_topic, Robot.from_yaml(PAPER_YAML), q, poses)
+
+
+def test_the_field_log_places_the_trackers_frame(logs):
+    """`recorder record` starts each file with /tf_static, which puts the tracker's frame (the reference poses'
+    frame_id) at squad_base, so Foxglove shows the field log's reference in the replay's frame."""
+    by_topic, schemas = read_back(logs["tracked"])
+    (static,) = by_topic[TOPIC_TF_STATIC]
+    with open(logs["tracked"], "rb") as f:
+        assert next(make_reader(f).iter_messages(log_time_order=False))[1].topic == TOPIC_TF_STATIC
+    assert schemas[TOPIC_TF_STATIC] == "tf2_msgs/msg/TFMessage"
+    assert [(t.header.frame_id, t.child_frame_id) for t in static.transforms] == [(POSE_FRAME, "tracker")]
+    assert {m.header.frame_id for m in by_topic[TOPIC_REFERENCE]} == {"tracker"}
 
 
 def test_recording_shows_reference_network_cascade_and_the_baseline_asked_for(tracked):
@@ -122,6 +141,24 @@ def test_recording_shows_reference_network_cascade_and_the_baseline_asked_for(tr
     for name in ("reference", "network", "cascade", "baseline"):
         assert f"/scene/{name}/platform" in recording.entities
     assert {"/series/residual_um", "/series/position_error_mm/baseline", "/audit/worst_moments"} <= recording.entities
+
+
+def test_a_stream_replay_gives_the_batch_replays_verdicts_and_poses(model, logs, tracked, tmp_path):
+    """`--solve stream` (one sample at a time with warm starts, as the control loop runs them)
+    against the default batch: the same verdict on every sample and the same poses to the
+    refinement's rounding (the policy's path-equality test measured 3e-10 m at most)."""
+    out = tmp_path / "stream"
+    done = replay("run", logs["tracked"], "--registry", model["registry"], "--out", out, "--solve", "stream", *SIMULATED_NOISE)
+    assert done.returncode == 0, done.stderr
+    stream, batch = pq.read_table(out / "samples.parquet").to_pandas(), tracked["samples"]
+    assert tracked["summary"]["solve"] == "batch" and json.loads((out / "summary.json").read_text())["solve"] == "stream"
+    assert (stream["verdict"] == batch["verdict"]).all()
+    assert (stream["start"] == "warm").mean() > 0.5 and (batch["start"] == "network").all()
+    for axis in ("x", "y", "phi"):
+        gap = np.abs(stream[f"cascade_{axis}"] - batch[f"cascade_{axis}"])
+        assert gap.max() < 1e-8 and (np.isnan(stream[f"cascade_{axis}"]) == np.isnan(batch[f"cascade_{axis}"])).all()
+    refused = replay("run", logs["tracked"], "--registry", model["registry"], "--out", tmp_path / "no", "--no-warm-start")
+    assert refused.returncode == 1 and "--solve stream" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_log_without_reference_is_labelled(model, logs, tmp_path):
