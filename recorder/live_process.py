@@ -38,6 +38,14 @@ ESTIMATOR_NICENESS = 10  # the estimator's scheduling priority below the recorde
 F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)  # Linux; Python 3.11 names it on Linux only
 
 
+def exit_status(process: subprocess.Popen) -> str:
+    """A helper process's exit status, waiting up to EXIT_S for it to exit; "unknown" if it has not."""
+    try:
+        return str(process.wait(timeout=EXIT_S))
+    except subprocess.TimeoutExpired:
+        return "unknown"
+
+
 def _as_helper() -> None:
     """In the estimator process before it starts: a lower priority, so where the two compete for a core the receive
     loop wins (in the recorder's session, so that the kernel's per-session grouping does not undo it), and deaf to
@@ -233,8 +241,4 @@ class LiveProcess:
         """The estimator closed its end of a pipe: it has exited, or is about to."""
         if not self.failed:
             self.failed = True
-            try:
-                status = str(self.process.wait(timeout=EXIT_S))
-            except subprocess.TimeoutExpired:
-                status = "unknown"
-            self.warn(f"the live estimator stopped (exit status {status}); the recording goes on without it")
+            self.warn(f"the live estimator stopped (exit status {exit_status(self.process)}); the recording goes on without it")

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import IO, cast
 
 from cablesquad.errors import UserError
-from recorder.live_process import EXIT_S, drain, first_answer, framed, start_helper
+from recorder.live_process import drain, exit_status, first_answer, framed, start_helper
 
 PERIOD_S = 0.05  # how often an update goes to the view: 20 a second, the estimator's default rate
 QUEUE_UPDATES = 200  # updates held for a view that does not keep up (10 s of them); past this they are dropped
@@ -117,8 +117,4 @@ class ViewFeed:
         """The view closed its input: it has exited, or is about to."""
         if not self.failed:
             self.failed = True
-            try:
-                status = str(self.process.wait(timeout=EXIT_S))
-            except subprocess.TimeoutExpired:
-                status = "unknown"
-            self.warn(f"the live view stopped (exit status {status}); the recording goes on without it")
+            self.warn(f"the live view stopped (exit status {exit_status(self.process)}); the recording goes on without it")
