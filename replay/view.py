@@ -7,7 +7,8 @@ in well under a second. The scene's context (stay cables, anchors, driving cable
 so a sample with invalid input keeps the last scene; each estimate (platform outline and position) has a row at
 every sample, an empty batch where that estimate has no pose, so a viewer never shows a stale pose as current, and
 `scene/no_pose` marks those samples with "no pose: <verdict>" where the platform was last seen, and
-`scene/suspect_cable` rings the anchor of the cable a failed sample named.
+`scene/suspect_cable` rings the anchor of the cable a failed sample named; `scene/cascade/uncertainty` draws the
+cascade's 3-sigma position ellipse and orientation band to scale.
 
 The scene's drawing, its styles, the overview and the plots' pieces are recorder/rerun_scene.py's, shared with the
 recorder's live view. Rerun's 2D views draw +y downward; the static transform on `scene` mirrors y, so the data stay
@@ -40,8 +41,10 @@ from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.rerun_scene import (
     BACKGROUND,
+    DRAW_ORDER,
     ESTIMATE_COLOURS,
     FLIP_Y,
+    LINE_PX,
     POINT_PX,
     VERDICT_TITLE,
     Indexes,
@@ -75,6 +78,9 @@ FOLLOW_PLATFORM_RADII = 3.0  # half the follow view's width, in platform radii
 TIMELINES = ("time", "sample")
 LARGEST = 3  # samples listed per largest-error entry of the worst moments
 MAX_RUNS = 20  # runs of samples without a pose listed in the worst moments (the rest counted)
+UNCERTAINTY_SIGMA = 3.0  # standard deviations the cascade's position ellipse and orientation band span
+ELLIPSE_POINTS = 33  # points of each drawn ellipse (and of each orientation ray, so they batch together)
+CABLE_RESIDUAL_COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189))  # l1..l4
 
 _served: list[subprocess.Popen | ThreadingHTTPServer] = []
 
@@ -92,7 +98,7 @@ def write_recording(path: Path, robot: Robot, result: ReplayResult, *, applicati
         rec.send_blueprint(blueprint(result, bounds, FOLLOW_PLATFORM_RADII * robot.platform_radius))
         indexes = _indexes(result)
         _log_scene(rec, robot, result, indexes, bounds)
-        _log_series(rec, result, indexes)
+        _log_series(rec, robot, result, indexes)
         log_static(rec, "audit/worst_moments", rr.TextDocument(moments_markdown(result), media_type=rr.MediaType.MARKDOWN))
         if result.reference is None:
             log_static(rec, "audit/note", rr.TextDocument(NO_REFERENCE_NOTE))
@@ -144,6 +150,8 @@ def _plots(result: ReplayResult) -> list[rrb.View | rrb.Container]:
         rrb.Tabs(
             *acceptance,
             plot("series/residual_um", "residual (µm)"),
+            plot("series/cable_residual_um", "residual per cable (µm): l1 blue, l2 orange, l3 green, l4 purple"),
+            plot("series/std", "cascade standard deviation: position (µm, red), phi (mdeg, orange)"),
             plot("series/iterations", "iterations"),
             plot("series/solve_time_us", "solve time (µs)"),
         ),
@@ -243,8 +251,47 @@ def _log_scene(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, inde
     for name, poses in _estimates(result):
         send_estimate(rec, robot, name, np.asarray(poses, dtype=float), indexes)
         style_estimate(rec, name)
+    _send_uncertainty(rec, robot, result, indexes)
     _send_no_pose(rec, result, indexes, _last_seen(result, bounds))
     _send_suspects(rec, result, indexes, anchors)
+
+
+def _send_uncertainty(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: Indexes) -> None:
+    """`scene/cascade/uncertainty`: at each converged sample the cascade's UNCERTAINTY_SIGMA ellipse of position
+    (from its covariance) and two rays, one platform radius long, at phi -/+ UNCERTAINTY_SIGMA standard deviations: drawn
+    to scale, so they show where the pose is poorly determined and vanish into the marker where it is not."""
+    poses, known = np.asarray(result.cascade, dtype=float), result.verdict == Verdict.CONVERGED
+    covariance = np.where(known[:, None, None], np.asarray(result.covariance, dtype=float), 0.0)
+    centre = np.nan_to_num(poses[:, :2])
+    strips = np.concatenate(
+        [uncertainty_ellipse(centre, covariance)[:, None], _phi_band(robot, centre, poses, covariance)], axis=1
+    )
+    send_batches(rec, "scene/cascade/uncertainty", indexes, rr.LineStrips2D, "strips", strips, known)
+    log_static(
+        rec,
+        "scene/cascade/uncertainty",
+        rr.LineStrips2D.from_fields(colors=ESTIMATE_COLOURS["cascade"], radii=px(LINE_PX / 2), draw_order=DRAW_ORDER["cascade"]),
+    )
+
+
+def uncertainty_ellipse(centre: np.ndarray, covariance: np.ndarray, points: int = ELLIPSE_POINTS) -> np.ndarray:
+    """Per sample the closed UNCERTAINTY_SIGMA ellipse {c + d : d^T C^-1 d = sigma^2} of the position covariance C
+    (the upper-left 2 x 2 of `covariance`, (N, 3, 3)), as `points` points (N, points, 2)."""
+    values, vectors = np.linalg.eigh(covariance[:, :2, :2])
+    angle = np.linspace(0.0, 2.0 * np.pi, points)
+    circle = np.stack([np.cos(angle), np.sin(angle)], axis=-1)  # (P, 2)
+    axes = vectors * (UNCERTAINTY_SIGMA * np.sqrt(np.maximum(values, 0.0)))[:, None, :]  # columns scaled by sigma_k
+    return centre[:, None, :] + np.einsum("nij,pj->npi", axes, circle)
+
+
+def _phi_band(robot: Robot, centre: np.ndarray, poses: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """Two rays per sample (N, 2, ELLIPSE_POINTS, 2), from the position one platform radius out at phi -/+ sigma_phi
+    (UNCERTAINTY_SIGMA of them), each as ELLIPSE_POINTS points so they batch with the ellipse."""
+    spread = UNCERTAINTY_SIGMA * np.sqrt(np.maximum(covariance[:, 2, 2], 0.0))
+    phi = np.nan_to_num(poses[:, 2])[:, None] + np.stack([-spread, spread], axis=1)  # (N, 2)
+    reach = np.linspace(0.0, robot.platform_radius, ELLIPSE_POINTS)
+    direction = np.stack([np.cos(phi), np.sin(phi)], axis=-1)  # (N, 2, 2)
+    return centre[:, None, None, :] + reach[None, None, :, None] * direction[:, :, None, :]
 
 
 def _last_seen(result: ReplayResult, bounds: np.ndarray) -> np.ndarray:
@@ -302,7 +349,7 @@ def _suspects(result: ReplayResult) -> np.ndarray:
     return np.asarray(result.suspect_cable, dtype=np.int64)
 
 
-def _log_series(rec: rr.RecordingStream, result: ReplayResult, indexes: Indexes) -> None:
+def _log_series(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: Indexes) -> None:
     if result.reference is not None:
         for name, poses in _estimates(result):
             if name == "reference":
@@ -322,6 +369,12 @@ def _log_series(rec: rr.RecordingStream, result: ReplayResult, indexes: Indexes)
         threshold = np.full(len(result), result.threshold)
         send_series(rec, "series/acceptance/threshold", indexes, threshold, THRESHOLD_COLOUR, "threshold")
     send_series(rec, "series/residual_um", indexes, np.asarray(result.residual, dtype=float) * 1e6, cascade, "residual (µm)")
+    for cable, colour in enumerate(CABLE_RESIDUAL_COLOURS):
+        per_cable = cable_residuals(robot, result)[:, cable] * 1e6
+        send_series(rec, f"series/cable_residual_um/l{cable + 1}", indexes, per_cable, colour, f"l{cable + 1}")
+    std = np.sqrt(np.einsum("nkk->nk", np.asarray(result.covariance, dtype=float)))
+    send_series(rec, "series/std/position_um", indexes, np.hypot(std[:, 0], std[:, 1]) * 1e6, cascade, "position (µm)")
+    send_series(rec, "series/std/phi_mdeg", indexes, np.degrees(std[:, 2]) * 1e3, CASCADE_PHI_COLOUR, "phi (mdeg)")
     send_series(rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float), cascade, "iterations")
     solve_us = np.asarray(result.solve_seconds, dtype=float) * 1e6
     send_series(rec, "series/solve_time_us", indexes, solve_us, cascade, "solve time (µs)")
@@ -334,6 +387,17 @@ def _log_series(rec: rr.RecordingStream, result: ReplayResult, indexes: Indexes)
         VERDICT_TITLE,
         rr.components.InterpolationMode.StepAfter,
     )
+
+
+def cable_residuals(robot: Robot, result: ReplayResult) -> np.ndarray:
+    """Per sample and cable (N, 4) the cascade pose's length minus the measured one (m); NaN where it has no pose."""
+    q = np.asarray(result.q, dtype=float)
+    poses = np.asarray(result.cascade, dtype=float)
+    known = np.all(np.isfinite(poses), axis=1) & np.all(np.isfinite(q), axis=1)
+    out = np.full((len(result), 4), np.nan)
+    if known.any():
+        out[known] = robot.inverse(poses[known], q[known, 4:]) - q[known, :4]
+    return out
 
 
 def _estimates(result: ReplayResult) -> list[tuple[str, np.ndarray]]:

@@ -149,6 +149,9 @@ def test_scene_and_series_entities_exist(recorded):
         "/series/cascade_error/position_um",
         "/series/cascade_error/phi_mdeg",
         "/series/residual_um",
+        "/series/cable_residual_um/l1",
+        "/series/std/position_um",
+        "/scene/cascade/uncertainty",
         "/series/iterations",
         "/series/solve_time_us",
         "/series/verdict",
@@ -230,6 +233,42 @@ def test_solver_series_are_logged_per_sample(recorded):
     assert [k for k, v in verdicts.items() if v != Verdict.CONVERGED] == NOT_CONVERGED_ROWS
 
 
+def test_the_cascades_uncertainty_is_drawn_to_scale(paper_robot, tmp_path):
+    """The 3-sigma ellipse of the position covariance (every point at Mahalanobis distance 3) and the orientation
+    band's two rays at phi -/+ 3 sigma, one platform radius long; nothing where the cascade has no pose."""
+    result = replay_result(paper_robot)
+    covariance = np.array([[4e-6, 1.5e-6, 0.0], [1.5e-6, 1e-6, 0.0], [0.0, 0.0, np.radians(2.0) ** 2]])
+    converged = result.verdict == Verdict.CONVERGED
+    result = dataclasses.replace(result, covariance=np.where(converged[:, None, None], covariance, np.nan))
+    rec = Recording(view.write_recording(tmp_path / "replay.rrd", paper_robot, result))
+    ellipse, *rays = (np.array(strip) for strip in rec.at("/scene/cascade/uncertainty", "LineStrips2D:strips", STEP))
+    d = ellipse - result.cascade[STEP, :2]
+    # float32 positions (~0.5 m, rounding 3e-8 m) on offsets of ~6 mm: d^2 to about 1e-5 relative
+    np.testing.assert_allclose(np.einsum("pi,ij,pj->p", d, np.linalg.inv(covariance[:2, :2]), d), 9.0, rtol=1e-3)
+    assert np.abs(np.diff(np.unwrap(np.arctan2(d[:, 1], d[:, 0])))).sum() == pytest.approx(2 * np.pi, rel=1e-3)
+    for ray, sign in zip(rays, (-1.0, 1.0)):
+        tip = ray[-1] - ray[0]
+        np.testing.assert_allclose(ray[0], result.cascade[STEP, :2], atol=1e-6)
+        assert np.hypot(*tip) == pytest.approx(paper_robot.platform_radius, rel=1e-5)
+        assert np.arctan2(tip[1], tip[0]) == pytest.approx(result.cascade[STEP, 2] + sign * np.radians(6.0), abs=1e-5)
+    for k in NOT_CONVERGED_ROWS:
+        assert rec.at("/scene/cascade/uncertainty", "LineStrips2D:strips", k) == []
+    std = rec.series("/series/std/position_um")
+    assert sorted(std) == np.flatnonzero(converged).tolist()
+    assert std[STEP] == pytest.approx(np.hypot(2e-3, 1e-3) * 1e6)
+    assert rec.series("/series/std/phi_mdeg")[STEP] == pytest.approx(2000.0)
+
+
+def test_per_cable_residuals_are_the_cascade_poses_lengths_minus_the_measured(recorded, paper_robot):
+    result, rec = recorded
+    converged = [k for k in range(len(result)) if k not in NOT_CONVERGED_ROWS]
+    lengths = paper_robot.inverse(result.cascade[converged], result.q[converged, 4:])
+    for cable in range(4):
+        series = rec.series(f"/series/cable_residual_um/l{cable + 1}")
+        assert sorted(series) == converged
+        np.testing.assert_allclose(list(series.values()), (lengths[:, cable] - result.q[converged, cable]) * 1e6, rtol=1e-6)
+
+
 def test_no_cascade_pose_where_it_did_not_converge_but_a_marker_where_the_platform_is(recorded):
     result, rec = recorded
     for k in NOT_CONVERGED_ROWS:
@@ -269,6 +308,8 @@ def test_blueprint_an_overview_a_follow_view_the_worst_moments_and_five_rows_of_
             "series/cascade_error",
             "series/acceptance",
             "series/residual_um",
+            "series/cable_residual_um",
+            "series/std",
             "series/iterations",
             "series/solve_time_us",
             "series/verdict",
