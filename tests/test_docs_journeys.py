@@ -42,6 +42,8 @@ BIN = Path(sys.executable).parent
 NOT_RUN = {
     "replay run LOG --model 3f2a9c --baseline --spawn": "opens a viewer window; tests/replay/test_view.py reads recordings back",
     "replay run LOG --serve": "serves until Ctrl-C; tests/replay/test_view.py serves a recording and connects to it",
+    "recorder record --out logs --estimate --view spawn": "opens a viewer window, with a champion the journey has not "
+    "made yet; tests/recorder/test_live_view.py runs --estimate --view FILE.rrd and a spawn without a viewer",
     "training fit --dataset <id> --devices 2 --strategy ddp": "two DDP processes: tests/training/test_fit.py runs them",
     "training fit --dataset <id> --devices 4 --num-nodes 2 --strategy ddp": "needs two machines",
 }
