@@ -23,13 +23,13 @@ from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.cdr import Layout, encode_columns, layout
 from recorder.log_format import POSE_FRAME, pose_floats, stamp
+from recorder.rerun_scene import ANCHOR_COLOUR, CABLE_COLOUR, ESTIMATE_COLOURS, STAY_COLOUR
 from replay.results import ReplayResult
-from replay.view import ESTIMATE_COLOURS
 
 SCHEMA = "visualization_msgs/msg/MarkerArray"
 LINE_STRIP, LINE_LIST, SPHERE_LIST = 4, 5, 7  # visualization_msgs/Marker types
 ADD, DELETE = 0, 2
-CONTEXT_COLOURS = {"stay_cables": (150, 150, 150), "anchors": (230, 140, 0), "driving_cables": (90, 90, 90)}
+CONTEXT_COLOURS = {"stay_cables": STAY_COLOUR, "anchors": ANCHOR_COLOUR, "driving_cables": CABLE_COLOUR}  # the Rerun view's
 WIDTHS = {  # line widths and sphere diameters, in platform radii: the reference widest, under the estimates
     "stay_cables": 0.05,
     "anchors": 0.25,
