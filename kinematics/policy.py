@@ -152,9 +152,11 @@ class RefinementPolicy:
         guesses: np.ndarray,
         spread: np.ndarray | None = None,
         times_s: np.ndarray | None = None,
+        accepted: tuple[np.ndarray, np.ndarray, float] | None = None,
     ) -> Solutions:
         """Poses for N samples from their guesses (N, 3), the first solve vectorised over all. With
-        `times_s` (N,, in time order), a failed sample's prior is the latest accepted one before it."""
+        `times_s` (N,, in time order), a failed sample's prior is the latest accepted one before it
+        (`accepted`: the pose, covariance and time of one before the batch, for those before any in it)."""
         n = len(lengths)
         out = Solutions.empty(n)
         valid = self.robot.valid_lengths(lengths) & self.robot.valid_configurations(configs)
@@ -164,17 +166,19 @@ class RefinementPolicy:
             self._first(rows, lengths, configs, starts, spread, out)
         self._escalate(rows[self._unsettled(out, rows, lengths, configs)], lengths, configs, guesses, spread, out, None)
         if times_s is not None:
-            self._attribute(out, lengths, configs, spread, np.asarray(times_s, dtype=float))
+            self._attribute(out, lengths, configs, spread, np.asarray(times_s, dtype=float), accepted)
         return out
 
-    def _attribute(self, out: Solutions, lengths, configs, spread, times_s: np.ndarray) -> None:
+    def _attribute(self, out: Solutions, lengths, configs, spread, times_s: np.ndarray, earlier=None) -> None:
         """`suspect_cable` of every failed sample of a batch in time order, each against the latest
-        accepted sample before it."""
+        accepted sample before it (`earlier`, solve_batch's `accepted`, where none in the batch is)."""
         accepted = out.verdict == Verdict.CONVERGED
         latest = np.maximum.accumulate(np.where(accepted, np.arange(len(accepted)), -1))
         before = np.concatenate([[-1], latest[:-1]])
-        for row in np.flatnonzero(self._attributable(out.verdict, out.statistic) & (before >= 0)):
-            prior = Prior(out.poses[before[row]], out.covariance[before[row]], times_s[row] - times_s[before[row]])
+        for row in np.flatnonzero(self._attributable(out.verdict, out.statistic) & ((before >= 0) | (earlier is not None))):
+            k = before[row]
+            pose, covariance, time_s = (out.poses[k], out.covariance[k], times_s[k]) if k >= 0 else earlier
+            prior = Prior(pose, covariance, times_s[row] - time_s)
             extra = None if spread is None else spread[row]
             out.suspect_cable[row] = self.suspect(lengths[row], configs[row], prior, extra) or 0
 
@@ -413,14 +417,13 @@ class RefinementPolicy:
         spent = np.bincount(owners, weights=iterations, minlength=len(lengths)).astype(np.int64)
         floor = self.noise.length_m**2 * 4.0
         usable &= ~(residual**2 * 4.0 > SCREEN_REACH * floor)
-        kept: dict[int, list[np.ndarray]] = {}
+        kept: dict[int, list[list[float]]] = {}
         chosen = []
-        for i in np.flatnonzero(usable):
-            x, basins = ends[i], kept.setdefault(int(owners[i]), [])
-            if all(
-                abs(x[0] - y[0]) > SAME_BASIN[0] or abs(x[1] - y[1]) > SAME_BASIN[0] or abs(x[2] - y[2]) > SAME_BASIN[1]
-                for y in basins
-            ):
+        candidates = np.flatnonzero(usable)
+        position, angle = SAME_BASIN
+        for i, owner, x in zip(candidates.tolist(), owners[candidates].tolist(), ends[candidates].tolist()):
+            basins = kept.setdefault(owner, [])
+            if all(abs(x[0] - y[0]) > position or abs(x[1] - y[1]) > position or abs(x[2] - y[2]) > angle for y in basins):
                 basins.append(x)
                 chosen.append(i)
         chosen = np.array(chosen, dtype=np.int64)
@@ -504,44 +507,58 @@ def global_starts(robot: Robot, lengths: np.ndarray, configs: np.ndarray) -> lis
         order = np.argsort(minima, axis=1, kind="stable")[:, :GLOBAL_STARTS]
         for k, row in enumerate(range(len(lengths))[rows]):
             chosen = order[k][np.isfinite(minima[k, order[k]])]
-            f, b = np.divmod(chosen, points.shape[3])
-            starts.append(np.clip(np.column_stack([points[0, k, f, b], points[1, k, f, b], phi[f]]), lo[row], hi[row]))
+            f, b = np.divmod(chosen, points.shape[1])
+            starts.append(np.clip(np.column_stack([points[0, b, k, f], points[1, b, k, f], phi[f]]), lo[row], hi[row]))
     return starts
 
 
 def _branch_minima(robot: Robot, lengths: np.ndarray, configs: np.ndarray, phi: np.ndarray):
-    """The branch points (2, R, F, B) of every cable pair's circles over the phi grid, and the
-    four-cable residual (R, F * B) at those that are local minima along their branch, inf elsewhere."""
+    """The branch points (2, B, R, F) of every cable pair's circles over the phi grid, and the
+    four-cable residual (R, F * B) at those that are local minima along their branch, inf elsewhere.
+    Where a pair's circles meet, its own two cables fit exactly; where they miss, the branch point
+    is their nearest approach (h = 0), off by |a| - l_i and |d - a| - l_j."""
     ax, ay = robot.anchor_xy(configs)
     c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
     bx, by = robot.attachments[:, 0], robot.attachments[:, 1]
     cx = ax.T[:, None, :] - (c * bx - s * by)  # circle centres A_i - R(phi) B_i, (R, F, 4)
     cy = ay.T[:, None, :] - (s * bx + c * by)
     l = lengths[:, None, :]  # (R, 1, 4)
+    l2 = l * l
     px, py, costs = [], [], []
     for i, j in PAIRS:
         dx, dy = cx[..., j] - cx[..., i], cy[..., j] - cy[..., i]
-        dist = np.hypot(dx, dy)
+        d2 = dx * dx + dy * dy
+        dist = np.sqrt(d2)
         with np.errstate(invalid="ignore", divide="ignore"):
-            a = (l[..., i] ** 2 - l[..., j] ** 2 + dist**2) / (2.0 * dist)
-            h = np.sqrt(np.maximum(l[..., i] ** 2 - a**2, 0.0))  # 0 where the circles miss: their nearest approach
+            a = (l2[..., i] - l2[..., j] + d2) / (2.0 * dist)
+            h2 = l2[..., i] - a * a
+            miss = h2 < 0.0
+            h = np.sqrt(np.where(miss, 0.0, h2))
             ux, uy = dx / dist, dy / dist
-        own = (np.hypot(a, h) - l[..., i]) ** 2 + (np.hypot(dist - a, h) - l[..., j]) ** 2  # the pair's own cables
+        own = np.where(miss, (np.abs(a) - l[..., i]) ** 2 + (np.abs(dist - a) - l[..., j]) ** 2, 0.0)
         base_x, base_y = cx[..., i] + a * ux, cy[..., i] + a * uy
-        for x, y in ((base_x - h * uy, base_y + h * ux), (base_x + h * uy, base_y - h * ux)):
+        hx, hy = h * uy, h * ux
+        for x, y in ((base_x - hx, base_y + hy), (base_x + hx, base_y - hy)):
             cost = own.copy()
             for k in set(range(4)) - {i, j}:
-                cost += (np.hypot(cx[..., k] - x, cy[..., k] - y) - l[..., k]) ** 2
+                ex, ey = cx[..., k] - x, cy[..., k] - y
+                ex *= ex
+                ey *= ey
+                ex += ey
+                np.sqrt(ex, out=ex)
+                ex -= l[..., k]
+                ex *= ex
+                cost += ex
             px.append(x)
             py.append(y)
             costs.append(cost)
-    points = np.stack([np.stack(px, axis=-1), np.stack(py, axis=-1)])  # (2, R, F, B): B = 12 branches
-    cost = np.stack(costs, axis=-1)
-    cost = np.where(np.isfinite(cost), cost, np.inf)
-    edge = np.full_like(cost[:, :1], np.inf)
-    before, after = np.concatenate([edge, cost[:, :-1]], axis=1), np.concatenate([cost[:, 1:], edge], axis=1)
-    minima = np.where((cost <= before) & (cost <= after) & np.isfinite(cost), cost, np.inf)
-    return points, minima.reshape(len(lengths), -1)
+    points = np.stack([np.stack(px), np.stack(py)])  # (2, B, R, F): B = 12 branches
+    cost = np.stack(costs)
+    cost[~np.isfinite(cost)] = np.inf
+    minima = cost.copy()
+    minima[..., 1:][cost[..., 1:] > cost[..., :-1]] = np.inf  # along each branch, not above either neighbour
+    minima[..., :-1][cost[..., :-1] > cost[..., 1:]] = np.inf
+    return points, np.moveaxis(minima, 0, -1).reshape(len(lengths), -1)
 
 
 def _widened(envelope: tuple[np.ndarray, np.ndarray], noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
