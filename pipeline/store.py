@@ -190,8 +190,10 @@ class Store:
         return pa.concat_tables([read_shard(folder, shard) for shard in shards])
 
     def export(self, prefix: str, fmt: str, out: Path, split: str | None = None) -> int:
-        """Write a version (or one split) as paper-txt, csv or parquet; returns the rows written."""
-        table = self.table(prefix, split)
+        """Write a version (or one split) as paper-txt, csv or parquet; returns the rows written. The output is
+        checked and opened before the version is read, so a refusal leaves none of pyarrow's reader threads
+        running at exit (apache/arrow#34314: an abort at interpreter exit)."""
+        self.resolve(prefix)
         if out.exists():
             raise StoreError(f"{out} exists; choose another path")
         if fmt not in ("paper-txt", "csv", "parquet"):
@@ -199,6 +201,7 @@ class Store:
         if not out.parent.is_dir():
             raise StoreError(f"{out.parent}: no such folder")
         with writing_to(out), staged_file(out) as staging:
+            table = self.table(prefix, split)
             if fmt == "paper-txt":
                 columns = {name: table.column(name).to_numpy() for name in table.column_names}
                 q = np.column_stack([columns[c] for c in CONFIGURATION])
