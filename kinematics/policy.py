@@ -570,15 +570,21 @@ def _widened(envelope: tuple[np.ndarray, np.ndarray], noise: NoiseModel) -> tupl
 
 def _distinct(pose, covariance, other, other_covariance) -> bool:
     """Whether two accepted poses are two answers: farther apart than either's covariance allows."""
-    delta = pose - other
-    for cov in (covariance, other_covariance):
-        try:
-            d2 = float(delta @ np.linalg.solve(cov, delta))
-        except np.linalg.LinAlgError:
-            return False
-        if not d2 > DISTINCT_D2:  # NaN included: no evidence of a second answer
-            return False
-    return True
+    delta = (pose - other).tolist()
+    return all(_mahalanobis2(delta, cov.tolist()) > DISTINCT_D2 for cov in (covariance, other_covariance))
+
+
+def _mahalanobis2(delta: list[float], cov: list[list[float]]) -> float:
+    """delta^T C^-1 delta for a symmetric 3 x 3 C by its cofactors (numpy's solve costs tens of us a call);
+    NaN where C is singular or not finite, which no threshold passes: no evidence of a second answer."""
+    (a, b, c), (_, d, e), (_, _, f) = cov
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    if det == 0.0:
+        return math.nan
+    x, y, z = delta
+    return (ca * x * x + cd * y * y + cf * z * z + 2.0 * (cb * x * y + cc * x * z + ce * y * z)) / det
 
 
 def _well_determined(covariance) -> bool:
