@@ -1,12 +1,14 @@
 """Paired bootstrap gates: champion and challenger measured on the same samples, the per-sample difference of
-their network-alone error and of their convergence resampled by sample, so that what both find hard cancels and the
-interval says how sure the difference is, not how hard the samples were."""
+their network-alone error, their convergence and the cascade's cost (iterations, the wide or global fallback)
+resampled by sample, so that what both find hard cancels and the interval says how sure the difference is, not how
+hard the samples were."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from kinematics.cascade import CascadeResult
+from kinematics.policy import WIDE
 
 RESAMPLES = 2000
 CONFIDENCE = 0.95
@@ -49,7 +51,7 @@ def paired_gates(
     `convergence_margin` at the interval's lower end."""
     error = {label: np.hypot(*(r.guesses[:, :2] - truth[:, :2]).T) * 1e3 for label, r in (("ch", challenger), ("cp", champion))}
     finite = np.isfinite(error["ch"]) & np.isfinite(error["cp"])  # a non-finite guess fails the no_nans gate
-    key = name.replace(" ", "_").replace("-", "_")
+    key = _key(name)
     gates = {}
     if finite.any():
         ci = paired_bootstrap(error["ch"][finite] - error["cp"][finite])
@@ -67,6 +69,53 @@ def paired_gates(
         "ci": ci,
     }
     return gates
+
+
+def cost_gates(
+    name: str, challenger: CascadeResult, champion: CascadeResult, *, iterations_margin: float, fallback_margin: float
+) -> dict[str, dict]:
+    """Two gates on the cascade's cost on the samples `name`: the challenger's mean iterations may exceed the
+    champion's by at most `iterations_margin` of the champion's mean (relative), and its fallback share (samples
+    settled by the wide retry or the global search) the champion's by at most `fallback_margin` (absolute), each at the
+    interval's upper end."""
+    key, means = _key(name), {"challenger": cascade_cost(challenger), "champion": cascade_cost(champion)}
+    iterations = paired_bootstrap(challenger.iterations.astype(float) - champion.iterations.astype(float))
+    allowed = iterations_margin * means["champion"]["iterations_mean"]
+    fallback = paired_bootstrap(fell_back(challenger.stage).astype(float) - fell_back(champion.stage).astype(float))
+    champion_cost = means["champion"]
+    return {
+        f"iterations_ci_{key}": {
+            "passed": iterations["high"] <= allowed,
+            "value": f"challenger - champion {_interval(iterations, '.3g', ' iterations')} "
+            f"(champion {champion_cost['iterations_mean']:.3g} per sample)",
+            "threshold": allowed,
+            "ci": iterations,
+            "means": {label: cost["iterations_mean"] for label, cost in means.items()},
+        },
+        f"fallback_ci_{key}": {
+            "passed": fallback["high"] <= fallback_margin,
+            "value": f"challenger - champion {_interval(fallback, '.2%')} (champion {champion_cost['fallback_share']:.2%})",
+            "threshold": fallback_margin,
+            "ci": fallback,
+            "means": {label: cost["fallback_share"] for label, cost in means.items()},
+        },
+    }
+
+
+def cascade_cost(result: CascadeResult) -> dict[str, float]:
+    """What the cascade spent on some samples: mean iterations, and the share that fell back to the wide retry or
+    the global search."""
+    return {"iterations_mean": float(np.mean(result.iterations)), "fallback_share": float(np.mean(fell_back(result.stage)))}
+
+
+def fell_back(stage: np.ndarray) -> np.ndarray:
+    """Per sample whether the refinement needed the wide retry or the global search (kinematics.policy's stage)."""
+    return np.asarray(stage) >= WIDE
+
+
+def _key(name: str) -> str:
+    """A set's name as a gate's suffix: `held-out field` -> `held_out_field`."""
+    return name.replace(" ", "_").replace("-", "_")
 
 
 def _interval(ci: dict, spec: str, unit: str = "") -> str:

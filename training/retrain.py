@@ -31,12 +31,19 @@ from training.config import load_train_config
 from training.drift import LogSamples, drift_figure, drift_markdown, drift_report, joined, log_samples, training_envelope
 from training.fit import export, train
 from training.history import Move
-from training.paired import paired_gates
+from training.paired import cascade_cost, cost_gates, paired_gates
 from training.registry import WritableRegistry
+from training.shadow import Shadow, shadow_markdown, shadow_replay, shadow_section, write_shadow_recording
 from training.stopping import stopped_summary
 
 REPORTS = "reports"
 HELD_OUT = "held-out field"  # field samples in the new dataset's validation and test splits that neither model trained on
+# Policy defaults, as configs/retrain/nightly.yaml states them: the challenger's cascade may need 10% more iterations
+# per sample than the champion's, and one percentage point more samples settled by the wide retry or the global search.
+ITERATIONS_MARGIN = 0.1
+FALLBACK_MARGIN = 0.01
+SHADOW_MAX_LOGS = 3  # new logs replayed with both models for the report (two replays each)
+MAX_SHADOW_LOGS = 1000
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,6 +62,15 @@ class RetrainConfig:
     r2_tolerance: float = cfg.number(minimum=0.0, below=1.0, key="gates.r2_tolerance")
     error_margin_mm: float = cfg.number(minimum=0.0, key="gates.error_margin_mm")
     convergence_margin: float = cfg.number(minimum=0.0, below=1.0, key="gates.convergence_margin")
+    iterations_margin: float = cfg.number(minimum=0.0, default=ITERATIONS_MARGIN, key="gates.iterations_margin")  # relative
+    fallback_margin: float = cfg.number(minimum=0.0, below=1.0, default=FALLBACK_MARGIN, key="gates.fallback_margin")
+    shadow_max_logs: int = cfg.count(
+        minimum=0,
+        maximum=MAX_SHADOW_LOGS,
+        expected="0 (no shadow replay) or more",
+        default=SHADOW_MAX_LOGS,
+        key="shadow.max_logs",
+    )
     field_residual_tol_mm: float | None = cfg.number(positive=True, default=None)  # expert override of the noise model's test
 
 
@@ -137,6 +153,11 @@ def retrain(
         registry.add(write)
         if new_logs and champion:
             report["drift"] = _drift(robot, store, registry.resolve(champion), new_logs, evaluation["benchmark"], estimates)
+        shadow = None
+        if champion:
+            models = {"champion": registry.resolve(champion), "challenger": registry.resolve(report["challenger"])}
+            shadow = shadow_replay(fresh, robot, models, residual_tol=_field_tolerance(config), max_logs=config.shadow_max_logs)
+        report["shadow"] = None if shadow is None else shadow_section(shadow)
         report.update(
             {
                 "run": config.name,
@@ -155,7 +176,7 @@ def retrain(
         if report["promoted"]:
             move = Move(f"training retrain (config {config.name})", "every gate passed", report["gates"])
             registry.set_alias("champion", report["challenger"], move)
-        paths = _write_report(registry.root / REPORTS, report)
+        paths = _write_report(registry.root / REPORTS, report, robot, shadow)
     verdict = "promoted" if report["promoted"] else "not promoted"
     also = f", {len(skipped)} skipped" if skipped else ""
     return Outcome(f"challenger {report['challenger']} {verdict} ({len(fresh)} new logs{also})", report, paths, skipped)
@@ -254,12 +275,14 @@ def _judge(
     results: dict[str, dict] = {}
     estimates: dict[str, dict] = {}
     for name, samples in evaluation.items():
-        tolerance = None if name == "benchmark" or config.field_residual_tol_mm is None else config.field_residual_tol_mm * 1e-3
+        tolerance = None if name == "benchmark" else _field_tolerance(config)
         results[name], estimates[name] = {"challenger": None, "champion": None}, {}
         for label, folder in {"challenger": challenger, "champion": champion}.items():
             if folder is not None:
                 found = CascadeEstimator(robot, PoseNetwork(folder), residual_tol=tolerance).estimate(samples.q)
-                results[name][label] = evaluation_report(samples.poses, found.guesses, found)
+                results[name][label] = evaluation_report(samples.poses, found.guesses, found) | {
+                    "cascade_cost": cascade_cost(found)
+                }
                 estimates[name][label] = found
     bench = results["benchmark"]
     nonfinite = sum(r["challenger"]["nonfinite_predictions"] for r in results.values())
@@ -279,9 +302,17 @@ def _judge(
             pair = estimates[name]
             margins = {"error_margin_mm": config.error_margin_mm, "convergence_margin": config.convergence_margin}
             gates |= paired_gates(name, evaluation[name].poses, pair["challenger"], pair["champion"], **margins)
+            costs = {"iterations_margin": config.iterations_margin, "fallback_margin": config.fallback_margin}
+            gates |= cost_gates(name, pair["challenger"], pair["champion"], **costs)
     failed = next((name for name, g in gates.items() if not g["passed"]), None)
     judged = {"evaluation": results, "gates": gates, "promoted": failed is None, "decided_by": failed or "every gate passed"}
     return judged, estimates
+
+
+def _field_tolerance(config: RetrainConfig) -> float | None:
+    """The RMS residual (m) below which a refined field pose is trusted, where the config overrides the noise model's
+    test (None: the test)."""
+    return None if config.field_residual_tol_mm is None else config.field_residual_tol_mm * 1e-3
 
 
 def _number(value: float | None, spec: str) -> str:
@@ -292,12 +323,16 @@ def _now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
-def _write_report(folder: Path, report: dict) -> tuple[Path, Path]:
+def _write_report(folder: Path, report: dict, robot: Robot, shadow: Shadow | None) -> tuple[Path, Path]:
+    """The report as JSON and Markdown, with the drift figure and the shadow replay's recording beside them."""
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"retrain-{report['created'].replace(':', '')}-{report['challenger']}"
     if report["drift"] is not None and "verdict" in report["drift"]:
         figure = drift_figure(stem.parent / f"{stem.name}-drift.png", report["drift"])
         report["drift"]["figure"] = figure.name
+    if shadow is not None:
+        recording = write_shadow_recording(stem.parent / f"{stem.name}-shadow.rrd", robot, shadow) if shadow.replays else None
+        report["shadow"]["recording"] = None if recording is None else recording.name
     write_file(stem.with_suffix(".json"), to_json(report))
     write_file(stem.with_suffix(".md"), _markdown(report))
     return stem.with_suffix(".md"), stem.with_suffix(".json")
@@ -334,15 +369,22 @@ def _markdown(report: dict) -> str:
         "Network alone: R^2 and max |error| per axis; cascade: convergence rate. R^2 is undefined where a pose "
         "axis does not vary (a field run at constant phi); the errors are what count there.",
         "",
-        "| evaluated on | model | samples | R^2 | max x err (mm) | max y err (mm) | max phi err (deg) | cascade |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "Cascade's cost: mean iterations per sample, and the share of samples settled by the wide retry or the "
+        "global search (wide/global).",
+        "",
+        "| evaluated on | model | samples | R^2 | max x err (mm) | max y err (mm) | max phi err (deg) | cascade "
+        "| iterations | wide/global |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, models in report["evaluation"].items():
         for model, m in models.items():
             if m is not None:
                 axes = " | ".join(_number(m["axes"][a]["error_max"], ".3g") for a in ("x", "y", "phi"))
-                r2 = _number(m["r2"], ".6f")
-                lines.append(f"| {name} | {model} | {m['samples']:,} | {r2} | {axes} | {m['cascade_convergence']:.2%} |")
+                r2, cost = _number(m["r2"], ".6f"), m["cascade_cost"]
+                lines.append(
+                    f"| {name} | {model} | {m['samples']:,} | {r2} | {axes} | {m['cascade_convergence']:.2%} "
+                    f"| {cost['iterations_mean']:.3g} | {cost['fallback_share']:.2%} |"
+                )
     lines += ["", "| gate | passed | value |", "| --- | --- | --- |"]
     lines += [f"| {name} | {'yes' if g['passed'] else 'NO'} | {g['value']} |" for name, g in report["gates"].items()]
     decided = report["decided_by"]
@@ -356,4 +398,6 @@ def _markdown(report: dict) -> str:
         lines += ["", *drift_markdown(report["drift"], report["drift"]["figure"])]
     elif report["drift"] is not None:
         lines += ["", "## Drift and coverage", "", f"Not measured: {report['drift']['unavailable']}."]
+    recording = None if report["shadow"] is None else report["shadow"]["recording"]
+    lines += ["", *shadow_markdown(report["shadow"], recording)]
     return "\n".join(lines) + "\n"

@@ -1,5 +1,5 @@
-"""Paired bootstrap gates: the interval's arithmetic, and the gates on two real networks (one trained 10x longer)
-evaluated by the real cascade on the same samples."""
+"""Paired bootstrap gates: the interval's arithmetic, and the gates (error, convergence and the cascade's cost) on two
+real networks (one trained 10x longer) evaluated by the real cascade on the same samples."""
 
 from __future__ import annotations
 
@@ -11,8 +11,10 @@ import pytest
 
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
+from kinematics.policy import WIDE
 from testkit import quick_model
-from training.paired import paired_bootstrap, paired_gates
+from training.paired import cost_gates, paired_bootstrap, paired_gates
+from training.retrain import FALLBACK_MARGIN, ITERATIONS_MARGIN
 
 
 def test_a_constant_difference_has_a_zero_width_interval():
@@ -62,6 +64,30 @@ def test_the_gates_pass_the_better_network_and_stop_the_worse(models, robot):
     same = paired_gates("benchmark", poses, found["brief"], found["brief"], error_margin_mm=0.0, convergence_margin=0.0)
     assert all(gate["passed"] for gate in same.values())  # a model is never worse than itself
     assert same["network_error_ci_benchmark"]["ci"]["high"] == 0.0
+
+
+def test_the_cost_gates_stop_a_costlier_challenger_and_pass_an_equal_one(models, robot):
+    """The briefly trained network's guesses lie farther from the poses, so the refinement takes more iterations and
+    falls back to the wide retry or the global search more often: beyond the nightly margins."""
+    q, _ = quick_model.nominal_samples(robot, 200, seed=5)
+    found = {name: CascadeEstimator(robot, network).estimate(q) for name, network in models.items()}
+    margins = {"iterations_margin": ITERATIONS_MARGIN, "fallback_margin": FALLBACK_MARGIN}
+    costlier = cost_gates("benchmark", found["brief"], found["longer"], **margins)
+    assert set(costlier) == {"iterations_ci_benchmark", "fallback_ci_benchmark"}
+    brief, longer = found["brief"], found["longer"]
+    more = costlier["iterations_ci_benchmark"]
+    assert more["ci"]["mean"] == pytest.approx(brief.iterations.mean() - longer.iterations.mean(), abs=1e-12)
+    assert more["threshold"] == pytest.approx(ITERATIONS_MARGIN * longer.iterations.mean(), abs=1e-12)
+    assert more["ci"]["high"] > more["threshold"] and not more["passed"]
+    assert more["value"].startswith(f"challenger - champion {more['ci']['mean']:+.3g} iterations, 95% CI [")
+    fallback = costlier["fallback_ci_benchmark"]
+    share = np.mean(brief.stage >= WIDE) - np.mean(longer.stage >= WIDE)
+    assert fallback["ci"]["mean"] == pytest.approx(share, abs=1e-12) and fallback["ci"]["high"] > FALLBACK_MARGIN
+    assert not fallback["passed"]
+    cheaper = cost_gates("benchmark", found["longer"], found["brief"], **margins)
+    assert all(gate["passed"] for gate in cheaper.values())
+    same = cost_gates("benchmark", found["brief"], found["brief"], iterations_margin=0.0, fallback_margin=0.0)
+    assert all(gate["passed"] and gate["ci"]["low"] == gate["ci"]["high"] == 0.0 for gate in same.values())
 
 
 def test_held_out_field_samples_are_those_of_new_logs_in_validation_and_test(models, robot, tmp_path):

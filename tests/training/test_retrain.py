@@ -1,5 +1,6 @@
-"""`training retrain`: nothing new, bootstrap, challenger against champion, the lock, and a
-run killed halfway, each with real logs, real fits and a real registry."""
+"""`training retrain`: nothing new, bootstrap, challenger against champion (its gates and its shadow replay), the
+config's policy refused when out of range, the lock, and a run killed halfway, each with real logs, real fits and a
+real registry."""
 
 from __future__ import annotations
 
@@ -9,15 +10,24 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
+from cablesquad.errors import UserError
+from kinematics.cascade import CascadeEstimator
+from kinematics.fk import Verdict
+from kinematics.network import PoseNetwork
+from kinematics.robot import Robot
+from replay.run import replay_log
 from tests.conftest import PAPER_YAML
 from tests.pipeline.helpers import record_run, write_recipe
 from tests.pipeline.test_sources_hostile import foreign_mcap
+from tests.replay.test_view import Recording
 from tests.training.helpers import BIN, training, write_train_config
 from training.history import HISTORY, read_history
 from training.registry import WritableRegistry
+from training.retrain import load_retrain_config
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +96,9 @@ def test_retraining_lifecycle(job):
     assert report["start"] == "scratch" and report["gates"]["cascade_convergence_100"]["passed"]
     assert "r2_not_worse" not in report["gates"]  # no champion to compare against yet
     assert report["drift"] is None  # nor training data the new logs could drift from
+    assert report["shadow"] is None and "## Shadow replay\n\nNo champion: nothing to replay the new logs against.\n" in (
+        next((job / "models" / "reports").glob("*.md")).read_text()
+    )
     (move,) = read_history(job / "models").moves
     assert (move["version"], move["previous"], move["command"]) == (versions[0], None, "training retrain (config test)")
     assert move["gates"] == report["gates"]
@@ -105,9 +118,14 @@ def test_retraining_lifecycle(job):
     assert report["start"] == "fine-tune" and report["champion_before"] == aliases["champion"]
     assert report["evaluation"]["benchmark"]["champion"]["samples"] == report["evaluation"]["benchmark"]["challenger"]["samples"]
     paired = {"network_error_ci_benchmark", "convergence_ci_benchmark"}  # and on held-out field samples where there are
+    paired |= {"iterations_ci_benchmark", "fallback_ci_benchmark"}  # the cascade's cost
     assert {"no_nans", "cascade_convergence_100", "r2_not_worse"} | paired <= set(report["gates"])
     ci = report["gates"]["network_error_ci_benchmark"]["ci"]
     assert ci["low"] <= ci["mean"] <= ci["high"] and ci["samples"] == report["evaluation"]["benchmark"]["champion"]["samples"]
+    cost = report["gates"]["iterations_ci_benchmark"]
+    bench = report["evaluation"]["benchmark"]
+    assert cost["means"] == {label: bench[label]["cascade_cost"]["iterations_mean"] for label in ("challenger", "champion")}
+    assert cost["threshold"] == pytest.approx(0.1 * cost["means"]["champion"])  # the default margin: 10% of the champion's
     failed = [name for name, gate in report["gates"].items() if not gate["passed"]]
     assert report["decided_by"] == (failed[0] if failed else "every gate passed") and report["promoted"] == (not failed)
     assert f"\nDecided by: {report['decided_by']}" in reports[-1].with_suffix(".md").read_text()
@@ -117,10 +135,52 @@ def test_retraining_lifecycle(job):
     assert list(drift["groups"]) == ["bridge and cables not recorded"] and drift["verdict"]
     assert f"## Drift and coverage\n\n{drift['verdict']}\n" in reports[-1].with_suffix(".md").read_text()
     assert (reports[-1].parent / drift["figure"]).stat().st_size > 0
+    assert_shadow_is_each_model_s_replay(job, report, reports[-1])
     versions, after = _state(job)
     assert len(versions) == 2
     assert after["champion"] == (report["challenger"] if report["promoted"] else aliases["champion"])
     assert read_history(job / "models").last("champion")["version"] == after["champion"]
+
+
+def assert_shadow_is_each_model_s_replay(job: Path, report: dict, path: Path) -> None:
+    """The report's shadow table is each model's own `replay_log` of the new log, and its recording holds both."""
+    shadow, robot = report["shadow"], Robot.from_yaml(PAPER_YAML)
+    assert shadow["models"] == {"champion": report["champion_before"], "challenger": report["challenger"]}
+    assert list(shadow["logs"]) == report["new_logs"] and not shadow["failed"] and not shadow["left_out"]
+    (log,) = report["new_logs"]
+    for label, version in shadow["models"].items():
+        estimator = CascadeEstimator(robot, PoseNetwork(job / "models" / version), residual_tol=1e-3)  # the config's 1 mm
+        result = replay_log(Path(log), robot, estimator).result
+        row = shadow["logs"][log][label]
+        assert row["samples"] == len(result) and row["verdicts"]["converged"] == np.sum(result.verdict == Verdict.CONVERGED)
+        assert row["iterations_median"] == np.median(result.iterations)
+        error = np.hypot(*(result.network[:, :2] - result.reference[:, :2]).T) * 1e3
+        error = error[np.isfinite(error)]  # where the log has a reference pose
+        assert row["network"]["position_rms_mm"] == pytest.approx(np.sqrt(np.mean(error**2)), rel=1e-12)
+        assert f"| {Path(log).name} | {label} | {len(result):,} | {row['converged']:.2%} |" in path.with_suffix(".md").read_text()
+    recording = Recording(path.parent / shadow["recording"])
+    assert (
+        shadow["recording"] == f"{path.stem}-shadow.rrd"
+        and f"Recording: `{shadow['recording']}`" in path.with_suffix(".md").read_text()
+    )
+    for name in ("reference", "champion", "challenger"):
+        assert len(recording.temporal[f"/scene/{name}/platform"]) == shadow["logs"][log]["champion"]["samples"]
+
+
+def test_the_config_s_policy_is_refused_out_of_range(job, tmp_path):
+    config = yaml.safe_load((job / "nightly.yaml").read_text())
+    for section, key, value, expected in (
+        ("gates", "iterations_margin", -0.1, "expected a non-negative number, got -0.1"),
+        ("gates", "fallback_margin", 1.5, "expected a value in [0, 1), got 1.5"),
+        ("shadow", "max_logs", 2.5, "expected 0 (no shadow replay) or more, got 2.5"),
+    ):
+        path = tmp_path / f"{key}.yaml"
+        path.write_text(yaml.safe_dump(config | {section: config.get(section, {}) | {key: value}}))
+        with pytest.raises(UserError) as refused:
+            load_retrain_config(path)
+        assert str(refused.value) == f"{path}: {section}.{key}: {expected}"
+    refused = training("retrain", "--config", path, "--store", tmp_path / "store", "--registry", tmp_path / "models")
+    assert refused.returncode == 1 and refused.stderr == f"Error: {path}: shadow.max_logs: {expected}\n"  # one line
 
 
 def nightly_with_logs(job: Path, folder: Path) -> Path:
