@@ -9,6 +9,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -22,6 +23,9 @@ MIN_GRID_STEP_M = 0.001
 MIN_GRID_STEP_DEG = 0.1
 CONFIGURATION_KINDS = ("nominal", "random")
 POSE_KINDS = ("grid", "random")
+WRENCH_CLOSURE, CABLE_LIMITS = REGIONS = ("wrench-closure", "cable-limits")
+DEFAULT_REGION = ((WRENCH_CLOSURE, 1.0),)  # left out of a recipe's content, so recipes without `region` keep their ids
+SHARE_SUM_TOLERANCE = 1e-9
 FINER = "(a finer grid holds more poses than a build can)"
 
 
@@ -61,8 +65,9 @@ def _configurations(section: Section) -> Configurations:
 
 @dataclass(frozen=True, kw_only=True)
 class Poses:
-    """`grid`: every pose of the step lattice inside the workspace (`limit` > 0 draws that many
-    of them); `random`: `per_configuration` uniform poses inside each configuration's workspace."""
+    """`grid`: every pose of the step lattice inside the region (`limit` > 0 draws that many
+    of them); `random`: `per_configuration` uniform poses inside each configuration's region.
+    `region`: (name, share) pairs in REGIONS order, shares summing to 1 (docs/dataset-format.md)."""
 
     kind: str = cfg.choice(*POSE_KINDS)
     min_tension_factor: float = cfg.number(minimum=0.0, below=1.0)
@@ -71,14 +76,52 @@ class Poses:
     step_deg: float = cfg.number(positive=True, minimum=MIN_GRID_STEP_DEG, expected=f"at least {MIN_GRID_STEP_DEG} {FINER}")
     limit: int = cfg.count(maximum=MAX_SAMPLES, default=0)
     per_configuration: int = cfg.count(maximum=MAX_SAMPLES)
+    region: tuple[tuple[str, float], ...] = DEFAULT_REGION
+
+    @property
+    def shares(self) -> np.ndarray:
+        """The region's shares, in the order of `region`."""
+        return np.array([share for _, share in self.region])
 
 
-NOT_OF_KIND = {"grid": {"per_configuration": 0}, "random": {"step_m": 0.0, "step_deg": 0.0, "limit": 0}}
+NOT_OF_KIND: dict[str, dict[str, Any]] = {
+    "grid": {"per_configuration": 0},
+    "random": {"step_m": 0.0, "step_deg": 0.0, "limit": 0},
+}
+REGION_EXPECTED = f"a region ({', '.join(REGIONS)}) or a mapping of regions to shares summing to 1"
 
 
 def _poses(section: Section) -> Poses:
-    """Each kind takes its own keys; the others' fields are 0."""
-    return cfg.read(Poses, section, given=NOT_OF_KIND[section.choice("kind", POSE_KINDS)])
+    """Each kind takes its own keys; the others' fields are 0. `region` is a name or a mapping, a
+    shape the field kinds do not read, so it is read here and handed to the rest as given."""
+    kind = section.choice("kind", POSE_KINDS)
+    region = _region(section) if section.has("region") else DEFAULT_REGION
+    rest = Section({k: v for k, v in section.data.items() if k != "region"}, section.source, section.path)
+    poses = cfg.read(Poses, rest, given=NOT_OF_KIND[kind] | {"region": region})
+    if kind == "grid" and len(region) > 1 and not poses.limit:
+        raise section.error("limit", "a grid that mixes regions draws `limit` poses by their shares: give limit > 0")
+    return poses
+
+
+def _region(section: Section) -> tuple[tuple[str, float], ...]:
+    """`region: cable-limits` or `region: {wrench-closure: 0.7, cable-limits: 0.3}`, as (name, share)
+    pairs in REGIONS order without the zero shares."""
+    value = section.data["region"]
+    if isinstance(value, str):
+        return ((section.choice("region", REGIONS), 1.0),)
+    if not isinstance(value, dict) or not value:
+        raise section.error(
+            "region", f"expected {REGION_EXPECTED}, got {'an empty mapping' if value == {} else type(value).__name__}"
+        )
+    mix = section.section("region")
+    mix.check_keys(set(), set(REGIONS))
+    shares = {name: mix.number(name) for name in REGIONS if mix.has(name)}
+    for name, share in shares.items():
+        if not 0.0 <= share <= 1.0:
+            raise mix.error(name, f"expected a share in [0, 1], got {share}")
+    if abs(sum(shares.values()) - 1.0) > SHARE_SUM_TOLERANCE:
+        raise section.error("region", f"expected shares summing to 1, got {sum(shares.values()):g} ({shares})")
+    return tuple((name, share) for name, share in shares.items() if share > 0)
 
 
 def _fractions(fractions: tuple[float, float, float]) -> str | None:
@@ -113,6 +156,8 @@ class Recipe:
         """What identifies the recipe's output (the robot by its content hash, not its path)."""
         data = asdict(self)
         data["robot_path"] = None
+        if self.poses.region == DEFAULT_REGION:
+            del data["poses"]["region"]
         data["robot_hash"] = self.robot().content_hash
         return data
 

@@ -72,7 +72,8 @@ def test_a_packaged_config_is_named_and_an_unknown_name_lists_the_packaged_ones(
         "Error: paper-table4: no such file, nor a packaged robot config (packaged: paper-table3)"
     ]
     recipe = run("pipeline", "build-dataset", "nightly", cwd=tmp_path)
-    assert recipe.returncode == 1 and "nor a packaged dataset config (packaged: demo, envelope, paper)" in recipe.stderr
+    assert recipe.returncode == 1
+    assert "nor a packaged dataset config (packaged: demo, envelope, paper, paper-wide)" in recipe.stderr
 
 
 def test_defaults_live_under_the_data_home_whatever_the_folder(tmp_path, data_home):

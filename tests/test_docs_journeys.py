@@ -61,7 +61,7 @@ class Sandbox:
     def __init__(self, root: Path) -> None:
         self.root = root
         shutil.copytree(ROOT / "configs", root / "configs")
-        for name in ("paper", "envelope", "demo"):
+        for name in ("paper", "paper-wide", "envelope", "demo"):
             recipe = yaml.safe_load(write_recipe(root, name, configurations__count=12, poses__per_configuration=40).read_text())
             recipe["robot"] = "../robot/paper-table3.yaml"
             (root / "configs" / "dataset" / f"{name}.yaml").write_text(yaml.safe_dump(recipe))
