@@ -44,14 +44,20 @@ def grid_slice(
     min_cable_m: float | None = None,
 ) -> np.ndarray:
     """The grid poses at one phi inside the workspace, x-major then y, shape (M, 3)."""
+    poses = lattice(robot, config, phi, step_m)
+    return poses[robot.in_workspace(poses, config, min_tension_factor, min_cable_m)]
+
+
+def lattice(robot: Robot, config: np.ndarray, phi: float, step_m: float) -> np.ndarray:
+    """Every multiple of `step_m` in x and y within the pose bounds of one configuration (6,) at one phi, x-major
+    then y, (M, 3): the grid before any region is cut from it."""
     _check_grid(config, step_m)
     lo, hi = robot.pose_bounds(config)
     gx, gy = (
         g.ravel()
         for g in np.meshgrid(_multiples(lo[0, 0], hi[0, 0], step_m), _multiples(lo[0, 1], hi[0, 1], step_m), indexing="ij")
     )
-    poses = np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
-    return poses[robot.in_workspace(poses, config, min_tension_factor, min_cable_m)]
+    return np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
 
 
 def _check_grid(config: np.ndarray, step: float) -> None:

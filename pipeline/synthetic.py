@@ -19,7 +19,7 @@ import numpy as np
 from cablesquad.errors import UserError
 from cablesquad.splits import SPLITS
 from kinematics.robot import Robot
-from kinematics.workspace import MAX_ROUNDS, _multiples, grid_angles, random_poses
+from kinematics.workspace import MAX_ROUNDS, grid_angles, lattice, random_poses
 from pipeline.recipe import CABLE_LIMITS, WRENCH_CLOSURE, Poses, Recipe, Stream
 from pipeline.table import rows, write_shard
 
@@ -217,22 +217,12 @@ def _grid_slices(job) -> dict:
     spec = recipe.poses
     poses, members = [np.empty((0, 3))], [np.empty((0, len(spec.region)), dtype=bool)]
     for phi in angles:
-        lattice = _lattice(robot, q, phi, spec.step_m)
-        inside = np.column_stack([_in_region(robot, lattice, q, spec, name) for name, _ in spec.region])
+        candidates = lattice(robot, q, phi, spec.step_m)
+        inside = np.column_stack([_in_region(robot, candidates, q, spec, name) for name, _ in spec.region])
         kept = inside.any(axis=1)
-        poses.append(lattice[kept])
+        poses.append(candidates[kept])
         members.append(inside[kept])
     return {"poses": np.concatenate(poses), "members": np.concatenate(members), "rows": 0}
-
-
-def _lattice(robot: Robot, config: np.ndarray, phi: float, step_m: float) -> np.ndarray:
-    """Every multiple of `step_m` in x and y within the pose bounds at one phi, x-major then y, (M, 3)."""
-    lo, hi = robot.pose_bounds(config)
-    gx, gy = (
-        g.ravel()
-        for g in np.meshgrid(_multiples(lo[0, 0], hi[0, 0], step_m), _multiples(lo[0, 1], hi[0, 1], step_m), indexing="ij")
-    )
-    return np.stack([gx, gy, np.full(gx.shape, phi)], axis=1)
 
 
 def _in_region(robot: Robot, poses: np.ndarray, config: np.ndarray, spec: Poses, name: str) -> np.ndarray:
