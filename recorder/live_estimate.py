@@ -18,6 +18,7 @@ import pickle
 import sys
 import threading
 from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -68,8 +69,8 @@ class LiveEstimator:
         self.version = estimator.network.version
         self._pending: list[tuple[int, list[str], list[float]]] = []
         self._lock = threading.Lock()
-        self._times: dict[str, list[int]] = {name: [] for name in JOINT_NAMES}
-        self._values: dict[str, list[float]] = {name: [] for name in JOINT_NAMES}
+        self._times = {name: np.empty(0, dtype=np.int64) for name in JOINT_NAMES}  # in arrival order
+        self._values = {name: np.empty(0) for name in JOINT_NAMES}
         self._next_ns: int | None = None  # the next sample time of the grid
         self._accepted: tuple[np.ndarray, np.ndarray, int] | None = None
 
@@ -117,25 +118,31 @@ class LiveEstimator:
         return LiveSample(t_ns, q, spread, result)
 
     def _gather(self) -> None:
-        """Move the readings handed over into the per-joint windows, dropping those older than WINDOW_NS."""
+        """Append the readings handed over to the per-joint windows, dropping those older than WINDOW_NS. Whole
+        batches at a time, in numpy: at the rated load this runs on thousands of readings a step."""
         with self._lock:
             pending, self._pending = self._pending, []
-        for stamp_ns, names, positions in pending:
-            for name, value in zip(names, positions, strict=False):
-                if name in self._times:
-                    self._times[name].append(stamp_ns)
-                    self._values[name].append(value)
-        for name, times in self._times.items():
-            if times and times[0] < times[-1] - WINDOW_NS:
-                old = bisect.bisect_left(times, times[-1] - WINDOW_NS)  # in time order but for network reordering
-                del times[:old], self._values[name][:old]
+        if not pending:
+            return
+        stamps, names, positions = zip(*pending, strict=True)
+        counts = np.fromiter(map(len, names), dtype=np.intp, count=len(names))
+        flat_names = np.array(list(chain.from_iterable(names)))
+        flat_times = np.repeat(np.array(stamps, dtype=np.int64), counts)
+        flat_values = np.fromiter(chain.from_iterable(positions), dtype=float)  # as long as flat_names, or an error
+        for name in JOINT_NAMES:
+            mine = flat_names == name
+            if mine.any():
+                held = np.concatenate([self._times[name], flat_times[mine]])
+                old = bisect.bisect_left(held, held[-1] - WINDOW_NS)  # in time order but for network reordering
+                self._times[name] = held[old:]
+                self._values[name] = np.concatenate([self._values[name], flat_values[mine]])[old:]
 
     def _streams(self) -> LogStreams:
         """The windows as the log reader gives a log's streams: stamps that go back by more than a clock jump left
         out, the rest in time order."""
         joints = {}
-        for name, times in self._times.items():
-            t, v = np.asarray(times, dtype=np.int64), np.asarray(self._values[name], dtype=float)
+        for name, t in self._times.items():
+            v = self._values[name]
             keep = forward_in_time(t)[0]
             order = np.argsort(t[keep], kind="stable")
             joints[name] = t[keep][order], v[keep][order]

@@ -64,16 +64,16 @@ def write_item(item: object) -> None:
     sys.stdout.buffer.flush()
 
 
-def start_helper(module: str, *args: str) -> subprocess.Popen:
+def start_helper(module: str, *args: str, pipe_bytes: int = PIPE_BYTES) -> subprocess.Popen:
     """`python -m module args` as a helper process (`_as_helper`), its stdin and stdout non-blocking pipes of
-    PIPE_BYTES."""
+    `pipe_bytes`."""
     process = subprocess.Popen(
         [sys.executable, "-m", module, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=_as_helper
     )
     for pipe in (process.stdin, process.stdout):
         fd = cast(IO[bytes], pipe).fileno()
-        with contextlib.suppress(OSError):  # a smaller pipe only means more waits in memory here
-            fcntl.fcntl(fd, F_SETPIPE_SZ, PIPE_BYTES)
+        with contextlib.suppress(OSError):  # a pipe of another size only means more or less waits in memory here
+            fcntl.fcntl(fd, F_SETPIPE_SZ, pipe_bytes)
         os.set_blocking(fd, False)
     return process
 

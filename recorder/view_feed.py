@@ -4,8 +4,9 @@ that never blocks the loop.
 The loop hands over what the view draws: the newest configuration readings (without `--estimate`), the estimator's
 records, and each second the per-source health; every PERIOD_S (`exchange`) they go out as one update. An update the
 pipe does not take waits in a queue of at most QUEUE_UPDATES; past that, new updates are dropped (the view's only,
-never a frame of the log) and counted (`dropped`). A view process that exits (its viewer closed, a file it cannot
-write) is warned about once; the recording goes on.
+never a frame of the log) and counted (`dropped`). The pipe holds one page (PIPE_BYTES), so that it is the queue,
+counted in updates, that bounds how far behind the view can fall. A view process that exits (its viewer closed, a
+file it cannot write) is warned about once; the recording goes on.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from recorder.live_process import drain, exit_status, first_answer, framed, star
 
 PERIOD_S = 0.05  # how often an update goes to the view: 20 a second, the estimator's default rate
 QUEUE_UPDATES = 200  # updates held for a view that does not keep up (10 s of them); past this they are dropped
+PIPE_BYTES = 4096  # the view's pipe: one page, the least a pipe holds (a few updates)
 START_S = 30.0  # how long the view process may take to import Rerun and open its target
 STOP_S = 10.0  # at the end, how long the view may take for the updates still queued and to flush its sink
 TARGETS = ("spawn", "serve")
@@ -35,7 +37,9 @@ class ViewFeed:
 
     def __init__(self, target: str, robot_yaml: Path, estimate: bool, warn: Callable[[str], None]) -> None:
         self.warn = warn
-        self.process = start_helper("recorder.live_view", target, str(robot_yaml), "1" if estimate else "0")
+        self.process = start_helper(
+            "recorder.live_view", target, str(robot_yaml), "1" if estimate else "0", pipe_bytes=PIPE_BYTES
+        )
         self._in = cast(IO[bytes], self.process.stdin)
         self._readings: dict[str, float] = {}
         self._records: list[tuple] = []

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -12,6 +13,11 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
+
+from kinematics.paper import PAPER_ROBOT
+from kinematics.robot import Robot
+from recorder.simulate import CLEAN, DEFAULT_RATES, make_truth, schedule
+from recorder.wire import SOURCES
 
 BIN = Path(sys.executable).parent
 READY_TIMEOUT_S = 30.0
@@ -28,6 +34,12 @@ class StartedRecorder:
     @property
     def addresses(self) -> dict[str, tuple[str, int]]:
         return {bound["transport"]: (bound["host"], bound["port"]) for bound in self.ready["listen"]}
+
+    @property
+    def helpers(self) -> list[int]:
+        """The process ids of its helper processes (the live estimator's, the live view's), in start order."""
+        pid = self.process.pid
+        return [int(child) for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
 
     @property
     def log(self) -> Path:
@@ -75,3 +87,26 @@ def _wait_ready(process: subprocess.Popen, ready_file: Path, timeout_s: float) -
 def _stderr(process: subprocess.Popen) -> str:
     _, err = process.communicate(timeout=30)
     return err or ""
+
+
+def walk_frames(rate: float, seconds: float, epoch_ns: int) -> list[bytes]:
+    """The frames of a clean simulated walk of the published robot, in send order, every source's rate scaled so that
+    the squad sends `rate` frames a second in the default rates' mix (source clocks from `epoch_ns`)."""
+    robot = Robot.from_yaml(PAPER_ROBOT)
+    scale = rate / sum(DEFAULT_RATES[source.kind] for source in SOURCES.values())
+    rates = {kind: kind_rate * scale for kind, kind_rate in DEFAULT_RATES.items()}
+    return [item.frame for item in schedule(robot, make_truth(robot, "walk", seconds, seed=1), CLEAN, rates, 2, epoch_ns)]
+
+
+def paced_send(address: tuple[str, int], blobs: list[bytes], rate: float) -> float:
+    """Send `blobs` over UDP at `rate` a second in 1 ms batches; returns the achieved rate."""
+    batch = max(1, int(rate / 1000))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        start = time.perf_counter()
+        for i in range(0, len(blobs), batch):
+            wait = start + i / rate - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            for blob in blobs[i : i + batch]:
+                sock.sendto(blob, address)
+        return len(blobs) / (time.perf_counter() - start)

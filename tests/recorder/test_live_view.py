@@ -1,12 +1,16 @@
 """`recorder record --view`: the live Rerun view of a real recording, read back from its .rrd, shows at each live
 estimate the q, pose, verdict and residual the log holds, and each second the per-source health the log's
-diagnostics hold; a view that cannot open, or stops, costs the recording nothing."""
+diagnostics hold; a view that cannot open, stops, or falls behind costs the recording nothing (one that falls behind
+loses view updates, counted, never a frame)."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import queue
 import signal
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -19,7 +23,9 @@ from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.log_format import JOINT_NAMES, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATED, TOPIC_ESTIMATOR_STATUS, TOPIC_JOINTS, stamp_ns
 from recorder.reader import raw_frames
+from recorder.salvage import salvage
 from recorder.simulate import CLEAN, DEFAULT_RATES, make_truth, schedule, send
+from recorder.view_feed import PERIOD_S, QUEUE_UPDATES
 from recorder.wire import SOURCES
 from testkit.recorder import start_recorder
 from tests.conftest import PAPER_YAML
@@ -28,6 +34,8 @@ from tests.recorder.test_live_estimate import decoded, floats, registry, run_rec
 
 HEALTH = ("rate_hz", "lost", "silence_s", "clock_offset_ms")
 FLOAT32 = 2.0**-24  # Rerun keeps positions as float32: the relative rounding of a float64
+VIEW_QUEUE_S = QUEUE_UPDATES * PERIOD_S  # how long a stopped view takes to fill the queue
+DROPPING = "the live view does not keep up: view updates are dropped (not frames of the log)"
 
 
 class LiveRecording:
@@ -145,17 +153,69 @@ def test_a_view_that_cannot_open_is_a_warning_and_the_recording_loses_nothing(tm
     assert len(raw_frames(log)) == len(sent)
 
 
-def test_the_recording_goes_on_when_the_view_process_dies(tmp_path):
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM], ids=["killed", "terminated"])
+def test_the_recording_goes_on_when_the_view_process_dies(tmp_path, how):
     sent = frames(1.0)
     recorder = RecorderProcess(tmp_path / "logs", "--view", str(tmp_path / "live.rrd"))
-    pid = recorder.process.pid
-    [view] = map(int, Path(f"/proc/{pid}/task/{pid}/children").read_text().split())
-    os.kill(view, signal.SIGKILL)
+    [view] = recorder.helpers
+    os.kill(view, how)
     send(sent, recorder.addresses["udp"], "udp", 1.0)
     time.sleep(0.3)
     [log], err = recorder.stop()
-    assert "warning: the live view stopped (exit status -9); the recording goes on without it" in err
+    warnings = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert warnings == [f"warning: the live view stopped (exit status {-how}); the recording goes on without it"]
     assert len(raw_frames(log)) == len(sent)
+
+
+def lines_of(stream) -> queue.Queue[str]:
+    """The lines of `stream` as they come, read by a thread of its own; "" once it closes."""
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
+        for line in stream:
+            lines.put(line)
+        lines.put("")
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines
+
+
+def test_a_view_that_falls_behind_loses_view_updates_never_a_frame(tmp_path):
+    # The view stopped (SIGSTOP) while frames arrive: its pipe (a page) and then the queue fill, at 20 updates a
+    # second, 200 updates in about 10 s; from then on updates are dropped. Sending lasts long enough to see that, then
+    # the view goes on (SIGCONT), catches up and shows the count.
+    sent = frames(VIEW_QUEUE_S + 8.0)
+    rrd = tmp_path / "live.rrd"
+    recorder = RecorderProcess(tmp_path / "logs", "--view", str(rrd), "--json")
+    [view] = recorder.helpers
+    stderr = lines_of(recorder.process.stderr)
+    sender = threading.Thread(target=send, args=(sent, recorder.addresses["udp"], "udp", 1.0))
+    os.kill(view, signal.SIGSTOP)
+    try:
+        sender.start()
+        said = []
+        while DROPPING not in (line := stderr.get(timeout=VIEW_QUEUE_S + 8.0)):
+            said.append(line)
+    finally:
+        os.kill(view, signal.SIGCONT)
+    sender.join()
+    time.sleep(0.3)
+    recorder.process.send_signal(signal.SIGINT)
+    summary = json.loads(recorder.process.stdout.read())
+    assert recorder.process.wait(timeout=60) == 0
+    said += [line, *iter(stderr.get, "")]
+    assert [line for line in said if line.startswith("warning:")] == [f"warning: {DROPPING}\n"]
+
+    assert sum(source["received"] for source in summary["sources"].values()) == len(sent)
+    assert all(source["lost"] == 0 for source in summary["sources"].values())
+    dropped, updates = summary["view"]["dropped"], summary["view"]["updates"]
+    assert dropped > 0 and updates > QUEUE_UPDATES
+    assert f"live view: {updates} updates sent, {dropped} dropped (view updates only)\n" in said
+    [log] = [Path(file["path"]) for file in summary["files"]]
+    assert salvage(log).intact
+    assert len(raw_frames(log)) == len(sent)
+    shown = LiveRecording(rrd).rows["/health/view_dropped"]
+    assert shown[max(shown)]["Scalars:scalars"][0] == dropped  # the view's last health: the run's count
 
 
 def test_a_view_target_that_is_none_of_the_three_is_refused_by_name(tmp_path):
