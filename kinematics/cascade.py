@@ -24,6 +24,7 @@ from kinematics.robot import Robot
 from kinematics.suspect import PLATFORM_MOTION, Prior
 
 NETWORK, WARM = 0, 1  # which start a sample's solve came from (`start`)
+Accepted = tuple[np.ndarray, np.ndarray, float]  # a time series' last accepted pose, its covariance and time (s)
 
 
 @dataclass(slots=True)
@@ -122,16 +123,23 @@ class CascadeEstimator:
     def noise(self) -> NoiseModel:
         return self.policy.noise
 
-    def estimate(self, q: np.ndarray, spread: np.ndarray | None = None, times_s: np.ndarray | None = None) -> CascadeResult:
+    def estimate(
+        self,
+        q: np.ndarray,
+        spread: np.ndarray | None = None,
+        times_s: np.ndarray | None = None,
+        accepted: Accepted | None = None,
+    ) -> CascadeResult:
         """Poses for a batch q (N, 10): the network's guesses, refined together (vectorised).
         `spread` (N, 10) adds a standard deviation to each input beyond the noise model (m, rad),
         e.g. from aligning the streams in time. With `times_s` (N,), samples in time order, a
-        failed sample's prior for `suspect_cable` is the latest accepted sample before it."""
+        failed sample's prior for `suspect_cable` is the latest accepted sample before it
+        (`accepted`: one before the batch, as the previous batch of a time series left it)."""
         q = _as_inputs(q)
         n = len(q)
         began = time.perf_counter()
         guesses = self.network.predict(q)
-        found = self.policy.solve_batch(q[:, :4], q[:, 4:], guesses, spread, times_s)
+        found = self.policy.solve_batch(q[:, :4], q[:, 4:], guesses, spread, times_s, accepted)
         seconds = np.full(n, (time.perf_counter() - began) / max(n, 1))
         return _result(found, guesses, seconds, np.full(n, NETWORK, np.int8))
 
@@ -158,20 +166,25 @@ class CascadeEstimator:
         )
 
     def stream(
-        self, q: np.ndarray, warm_start: bool = True, spread: np.ndarray | None = None, times_s: np.ndarray | None = None
+        self,
+        q: np.ndarray,
+        warm_start: bool = True,
+        spread: np.ndarray | None = None,
+        times_s: np.ndarray | None = None,
+        previous: np.ndarray | None = None,
+        accepted: Accepted | None = None,
     ) -> CascadeResult:
         """Samples q (N, 10) one at a time in order, as a control loop sees them. With
         `warm_start`, each solve starts from the previous converged pose, and falls back to the
         network's guess whenever that does not settle within the policy's WARM_REACH of it. With
         `times_s` (N,), a sample that fails the test is judged for `suspect_cable` against the
-        last accepted pose (whether or not warm starts are used)."""
+        last accepted pose (whether or not warm starts are used). `previous` (the pose of the
+        sample before the first, where it converged) and `accepted` go on from an earlier stream."""
         q = _as_inputs(q)
         n = len(q)
         out = Solutions.empty(n)
         guesses, seconds = np.full((n, 3), np.nan), np.zeros(n)
         start = np.full(n, NETWORK, dtype=np.int8)
-        previous = None
-        accepted: tuple[np.ndarray, np.ndarray, float] | None = None  # the last accepted pose, its covariance and time
         for i, row in enumerate(q):
             began = time.perf_counter()
             extra = None if spread is None else spread[i]

@@ -99,12 +99,13 @@ def random_start(
     lengths: np.ndarray,
     configs: np.ndarray,
     *,
-    seed: int = 0,
+    seed: int | np.random.Generator = 0,
     residual_tol: float = RESIDUAL_TOL_M,
     max_iter: int = 100,
 ) -> FKResult:
     """The published baseline: Gauss-Newton (Newton-Raphson on the normal equations) from one
-    uniformly random pose inside the pose bounds per sample, without damping or bounds."""
+    uniformly random pose inside the pose bounds per sample, without damping or bounds. A
+    generator as `seed` goes on drawing, so batches of a series draw the starts of the whole."""
     lengths = as_lengths(lengths)
     configs = as_configs(configs, len(lengths))
     lo, hi = robot.pose_bounds(configs)

@@ -222,7 +222,9 @@ class Robot:
 
         return refine(self, lengths, configs, initial, **options)
 
-    def forward_random_start(self, lengths: np.ndarray, configs: np.ndarray, seed: int = 0, **options) -> FKResult:
+    def forward_random_start(
+        self, lengths: np.ndarray, configs: np.ndarray, seed: int | np.random.Generator = 0, **options
+    ) -> FKResult:
         """Baseline FK: Gauss-Newton from one random guess per sample; see `kinematics.fk.random_start`."""
         from kinematics.fk import random_start
 

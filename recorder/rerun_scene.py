@@ -29,16 +29,34 @@ import rerun_cli
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
 
-ESTIMATE_COLOURS = {"reference": (0, 90, 230), "network": (0, 0, 0), "cascade": (220, 30, 30), "baseline": (0, 150, 60)}
+# champion and challenger: the cascades of two models side by side (training/shadow.py's shadow replay)
+ESTIMATE_COLOURS = {
+    "reference": (0, 90, 230),
+    "network": (0, 0, 0),
+    "cascade": (220, 30, 30),
+    "baseline": (0, 150, 60),
+    "champion": (130, 50, 190),
+    "challenger": (240, 130, 0),
+}
 ESTIMATE_LEGEND = {
     "reference": "reference (tracker)",
     "network": "network",
     "cascade": "cascade",
     "baseline": "baseline (random-start NR)",
+    "champion": "champion's cascade",
+    "challenger": "challenger's cascade",
 }
-COLOUR_NAMES = {"reference": "blue", "network": "black", "cascade": "red", "baseline": "green"}
-OUTLINE_PX = {"reference": 5.0, "baseline": 2.0, "network": 1.5, "cascade": 1.5}  # the reference widest, under the rest
-DRAW_ORDER = {"reference": 10.0, "baseline": 20.0, "network": 30.0, "cascade": 40.0}
+COLOUR_NAMES = {
+    "reference": "blue",
+    "network": "black",
+    "cascade": "red",
+    "baseline": "green",
+    "champion": "purple",
+    "challenger": "orange",
+}
+# the reference widest, under the rest
+OUTLINE_PX = {"reference": 5.0, "baseline": 2.0, "network": 1.5, "cascade": 1.5, "champion": 3.0, "challenger": 1.5}
+DRAW_ORDER = {"reference": 10.0, "baseline": 20.0, "network": 30.0, "cascade": 40.0, "champion": 25.0, "challenger": 35.0}
 STAY_COLOUR = (150, 150, 150)
 ANCHOR_COLOUR = (230, 140, 0)
 CABLE_COLOUR = (90, 90, 90)
@@ -68,13 +86,25 @@ class Indexes:
 
 
 def scene_bounds(robot: Robot, configs: np.ndarray, poses: list[np.ndarray]) -> np.ndarray:
-    """[[x_min, y_min], [x_max, y_max]] in {g}: the origin, base points, every anchor and stay-cable end of `configs`
-    (N, 6) and platform corner of `poses` (each (N, 3)), with a margin; a view's fixed bounds."""
-    points = [np.zeros((1, 2)), robot.base, robot.anchors(configs).reshape(-1, 2), stay_cables(robot, configs).reshape(-1, 2)]
+    """[[x_min, y_min], [x_max, y_max]] in {g}: the `scene_extent` of `configs` and `poses`, with a margin; a view's
+    fixed bounds."""
+    return framed(scene_extent(robot, configs, poses))
+
+
+def scene_extent(robot: Robot, configs: np.ndarray, poses: list[np.ndarray], farthest: np.ndarray | None = None) -> np.ndarray:
+    """[[x_min, y_min], [x_max, y_max]] in {g} of the origin, base points, every anchor and stay-cable end of `configs`
+    (N, 6) (`farthest` as in `stay_cables`) and platform corner of `poses` (each (N, 3))."""
+    stays = stay_cables(robot, configs, farthest)
+    points = [np.zeros((1, 2)), robot.base, robot.anchors(configs).reshape(-1, 2), stays.reshape(-1, 2)]
     points += [attachment_points(robot, p).reshape(-1, 2) for p in poses]
     xy = np.concatenate(points)
     xy = xy[np.all(np.isfinite(xy), axis=1)]
-    low, high = xy.min(axis=0), xy.max(axis=0)
+    return np.stack([xy.min(axis=0), xy.max(axis=0)])
+
+
+def framed(extent: np.ndarray) -> np.ndarray:
+    """`extent` ([[x_min, y_min], [x_max, y_max]]) grown on every side by BOUNDS_MARGIN of its larger side."""
+    low, high = extent
     margin = BOUNDS_MARGIN * float(np.max(high - low))
     return np.stack([low - margin, high + margin])
 
@@ -139,11 +169,18 @@ def log_frame_and_legend(rec: rr.RecordingStream, names: list[str], bounds: np.n
     )
 
 
-def send_context(rec: rr.RecordingStream, robot: Robot, configs: np.ndarray, driven: np.ndarray, indexes: Indexes) -> np.ndarray:
-    """Stay cables and anchors of `configs` (N, 6) and the driving cables from the anchors to the platform at `driven`
-    (N, 3), each with a row only where known; returns the anchors (N, 4, 2)."""
+def send_context(
+    rec: rr.RecordingStream,
+    robot: Robot,
+    configs: np.ndarray,
+    driven: np.ndarray,
+    indexes: Indexes,
+    farthest: np.ndarray | None = None,
+) -> np.ndarray:
+    """Stay cables (`farthest` as in `stay_cables`) and anchors of `configs` (N, 6) and the driving cables from the
+    anchors to the platform at `driven` (N, 3), each with a row only where known; returns the anchors (N, 4, 2)."""
     anchors = robot.anchors(configs)
-    send_known(rec, "scene/stay_cables", indexes, rr.LineStrips2D, "strips", stay_cables(robot, configs))
+    send_known(rec, "scene/stay_cables", indexes, rr.LineStrips2D, "strips", stay_cables(robot, configs, farthest))
     send_known(rec, "scene/anchors", indexes, rr.Points2D, "positions", anchors)
     cables = np.stack([anchors, attachment_points(robot, driven)], axis=2)
     send_known(rec, "scene/cables", indexes, rr.LineStrips2D, "strips", cables)
@@ -167,14 +204,16 @@ def style_context(rec: rr.RecordingStream) -> None:
     log_static(rec, "scene/cables", rr.LineStrips2D.from_fields(colors=CABLE_COLOUR, radii=px(LINE_PX / 2)))
 
 
-def stay_cables(robot: Robot, configs: np.ndarray) -> np.ndarray:
-    """Each stay cable from its base point along its inclination, past its farthest anchor: (N, 2, 2, 2)."""
+def stay_cables(robot: Robot, configs: np.ndarray, farthest: np.ndarray | None = None) -> np.ndarray:
+    """Each stay cable from its base point along its inclination, past its farthest anchor of `configs` (or, per
+    sample, the travel `farthest` (N, 2) of each stay cable's farthest anchor): (N, 2, 2, 2)."""
     strips = []
     for column in (0, 1):
         riders = robot.angle_column == column
         base = robot.base[np.argmax(riders)]
         u = configs[:, :4][:, riders]
-        reach = (np.max(u[np.isfinite(u)]) if np.isfinite(u).any() else 0.0) + 2 * robot.platform_radius
+        far = (np.max(u[np.isfinite(u)]) if np.isfinite(u).any() else 0.0) if farthest is None else farthest[:, column, None]
+        reach = far + 2 * robot.platform_radius
         theta = configs[:, 4 + column]
         tip = base + reach * np.stack([-np.cos(theta), np.sin(theta)], axis=1)
         strips.append(np.stack([np.broadcast_to(base, tip.shape), tip], axis=1))

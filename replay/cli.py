@@ -7,6 +7,7 @@ import functools
 import json
 import time
 from pathlib import Path
+from typing import cast
 
 import click
 import numpy as np
@@ -36,14 +37,21 @@ from pipeline.arrays import split_for_robot, text_arrays
 from pipeline.store import Store
 from recorder.info import log_files
 from replay.figure import error_figure
-from replay.outputs import summary, write_mcap, write_parquet, write_summary
-from replay.paper import paper_experiment
+from replay.outputs import EstimatesWriter, SamplesWriter, summary, write_parquet, write_summary
+from replay.paper import TABLE_4_COLUMNS, paper_experiment, table_4_rows
 from replay.parallel import each_log
-from replay.results import as_replay
-from replay.run import SOLVES, WINDOW_S, LogReplay, ReplayError, replay_log
-from replay.view import open_viewer, write_recording
+from replay.results import Digests, as_replay
+from replay.run import SOLVES, WINDOW_S, ReplayError, WindowedReplay
+from replay.view import RecordingWriter, open_viewer
 
 console = wide_console(stderr=True)
+OUTPUTS = {  # label: file name, of the outputs of one log's replay
+    "recording": "replay.rrd",
+    "estimates": "estimates.mcap",
+    "samples": "samples.parquet",
+    "figure": "errors.png",
+    "summary": "summary.json",
+}
 
 model_option = click.option(
     "--model", "model", default="champion", show_default=True, help="Model version, unique prefix or alias in the registry."
@@ -161,8 +169,8 @@ def main() -> None:
     default=WINDOW_S,
     show_default=True,
     type=click.FloatRange(0.0, min_open=True),
-    help="Seconds of log read and synchronised at a time, so a long log is held a window at a time (the samples are "
-    "the same for any window).",
+    help="Seconds of log read, synchronised, estimated and written at a time, so a long log is held a window at a "
+    "time (the samples, verdicts and suspect cables are the same for any window).",
 )
 @click.option("--strict", is_flag=True, help="With several logs: stop at the first that cannot be replayed, writing none.")
 @click.option(
@@ -230,13 +238,15 @@ def _run_one(
     recording opened when asked."""
     out_dir = _writable_out(out_dir)
     started = time.perf_counter()
-    replayed, report = _replayed(log, estimator, options)
-    with console.status("writing outputs"):
-        paths = _write_outputs(out_dir, lambda folder: _replay_outputs(folder, log, estimator, replayed, report))
+    replay = WindowedReplay(log, estimator.robot, estimator, **options)
+    with console.status(f"replaying {log.name}"):
+        paths = _write_outputs(out_dir, functools.partial(_replay_outputs, replay=replay, log=log, estimator=estimator))
+    _print_warnings(replay.warnings)
+    report = _written_summary(paths)
     if as_json:
         print_json(report | {"paths": {label: str(path) for label, path in paths.items()}})
     else:
-        took = f"{len(replayed.result):,} samples in {time.perf_counter() - started:.1f} s"
+        took = f"{report['samples']:,} samples in {time.perf_counter() - started:.1f} s"
         _print_summary(report, f"{log.name}: model {estimator.network.version}, {took}")
     for label, path in paths.items():
         console.print(f"{label:>10}: {path}")
@@ -244,18 +254,9 @@ def _run_one(
     _view(paths["recording"], spawn, serve)
 
 
-def _replayed(log: Path, estimator: CascadeEstimator, options: dict) -> tuple[LogReplay, dict]:
-    """The replay of one log and its summary (summary.json's content), the log's faults printed as warnings."""
-    with console.status(f"replaying {log.name}"):
-        replayed = replay_log(log, estimator.robot, estimator, **options)
-    _print_warnings(replayed.warnings)
-    return replayed, _report(log, estimator, replayed)
-
-
-def _report(log: Path, estimator: CascadeEstimator, replayed: LogReplay) -> dict:
-    """summary.json's content for one replay."""
-    run = {"log": str(log), "model": estimator.network.version, "warnings": replayed.warnings}
-    return summary(replayed.result) | run
+def _written_summary(paths: dict[str, Path]) -> dict:
+    """summary.json's content, as a replay wrote it."""
+    return cast(dict, from_json(paths["summary"].read_text()))
 
 
 def _print_warnings(notes: list[str]) -> None:
@@ -263,22 +264,27 @@ def _print_warnings(notes: list[str]) -> None:
         console.print(f"[yellow]warning[/yellow]: {escape(note)}")
 
 
-def _replay_outputs(folder: Path, log: Path, estimator: CascadeEstimator, replayed: LogReplay, report: dict) -> dict[str, Path]:
-    """Every output of one replay, written into `folder`."""
-    result = replayed.result
-    return {
-        "recording": write_recording(folder / "replay.rrd", estimator.robot, result),
-        "estimates": write_mcap(
-            folder / "estimates.mcap",
-            estimator.robot,
-            result,
-            replayed.robot_yaml,
-            {"log": str(log), "model": estimator.network.version},
-        ),
-        "samples": write_parquet(folder / "samples.parquet", result),
-        "figure": error_figure(folder / "errors.png", result),
-        "summary": write_summary(folder / "summary.json", report),
-    }
+def _replay_outputs(folder: Path, replay: WindowedReplay, log: Path, estimator: CascadeEstimator) -> dict[str, Path]:
+    """Every output of one log's replay written into `folder` as the log is replayed, window by window; the summary
+    (summary.json: the whole log's, with the log, the model and the log's warnings) and the figure at the end."""
+    robot, run = estimator.robot, {"log": str(log), "model": estimator.network.version}
+    paths = {label: folder / name for label, name in OUTPUTS.items()}
+    digests = Digests()
+    with (
+        RecordingWriter(paths["recording"], robot, replay.name) as recording,
+        EstimatesWriter(paths["estimates"], robot, replay.robot_yaml, run) as estimates,
+        SamplesWriter(paths["samples"]) as samples,
+    ):
+        for result in replay.results():
+            recording.write(result)
+            estimates.write(result)
+            samples.write(result)
+            digests.add(result)
+        whole = digests.joined()
+        recording.finish(whole)
+    error_figure(paths["figure"], whole)
+    write_summary(paths["summary"], summary(whole) | run | {"warnings": replay.warnings})
+    return paths
 
 
 def _distinct_stems(logs: list[Path]) -> list[Path]:
@@ -339,24 +345,23 @@ def _replay_and_write(estimator: CascadeEstimator, log: Path, options: dict, wri
     """One log of a batch replayed and written (in a worker process, with --workers): its summary and warnings,
     or why it cannot be replayed."""
     try:
-        replayed = replay_log(log, estimator.robot, estimator, **options)
+        replay = WindowedReplay(log, estimator.robot, estimator, **options)
+        paths = write(log, functools.partial(_replay_outputs, replay=replay, log=log, estimator=estimator))
     except ReplayError as exc:
         return str(exc), []
-    report = _report(log, estimator, replayed)
-    write(log, functools.partial(_replay_outputs, log=log, estimator=estimator, replayed=replayed, report=report))
-    return report, replayed.warnings
+    return _written_summary(paths), replay.warnings
 
 
-def _write_into(out_root: Path, log: Path, outputs) -> None:
+def _write_into(out_root: Path, log: Path, outputs) -> dict[str, Path]:
     """One log's outputs into its subfolder of `out_root`."""
-    _write_outputs(out_root / log.stem, outputs)
+    return _write_outputs(out_root / log.stem, outputs)
 
 
-def _write_staged(staging: Path, log: Path, outputs) -> None:
+def _write_staged(staging: Path, log: Path, outputs) -> dict[str, Path]:
     """One log's outputs into its subfolder of the staging folder."""
     folder = staging / log.stem
     folder.mkdir()
-    outputs(folder)
+    return outputs(folder)
 
 
 def _print_batch(rows: dict[Path, dict | str], model: str) -> None:
@@ -451,18 +456,25 @@ def _print_report(name: str, report: dict, title: str) -> None:
 @json_option
 @reported
 def paper_experiment_command(model, dataset, store_dir, out_dir, seed, robot_path, registry_dir, as_json) -> None:
-    """The published evaluation with our code: 50-point trajectory (and a validation split),
-    random-start Newton-Raphson vs network alone vs cascade, next to the paper's table 4."""
+    """The published evaluation with our code: 50-point trajectory (all of it, then its points inside and
+    outside the wrench-closure workspace apart; and a validation split), random-start Newton-Raphson vs
+    network alone vs cascade, next to the paper's table 4."""
     estimator = _estimator(robot_path, registry_dir, model, dict.fromkeys(ACCEPTANCE))
     validation = split_for_robot(Store(store_dir), dataset, "validation", estimator.network.robot_hash) if dataset else None
     with console.status("running the published experiment"):
         paths = _write_outputs(out_dir, lambda folder: paper_experiment(folder, estimator, validation, seed=seed))
     for label, path in paths.items():
         console.print(f"{label:>10}: {path}")
+    record = from_json(paths["results"].read_text())
     if as_json:
-        print_json(from_json(paths["results"].read_text()) | {"paths": {label: str(path) for label, path in paths.items()}})
-    else:
-        click.echo(paths["report"])
+        print_json(record | {"paths": {label: str(path) for label, path in paths.items()}})
+        return
+    for name, table in record["results"].items():
+        printed = Table(*TABLE_4_COLUMNS, title=escape(name))
+        for row in table_4_rows(table):
+            printed.add_row(*row)
+        wide_console().print(printed)
+    click.echo(paths["report"])
 
 
 def _writable_out(out_dir: Path) -> Path:

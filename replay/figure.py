@@ -10,7 +10,7 @@ from matplotlib.figure import Figure
 
 from kinematics.accuracy import AXES, UNITS
 from kinematics.fk import Verdict
-from replay.results import ReplayResult
+from replay.results import Digest, ReplayResult
 
 FIGSIZE_IN = (12.0, 4.0)
 DPI = 100
@@ -19,7 +19,7 @@ PER_SI_UNIT = {"mm": 1e3, "deg": float(np.degrees(1.0))}
 BINS = 30
 
 
-def error_figure(path: Path, result: ReplayResult) -> Path:
+def error_figure(path: Path, result: ReplayResult | Digest) -> Path:
     """Write the figure for `result` to `path` (PNG, FIGSIZE_IN at DPI); returns `path`."""
     path = Path(path)
     fig = Figure(figsize=FIGSIZE_IN, dpi=DPI, layout="constrained")
@@ -31,7 +31,7 @@ def error_figure(path: Path, result: ReplayResult) -> Path:
     return path
 
 
-def _error_histograms(fig: Figure, result: ReplayResult) -> None:
+def _error_histograms(fig: Figure, result: ReplayResult | Digest) -> None:
     """One histogram per axis, network black and cascade red, over the samples each estimate has."""
     reference = np.asarray(result.reference, dtype=float)
     errors = {}
@@ -58,7 +58,7 @@ def _bins(values: np.ndarray) -> np.ndarray:
     return np.linspace(lo, hi, BINS + 1)
 
 
-def _residual_and_verdict(fig: Figure, result: ReplayResult) -> None:
+def _residual_and_verdict(fig: Figure, result: ReplayResult | Digest) -> None:
     """Residual (log scale where positive) and verdict code against time since the first sample."""
     fig.suptitle(f"{result.name}: no reference pose in this log, residual and verdict over time")
     seconds = np.asarray(result.seconds, dtype=float)

@@ -1,9 +1,12 @@
 """What a replay leaves behind besides the Rerun recording: the estimated poses and the scene as MCAP (to
-overlay in Foxglove), a Parquet row per sample, and the summary a crew reads first."""
+overlay in Foxglove), a Parquet row per sample, and the summary a crew reads first. The MCAP and the
+Parquet files are written a window of the log at a time (`EstimatesWriter`, `SamplesWriter`), the
+summary from the whole log's `Digest`."""
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +31,7 @@ from recorder.log_format import (
 )
 from recorder.mcap_log import LogWriter
 from replay.foxglove_scene import encoded, scene
-from replay.results import ReplayResult
+from replay.results import Digest, ReplayResult, digest
 
 STAGES = ("first", "near", "wide", "global")  # kinematics.policy FIRST .. GLOBAL
 POSE_SCHEMA = "geometry_msgs/msg/PoseStamped"
@@ -36,9 +39,10 @@ ROW_GROUP = 65_536  # samples per Parquet row group (about an hour at the tracke
 COVARIANCE_ENTRIES = tuple((a, b) for a, b in itertools.combinations_with_replacement(enumerate(("x", "y", "phi")), 2))
 
 
-def summary(result: ReplayResult) -> dict:
+def summary(replayed: ReplayResult | Digest) -> dict:
     """Convergence, verdict counts, suspect cables, latency, and with a reference the per-axis
     errors of the network alone and of the cascade (over the samples it converged on)."""
+    result = digest(replayed)
     converged = result.verdict == Verdict.CONVERGED
     out: dict = {
         "name": result.name,
@@ -50,7 +54,7 @@ def summary(result: ReplayResult) -> dict:
         "warm_starts": int(np.sum(result.start == 1)),
         "stages": {name: int(np.sum(result.stage == k)) for k, name in enumerate(STAGES)},
         "suspect_cables": {str(cable): int(np.sum(_suspects(result) == cable)) for cable in range(1, 5)},
-        "std": std_summary(result.covariance[converged]),
+        "std": std_summary(_diagonal(result.variance[converged])),
         "latency_us": {
             "p50": _percentile(result.solve_seconds, 50),
             "p99": _percentile(result.solve_seconds, 99),
@@ -71,7 +75,14 @@ def summary(result: ReplayResult) -> dict:
     return out
 
 
-def _suspects(result: ReplayResult) -> np.ndarray:
+def _diagonal(variance: np.ndarray) -> np.ndarray:
+    """Covariances (M, 3, 3) with `variance` (M, 3) on their diagonals."""
+    out = np.zeros((len(variance), 3, 3))
+    out[:, [0, 1, 2], [0, 1, 2]] = variance
+    return out
+
+
+def _suspects(result: ReplayResult | Digest) -> np.ndarray:
     """Per sample the suspect cable, 1-4, or 0 (none named, or not judged)."""
     return np.zeros(len(result), dtype=np.int8) if result.suspect_cable is None else result.suspect_cable
 
@@ -86,21 +97,36 @@ def write_summary(path: Path, report: dict) -> Path:
 
 
 def write_parquet(path: Path, result: ReplayResult) -> Path:
-    """One row per sample: time, q, network and cascade poses, verdict, residual, iterations,
-    solve time, start used, the acceptance test's T, the policy stage, the suspect cable (1-4,
-    null where none was named), the pose covariance (`cov_xx` ... `cov_phiphi`, SI units; NaN
-    unless converged), and reference and baseline where present. Built and written ROW_GROUP samples
-    at a time, so a long replay's table is never held whole."""
-    writer = None
-    try:
+    """`result` as samples.parquet (`SamplesWriter`); returns `path`."""
+    with SamplesWriter(path) as samples:
+        samples.write(result)
+    return path
+
+
+class SamplesWriter:
+    """samples.parquet, one row per sample: time, q, network and cascade poses, verdict, residual,
+    iterations, solve time, start used, the acceptance test's T, the policy stage, the suspect cable
+    (1-4, null where none was named), the pose covariance (`cov_xx` ... `cov_phiphi`, SI units; NaN
+    unless converged), and reference and baseline where present. Written a window of replay at a
+    time (`write`), a row group per window (or per ROW_GROUP samples), so the table is never held whole."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.writer: pq.ParquetWriter | None = None
+
+    def __enter__(self) -> SamplesWriter:
+        return self
+
+    def __exit__(self, *error: object) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+    def write(self, result: ReplayResult) -> None:
+        """One window's samples, after those of the windows before."""
         for first in range(0, max(len(result), 1), ROW_GROUP):
             table = pa.table(_sample_columns(result, slice(first, first + ROW_GROUP)))
-            writer = writer or pq.ParquetWriter(path, table.schema, compression="zstd")
-            writer.write_table(table)
-    finally:
-        if writer is not None:
-            writer.close()
-    return path
+            self.writer = self.writer or pq.ParquetWriter(self.path, table.schema, compression="zstd")
+            self.writer.write_table(table)
 
 
 def _sample_columns(result: ReplayResult, rows: slice) -> dict[str, np.ndarray | pa.Array]:
@@ -127,24 +153,54 @@ def _sample_columns(result: ReplayResult, rows: slice) -> dict[str, np.ndarray |
 
 
 def write_mcap(path: Path, robot: Robot, result: ReplayResult, robot_yaml: bytes, run: dict[str, str]) -> Path:
-    """The poses as PoseStamped, all in the one frame POSE_FRAME so Foxglove overlays them: the cascade's on
-    /squad/estimated_pose only where it converged, the network's guess on /squad/network_pose, and the reference
-    copied over; /tf_static first, and per sample the scene on /squad/scene (replay/foxglove_scene.py). Each topic's
-    messages are encoded as columns (recorder/cdr.py `encode_columns`) and written sample by sample."""
-    start = int(result.time_ns[0]) if len(result) else 0
-    writer = LogWriter(path, robot_yaml, run, start, topics=ESTIMATE_TOPIC_SCHEMAS)
-    converged = result.verdict == Verdict.CONVERGED
-    poses = {TOPIC_NETWORK: result.network, TOPIC_ESTIMATED: np.where(converged[:, None], result.cascade, np.nan)}
-    if result.reference is not None:
-        poses[TOPIC_REFERENCE] = result.reference
-    streams = [(writer.channels[topic][0], _pose_columns(result.time_ns, values)) for topic, values in poses.items()]
-    streams.append((writer.channels[TOPIC_SCENE][0], encoded(scene(robot, result))))
-    for k, t in enumerate(result.time_ns.tolist()):
-        for channel, messages in streams:
-            if messages[k] is not None:
-                writer.write_encoded(channel, messages[k], t, t)
-    writer.close({"samples": str(len(result)), "converged": str(int(converged.sum()))})
+    """`result` as estimates.mcap (`EstimatesWriter`); returns `path`."""
+    with EstimatesWriter(path, robot, robot_yaml, run) as estimates:
+        estimates.write(result)
     return path
+
+
+class EstimatesWriter:
+    """estimates.mcap: the poses as PoseStamped, all in the one frame POSE_FRAME so Foxglove overlays them: the
+    cascade's on /squad/estimated_pose only where it converged, the network's guess on /squad/network_pose, and the
+    reference copied over; /tf_static first, and per sample the scene on /squad/scene (replay/foxglove_scene.py). Each
+    window's messages (`write`) are encoded as columns (recorder/cdr.py `encode_columns`) and written sample by sample;
+    the end-of-run metadata counts the samples and the converged ones."""
+
+    def __init__(self, path: Path, robot: Robot, robot_yaml: bytes, run: dict[str, str]) -> None:
+        self.path, self.robot, self.robot_yaml, self.run = path, robot, robot_yaml, run
+        self.writer: LogWriter | None = None
+        self.samples = self.converged = 0
+
+    def __enter__(self) -> EstimatesWriter:
+        return self
+
+    def __exit__(self, *error: object) -> None:
+        self._opened(0).close({"samples": str(self.samples), "converged": str(self.converged)})
+
+    def write(self, result: ReplayResult) -> None:
+        """One window's samples, in time order."""
+        writer = self._opened(int(result.time_ns[0]) if len(result) else 0)
+        converged = result.verdict == Verdict.CONVERGED
+        poses = {TOPIC_NETWORK: result.network, TOPIC_ESTIMATED: np.where(converged[:, None], result.cascade, np.nan)}
+        if result.reference is not None:
+            poses[TOPIC_REFERENCE] = result.reference
+        streams: list[tuple[int, Sequence[bytes | None]]] = [
+            (writer.channels[topic][0], _pose_columns(result.time_ns, values)) for topic, values in poses.items()
+        ]
+        streams.append((writer.channels[TOPIC_SCENE][0], encoded(scene(self.robot, result))))
+        for k, t in enumerate(result.time_ns.tolist()):
+            for channel, messages in streams:
+                message = messages[k]
+                if message is not None:
+                    writer.write_encoded(channel, message, t, t)
+        self.samples += len(result)
+        self.converged += int(converged.sum())
+
+    def _opened(self, start_ns: int) -> LogWriter:
+        """The log writer, opened at the first window (its start time the first sample's)."""
+        if self.writer is None:
+            self.writer = LogWriter(self.path, self.robot_yaml, self.run, start_ns, topics=ESTIMATE_TOPIC_SCHEMAS)
+        return self.writer
 
 
 def _pose_columns(times_ns: np.ndarray, poses: np.ndarray) -> list[bytes | None]:

@@ -1,10 +1,12 @@
 """What a replay produces per sample, the one structure every output (Rerun, MCAP, Parquet,
-summary, figure) is written from."""
+summary, figure) is written from; a long log's, a time window at a time, with the few columns of
+the whole log that its summary, worst moments and figure need gathered as a `Digest`."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -52,6 +54,83 @@ class ReplayResult:
     def seconds(self) -> np.ndarray:
         """Time since the first sample, in seconds."""
         return (self.time_ns - self.time_ns[0]) * 1e-9 if len(self) else np.empty(0)
+
+
+@dataclass(frozen=True)
+class Digest:
+    """The columns of a replay that its summary, worst moments and figure are made from: `ReplayResult`'s, without
+    the inputs and the solver's details, and with the covariance's diagonal (`variance`, (N, 3)) for the covariance;
+    about 150 bytes a sample, so a whole field log's is kept while its outputs are written window by window."""
+
+    name: str
+    time_ns: np.ndarray
+    network: np.ndarray
+    cascade: np.ndarray
+    verdict: np.ndarray
+    residual: np.ndarray
+    solve_seconds: np.ndarray
+    start: np.ndarray
+    stage: np.ndarray
+    variance: np.ndarray
+    reference: np.ndarray | None = None
+    baseline: np.ndarray | None = None
+    baseline_verdict: np.ndarray | None = None
+    suspect_cable: np.ndarray | None = None
+    threshold: float | None = None
+    solve: str = "batch"
+
+    def __len__(self) -> int:
+        return len(self.time_ns)
+
+    @property
+    def seconds(self) -> np.ndarray:
+        """Time since the first sample, in seconds."""
+        return (self.time_ns - self.time_ns[0]) * 1e-9 if len(self) else np.empty(0)
+
+
+def concatenated(results: list[ReplayResult]) -> ReplayResult:
+    """Replays of consecutive windows of one log as one (a small log's: it holds every column of every sample)."""
+    first = results[0]
+    columns: dict[str, Any] = {}
+    for f in dataclasses.fields(ReplayResult):
+        value = getattr(first, f.name)
+        columns[f.name] = np.concatenate([getattr(r, f.name) for r in results]) if isinstance(value, np.ndarray) else value
+    return ReplayResult(**columns)
+
+
+COLUMNS = tuple(f.name for f in dataclasses.fields(Digest) if f.name not in ("name", "threshold", "solve"))
+
+
+def digest(result: ReplayResult | Digest) -> Digest:
+    """The digest of a replay (a digest as it is)."""
+    if isinstance(result, Digest):
+        return result
+    columns = {name: getattr(result, name) for name in COLUMNS if name != "variance"}
+    variance = np.diagonal(result.covariance, axis1=1, axis2=2).copy()
+    return Digest(result.name, variance=variance, threshold=result.threshold, solve=result.solve, **columns)
+
+
+class Digests:
+    """A log's digest gathered window by window (`add`), joined column by column at the end (`joined`), so that
+    joining holds little more than the digest itself."""
+
+    def __init__(self) -> None:
+        self.columns: dict[str, list[np.ndarray | None]] = {name: [] for name in COLUMNS}
+        self.about: dict = {}  # name, threshold and solve, the same in every window
+
+    def add(self, result: ReplayResult) -> None:
+        part = digest(result)
+        self.about = {"name": part.name, "threshold": part.threshold, "solve": part.solve}
+        for name, pieces in self.columns.items():
+            pieces.append(getattr(part, name))
+
+    def joined(self) -> Digest:
+        """The whole log's digest (its windows let go)."""
+        columns: dict[str, Any] = {}
+        for name in COLUMNS:
+            pieces = self.columns.pop(name)
+            columns[name] = None if pieces[0] is None else np.concatenate(pieces)  # type: ignore[arg-type]
+        return Digest(**self.about, **columns)
 
 
 def as_replay(

@@ -1,21 +1,25 @@
 """Replay of one log: synchronise its streams, run the network alone and the cascade (and
-optionally the random-start baseline) on every sample, in the order a control loop sees them."""
+optionally the random-start baseline) on every sample, in the order a control loop sees them; a
+time window at a time, each window estimated as soon as it is read, so a field log of hours is
+never held whole."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from cablesquad.errors import UserError
-from kinematics.cascade import CascadeEstimator
+from kinematics.cascade import Accepted, CascadeEstimator, CascadeResult
+from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.log_format import JOINT_NAMES
 from recorder.reader import noting_damage
 from recorder.windows import Tally, WindowedLog
-from replay.results import ReplayResult, as_replay
+from replay.results import ReplayResult, as_replay, concatenated
 
 WINDOW_S = 60.0  # of log read and synchronised at a time
 SOLVES = ("batch", "stream")  # all samples together, vectorised; or one at a time, as the control loop runs them
@@ -32,6 +36,34 @@ class LogReplay:
     result: ReplayResult
     robot_yaml: bytes
     warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Carried:
+    """What one window's estimation hands the next, so that a log's windows give the samples of the whole log at once:
+    the log's first time (from which the estimator's times are counted), the last accepted sample (against which a
+    failed sample's suspect cable is judged), the last sample's pose where it converged (a stream's warm start), and
+    the baseline's random number generator (its random starts drawn in sample order)."""
+
+    rng: np.random.Generator
+    origin_ns: int | None = None
+    accepted: Accepted | None = None
+    previous: np.ndarray | None = None
+
+    def seconds(self, times: np.ndarray) -> np.ndarray:
+        """`times` (ns) in seconds since the log's first time (the first of these, at the first window)."""
+        times = np.asarray(times, dtype=np.int64)
+        if self.origin_ns is None:
+            self.origin_ns = int(times[0])
+        return (times - self.origin_ns) * 1e-9
+
+    def advance(self, cascade: CascadeResult, times_s: np.ndarray | None) -> None:
+        """Past a window whose cascade result (at `times_s`) is `cascade`."""
+        converged = np.flatnonzero(cascade.verdict == Verdict.CONVERGED)
+        if times_s is not None and len(converged):
+            k = int(converged[-1])
+            self.accepted = (cascade.poses[k], cascade.covariance[k], float(times_s[k]))
+        self.previous = cascade.poses[-1] if len(converged) and converged[-1] == len(cascade.verdict) - 1 else None
 
 
 def open_log(path: Path, robot: Robot) -> tuple[WindowedLog, list[str]]:
@@ -72,6 +104,76 @@ def stream_faults(tally: Tally) -> list[str]:
     return notes
 
 
+class WindowedReplay:
+    """One log replayed `window_s` at a time (`results`, see `estimate`): the log is read and synchronised a window
+    at a time (recorder/windows.py: the same samples as the whole log at once) and each window estimated as soon as
+    it is read, with what the estimator carries across a window's edge (`Carried`), so that only one window is held.
+    Opening refuses a log recorded with another robot (ReplayError); `warnings` are complete once every window is."""
+
+    def __init__(
+        self,
+        path: Path,
+        robot: Robot,
+        estimator: CascadeEstimator,
+        *,
+        solve: str = "batch",
+        warm_start: bool = True,
+        baseline: bool = False,
+        max_gap_s: float = 0.25,
+        seed: int = 0,
+        window_s: float = WINDOW_S,
+    ) -> None:
+        if solve not in SOLVES:
+            raise ValueError(f"solve: expected one of {', '.join(SOLVES)}, got {solve!r}")
+        self.path, self.estimator = Path(path), estimator
+        self.log, self.notes = open_log(self.path, robot)
+        self.solve, self.warm_start, self.baseline = solve, warm_start, baseline
+        self.max_gap_s, self.seed, self.window_s = max_gap_s, seed, window_s
+        self.samples = self.invalid = 0
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+    @property
+    def robot_yaml(self) -> bytes:
+        """The robot file attached to the log."""
+        return self.log.robot_yaml
+
+    def results(self) -> Iterator[ReplayResult]:
+        """Each window's replay, in time order; a ReplayError after the last when the log had no sample."""
+        carried = Carried(np.random.default_rng(self.seed))
+        for window in self.log.windows(self.window_s, self.max_gap_s, self.estimator.noise.timing_s):
+            self.samples += len(window.times)
+            self.invalid += int((~window.valid).sum())
+            yield estimate(
+                self.name,
+                window.times,
+                window.q,
+                self.estimator,
+                window.reference,
+                spread=window.spread,
+                time_series=True,
+                solve=self.solve,
+                warm_start=self.warm_start,
+                baseline=self.baseline,
+                carried=carried,
+            )
+        if not self.samples:
+            raise ReplayError(f"{self.path}: no encoder samples to replay")
+
+    @property
+    def warnings(self) -> list[str]:
+        """What the crew must know about the log: its damage, its streams' faults, its samples without input."""
+        notes = self.notes + stream_faults(self.log.tally)
+        if self.invalid:
+            notes.append(
+                f"{self.invalid} of {self.samples} samples lack encoder readings on both sides (before the first, "
+                f"after the last, or in a gap > {self.max_gap_s} s) and are reported as invalid input"
+            )
+        return notes
+
+
 def replay_log(
     path: Path,
     robot: Robot,
@@ -84,36 +186,19 @@ def replay_log(
     seed: int = 0,
     window_s: float = WINDOW_S,
 ) -> LogReplay:
-    """Every sample of the log through the estimator (`solve`: see `estimate`). The log is read and synchronised `window_s` of
-    it at a time (recorder/windows.py: the same samples as the whole log at once), holding the samples, not the
-    readings."""
-    log, notes = open_log(path, robot)
-    windows = list(log.windows(window_s, max_gap_s, estimator.noise.timing_s))
-    notes += stream_faults(log.tally)
-    if not windows:
-        raise ReplayError(f"{path}: no encoder samples to replay")
-    times, q, valid, spread = (np.concatenate([getattr(w, part) for w in windows]) for part in ("times", "q", "valid", "spread"))
-    reference = np.concatenate([w.reference for w in windows if w.reference is not None]) if log.has_reference else None
-    del windows
-    if not valid.all():
-        notes.append(
-            f"{int((~valid).sum())} of {len(times)} samples lack encoder readings on both sides (before the first, "
-            f"after the last, or in a gap > {max_gap_s} s) and are reported as invalid input"
-        )
-    result = estimate(
-        path.stem,
-        times,
-        q,
+    """Every sample of a (small) log through the estimator, as `WindowedReplay` gives them, held as one replay."""
+    replay = WindowedReplay(
+        path,
+        robot,
         estimator,
-        reference,
         solve=solve,
         warm_start=warm_start,
         baseline=baseline,
+        max_gap_s=max_gap_s,
         seed=seed,
-        spread=spread,
-        time_series=True,
+        window_s=window_s,
     )
-    return LogReplay(result, log.robot_yaml, notes)
+    return LogReplay(concatenated(list(replay.results())), replay.robot_yaml, replay.warnings)
 
 
 def estimate(
@@ -129,6 +214,7 @@ def estimate(
     seed: int = 0,
     spread: np.ndarray | None = None,
     time_series: bool = False,
+    carried: Carried | None = None,
 ) -> ReplayResult:
     """Network alone (every sample, even where the cascade warm-started), cascade and optionally
     the baseline, the latter two judged by the estimator's acceptance, on samples q (N, 10).
@@ -137,19 +223,21 @@ def estimate(
     the same verdicts and poses (the refinement policy's contract); a batch's solve time is its
     share per sample. `spread` (N, 10) is the inputs' uncertainty from time alignment. With
     `time_series` (`times` in ns, a log's), a sample that fails the test is judged for its suspect
-    cable against the last accepted one; dataset rows are no time series."""
+    cable against the last accepted one; dataset rows are no time series. `carried` goes on from
+    the previous window of the same log (and is advanced past this one)."""
     if solve not in SOLVES:
         raise ValueError(f"solve: expected one of {', '.join(SOLVES)}, got {solve!r}")
-    times_s = (np.asarray(times, dtype=np.int64) - times[0]) * 1e-9 if time_series and len(times) else None
+    carried = carried or Carried(np.random.default_rng(seed))
+    times_s = carried.seconds(times) if time_series and len(times) else None
     if solve == "batch":
-        cascade = estimator.estimate(q, spread, times_s)
+        cascade = estimator.estimate(q, spread, times_s, carried.accepted)
         network = cascade.guesses
     else:
-        cascade = estimator.stream(q, warm_start=warm_start, spread=spread, times_s=times_s)
+        cascade = estimator.stream(q, warm_start, spread, times_s, carried.previous, carried.accepted)
         network = estimator.network.predict(q)
     base = None
     if baseline:
-        base = estimator.policy.judged(
-            estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=seed, residual_tol=math.inf), q[:, :4], q[:, 4:], spread
-        )
+        random = estimator.robot.forward_random_start(q[:, :4], q[:, 4:], seed=carried.rng, residual_tol=math.inf)
+        base = estimator.policy.judged(random, q[:, :4], q[:, 4:], spread)
+    carried.advance(cascade, times_s)
     return as_replay(name, times, q, cascade, reference, network, base, estimator.policy.threshold, solve)

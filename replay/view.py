@@ -2,8 +2,9 @@
 bounds beside a view that follows the platform, the error, residual and verdict series, the worst moments as a
 table, and the blueprint that lays them out.
 
-Everything per sample goes through `send_columns` (one chunk per entity), so a replay of thousands of samples writes
-in well under a second. The scene's context (stay cables, anchors, driving cables) has a row only where it is known,
+Everything per sample goes through `send_columns` (one chunk per entity and window: `RecordingWriter` is given a long
+log's replay a time window at a time, and carries across a window's edge what the scene needs from before it), so a
+replay of thousands of samples writes in well under a second. The scene's context (stay cables, anchors, driving cables) has a row only where it is known,
 so a sample with invalid input keeps the last scene; each estimate (platform outline and position) has a row at
 every sample, an empty batch where that estimate has no pose, so a viewer never shows a stale pose as current, and
 `scene/no_pose` marks those samples with "no pose: <verdict>" where the platform was last seen, and
@@ -24,19 +25,24 @@ lists the times worth jumping to.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import shutil
 import subprocess
 import threading
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from types import TracebackType
 from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
-from cablesquad.atomic import write_file
+from cablesquad.atomic import require_writable, staged_file
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.rerun_scene import (
@@ -50,24 +56,26 @@ from recorder.rerun_scene import (
     Indexes,
     everything_so_far,
     finite_rows,
+    framed,
     log_frame_and_legend,
     log_static,
     overview,
     plot,
     px,
     rerun_binary,
-    scene_bounds,
+    scene_extent,
     send_batches,
     send_context,
     send_estimate,
-    send_series,
+    send_scalars,
     start_web_viewer,
     stop_process,
     style_context,
     style_estimate,
+    style_series,
     verdict_plot,
 )
-from replay.results import ReplayResult
+from replay.results import Digest, ReplayResult, digest
 
 NO_REFERENCE_NOTE = "no reference pose in this log: estimates, residuals and verdicts only"
 CASCADE_PHI_COLOUR = (240, 130, 0)
@@ -80,38 +88,191 @@ LARGEST = 3  # samples listed per largest-error entry of the worst moments
 MAX_RUNS = 20  # runs of samples without a pose listed in the worst moments (the rest counted)
 UNCERTAINTY_SIGMA = 3.0  # standard deviations the cascade's position ellipse and orientation band span
 ELLIPSE_POINTS = 33  # points of each drawn ellipse (and of each orientation ray, so they batch together)
+FLUSH_TIMEOUT_S = 120.0  # a window's recording not written by then: Rerun's file sink failed (a full disk)
 CABLE_RESIDUAL_COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189))  # l1..l4
 
 _served: list[subprocess.Popen | ThreadingHTTPServer] = []
 
 
 def write_recording(path: Path, robot: Robot, result: ReplayResult, *, application_id: str = "cablesquad-replay") -> Path:
-    """Write `result` as an `.rrd` recording with its blueprint; returns `path`. The recording is made in memory and
-    written atomically by us, so a full disk is an OSError and never a recording cut short (Rerun's file sink writes
-    from a thread of its own)."""
-    path = Path(path)
-    rec = rr.RecordingStream(application_id)
-    stream = rr.binary_stream(recording=rec)
-    try:
-        rec.send_recording_name(result.name)
-        bounds = workspace_bounds(robot, result)
-        rec.send_blueprint(blueprint(result, bounds, FOLLOW_PLATFORM_RADII * robot.platform_radius))
-        indexes = _indexes(result)
-        _log_scene(rec, robot, result, indexes, bounds)
-        _log_series(rec, robot, result, indexes)
-        log_static(rec, "audit/worst_moments", rr.TextDocument(moments_markdown(result), media_type=rr.MediaType.MARKDOWN))
-        if result.reference is None:
-            log_static(rec, "audit/note", rr.TextDocument(NO_REFERENCE_NOTE))
-        data = stream.read(flush=True)
-    finally:
-        rec.disconnect()
-    return write_file(path, data or b"")
+    """Write `result` as an `.rrd` recording with its blueprint (`RecordingWriter`, in one window); returns `path`."""
+    with RecordingWriter(path, robot, result.name, application_id=application_id) as recording:
+        recording.write(result)
+        return recording.finish(digest(result))
 
 
-def blueprint(result: ReplayResult, bounds: np.ndarray, follow_half_width_m: float) -> rrb.Blueprint:
+class RecordingWriter:
+    """A replay's `.rrd` recording, written a time window of the log at a time (`write`, in time order) and completed
+    by `finish` with what needs the whole log: the worst moments, and the overview's bounds where later windows
+    widened those of the first (the blueprint sent again). Rerun's file sink writes it, from a thread of its own, to a
+    hidden file beside `path`, flushed after every window (so Rerun holds one window) and renamed into place by
+    `finish` once its footer is found complete; a write the sink failed (a full disk) is a flush that does not end,
+    reported as an OSError, so a recording cut short never looks complete, and leaving the `with` block without
+    `finish` leaves no file at `path`."""
+
+    def __init__(self, path: Path, robot: Robot, name: str, *, application_id: str = "cablesquad-replay") -> None:
+        self.path, self.robot = Path(path), robot
+        self._stack = contextlib.ExitStack()
+        self._staging = self._stack.enter_context(staged_file(self.path))
+        self.rec = rr.RecordingStream(application_id)
+        self._stack.callback(self.rec.disconnect)
+        self.rec.save(self._staging)
+        self.rec.send_recording_name(name)
+        self.scene = _SceneState()
+        self.finished = False
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None) -> None:
+        """Without `finish` (a replay that failed): the hidden file removed, nothing at `path`."""
+        if not self.finished:
+            self._stack.__exit__(*((kind, error, trace) if kind is not None else _UNFINISHED))
+
+    def write(self, result: ReplayResult) -> None:
+        """The scene and the series of one window's samples (the styles and the layout with the first)."""
+        first = self.scene.extent is None
+        indexes = self.scene.indexes(result)
+        farthest = self.scene.farthest_of(self.robot, result.q)
+        self.scene.widen(scene_extent(self.robot, np.asarray(result.q, dtype=float)[:, 4:], _poses(result), farthest))
+        if first:
+            self._style(result)
+            self._layout(result)
+        _log_scene(self.rec, self.robot, result, indexes, farthest, self.scene)
+        for entity, values, *_ in _series(self.robot, result):
+            send_scalars(self.rec, entity, indexes, values)
+        self._flush()
+
+    def finish(self, whole: Digest) -> Path:
+        """The worst moments of the whole log, the blueprint again where the bounds grew, the file in place; returns
+        the path."""
+        if self.scene.bounds is None:  # no window written: the layout of an empty replay
+            self.scene.widen(scene_extent(self.robot, np.empty((0, 6)), []))
+            self._style(whole)
+        if self.scene.bounds is None or not np.array_equal(framed(self.scene.whole()), self.scene.bounds):
+            self._layout(whole)
+        self.scene.resolve(self.rec)
+        log_static(self.rec, "audit/worst_moments", rr.TextDocument(moments_markdown(whole), media_type=rr.MediaType.MARKDOWN))
+        self._flush()
+        self.rec.disconnect()  # the sink writes the footer
+        _check_complete(self._staging)
+        self.finished = True
+        self._stack.close()
+        return self.path
+
+    def _style(self, shown: ReplayResult | Digest) -> None:
+        """Every entity's static style, and the note of a log without a reference."""
+        names = _names(shown)
+        style_context(self.rec)
+        for name in names:
+            style_estimate(self.rec, name)
+        style_markers(self.rec)
+        if isinstance(shown, ReplayResult):
+            for entity, _, colour, label, interpolation in _series(self.robot, shown):
+                style_series(self.rec, entity, colour, label, interpolation)
+        if shown.reference is None:
+            log_static(self.rec, "audit/note", rr.TextDocument(NO_REFERENCE_NOTE))
+
+    def _layout(self, shown: ReplayResult | Digest) -> None:
+        """The frame, the legend and the blueprint within the bounds of the samples written so far."""
+        self.scene.bounds = framed(self.scene.whole())
+        log_frame_and_legend(self.rec, _names(shown), self.scene.bounds)
+        self.rec.send_blueprint(blueprint(shown, self.scene.bounds, FOLLOW_PLATFORM_RADII * self.robot.platform_radius))
+
+    def _flush(self) -> None:
+        """Wait until the sink has written everything logged so far; an OSError naming why where it cannot."""
+        try:
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError:
+            require_writable(self._staging.parent)  # a full disk or a read-only folder, named
+            raise OSError(f"{self.path}: Rerun could not write the recording (its error is printed above)") from None
+
+
+_UNFINISHED: tuple[type[BaseException], BaseException, None] = (RuntimeError, RuntimeError("recording not finished"), None)
+
+
+def _check_complete(path: Path) -> None:
+    """An OSError unless the recording at `path` ends with its footer (Rerun writes it last)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "RRD file has no footer": cut short
+        try:
+            RrdReader(path)
+        except (RuntimeError, Warning) as exc:
+            raise OSError(f"{path}: the recording was cut short ({exc})") from None
+
+
+class _SceneState:
+    """What the scene carries from one window to the next: the samples so far (the sample timeline) and the first
+    time, the stay cables' farthest anchor so far, the last pose of each estimate (a trajectory's segment across a
+    window's edge), the platform's last known position (for `scene/no_pose` and `follow`; samples before any is known
+    wait for the first), and the extent of the scene so far (the overview's bounds)."""
+
+    def __init__(self) -> None:
+        self.samples = 0
+        self.origin_ns: int | None = None
+        self.farthest = np.full(2, np.nan)
+        self.last_pose: dict[str, np.ndarray] = {}
+        self.seen: np.ndarray | None = None
+        self.waiting: list[tuple[Indexes, np.ndarray]] = []
+        self.extent: np.ndarray | None = None
+        self.bounds: np.ndarray | None = None
+
+    def indexes(self, result: ReplayResult) -> Indexes:
+        """The two timelines of a window's samples: "time" (seconds since the log's first sample) and "sample"."""
+        if self.origin_ns is None and len(result):
+            self.origin_ns = int(result.time_ns[0])
+        seconds = (result.time_ns - (self.origin_ns or 0)) * 1e-9
+        first, self.samples = self.samples, self.samples + len(result)
+        return Indexes(time=("duration", np.asarray(seconds, dtype=float)), sample=("sequence", np.arange(first, self.samples)))
+
+    def farthest_of(self, robot: Robot, q: np.ndarray) -> np.ndarray:
+        """Per sample and stay cable (N, 2) the travel of its farthest anchor so far in the log (0 before any is known)."""
+        u = np.asarray(q, dtype=float)[:, 4:8]
+        per_sample = np.column_stack([np.fmax.reduce(u[:, robot.angle_column == column], axis=1) for column in (0, 1)])
+        running = np.fmax.accumulate(np.vstack([self.farthest, per_sample]), axis=0)[1:]
+        if len(running):
+            self.farthest = running[-1]
+        return np.nan_to_num(running, nan=0.0)
+
+    def whole(self) -> np.ndarray:
+        """The extent of every sample so far."""
+        if self.extent is None:
+            raise ValueError("no extent before the first window")
+        return self.extent
+
+    def widen(self, extent: np.ndarray) -> None:
+        """The scene's extent so far, grown to hold `extent`."""
+        if self.extent is not None:
+            extent = np.stack([np.minimum(self.extent[0], extent[0]), np.maximum(self.extent[1], extent[1])])
+        self.extent = extent
+
+    def no_pose(self, rec: rr.RecordingStream, result: ReplayResult, indexes: Indexes) -> None:
+        """`scene/no_pose` and `follow` of a window's samples (`_send_no_pose`) at the platform's last known position;
+        before the first known, at the first (a window with none waits for it)."""
+        seen = _last_seen(result, self.seen)
+        known = np.flatnonzero(np.all(np.isfinite(seen), axis=1))
+        if not len(known):
+            self.waiting.append((indexes, np.asarray(result.verdict)))
+            return
+        seen[: known[0]] = seen[known[0]]
+        self.seen = seen[-1]
+        for waiting, verdict in self.waiting:
+            _send_no_pose(rec, verdict, waiting, np.broadcast_to(seen[0], (len(verdict), 2)))
+        self.waiting = []
+        _send_no_pose(rec, np.asarray(result.verdict), indexes, seen)
+
+    def resolve(self, rec: rr.RecordingStream) -> None:
+        """The samples still waiting for a known position: at the workspace's centre (nothing was ever known)."""
+        centre = self.bounds.mean(axis=0) if self.bounds is not None else np.zeros(2)
+        for indexes, verdict in self.waiting:
+            _send_no_pose(rec, verdict, indexes, np.broadcast_to(centre, (len(verdict), 2)))
+        self.waiting = []
+
+
+def blueprint(result: ReplayResult | Digest, bounds: np.ndarray, follow_half_width_m: float) -> rrb.Blueprint:
     """The overview of {g} above the follow view and the worst moments, beside a column of taller plots; the blueprint
     and selection panels collapsed to give them room."""
-    names = [name for name, _ in _estimates(result)]
+    names = _names(result)
     overview_ = overview(names, bounds, TIMELINES)
     h = follow_half_width_m
     follow = rrb.Spatial2DView(
@@ -134,7 +295,7 @@ def blueprint(result: ReplayResult, bounds: np.ndarray, follow_half_width_m: flo
     )
 
 
-def _plots(result: ReplayResult) -> list[rrb.View | rrb.Container]:
+def _plots(result: ReplayResult | Digest) -> list[rrb.View | rrb.Container]:
     """Position and phi errors (the cascade's on an axis of its own), the solver's series as tabs, the verdict on a
     fixed range; each title names its series' colours, so no legend covers the data."""
     plots: list[rrb.View | rrb.Container] = []
@@ -160,13 +321,6 @@ def _plots(result: ReplayResult) -> list[rrb.View | rrb.Container]:
     return plots
 
 
-def workspace_bounds(robot: Robot, result: ReplayResult) -> np.ndarray:
-    """[[x_min, y_min], [x_max, y_max]] in {g}: every anchor, stay-cable end and platform corner of the replay, with a
-    margin; fixed for the whole recording, so the overview does not jump from frame to frame."""
-    configs = np.asarray(result.q, dtype=float)[:, 4:]
-    return scene_bounds(robot, configs, [poses for _, poses in _estimates(result)])
-
-
 @dataclass(frozen=True)
 class Moment:
     """One line of the worst moments: what, over which samples (first..last), and how much."""
@@ -177,7 +331,7 @@ class Moment:
     value: str
 
 
-def worst_moments(result: ReplayResult) -> list[Moment]:
+def worst_moments(result: ReplayResult | Digest) -> list[Moment]:
     """The LARGEST position errors of each estimate (with a reference), largest first, then each run of samples
     without a cascade pose, in time order, with its verdicts and the suspect cables it named."""
     moments = []
@@ -200,7 +354,7 @@ def worst_moments(result: ReplayResult) -> list[Moment]:
     return moments
 
 
-def moments_markdown(result: ReplayResult) -> str:
+def moments_markdown(result: ReplayResult | Digest) -> str:
     """The worst moments as a Markdown table with their times, so an auditor can jump to them."""
     seconds = result.seconds
     lines = ["| what | time (s) | sample | value |", "| --- | --- | --- | --- |"]
@@ -235,25 +389,51 @@ def _phi_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return (d + np.pi) % (2 * np.pi) - np.pi
 
 
-def _indexes(result: ReplayResult) -> Indexes:
-    """The two timelines of a replay, "time" (seconds since the first sample) and "sample"."""
-    return Indexes(
-        time=("duration", np.asarray(result.seconds, dtype=float)), sample=("sequence", np.arange(len(result), dtype=np.int64))
-    )
-
-
-def _log_scene(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: Indexes, bounds: np.ndarray) -> None:
-    log_frame_and_legend(rec, [name for name, _ in _estimates(result)], bounds)
+def _log_scene(
+    rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: Indexes, farthest: np.ndarray, scene: _SceneState
+) -> None:
+    """A window's scene: the context (stay cables drawn past `farthest`), each estimate and its trajectory (from the
+    previous window's last pose on), the cascade's uncertainty, the samples without a pose and the suspect cables."""
     configs = np.asarray(result.q, dtype=float)[:, 4:]
     driven = result.reference if result.reference is not None else result.cascade
-    anchors = send_context(rec, robot, configs, np.asarray(driven, dtype=float), indexes)
-    style_context(rec)
+    anchors = send_context(rec, robot, configs, np.asarray(driven, dtype=float), indexes, farthest)
     for name, poses in _estimates(result):
-        send_estimate(rec, robot, name, np.asarray(poses, dtype=float), indexes)
-        style_estimate(rec, name)
+        poses = np.asarray(poses, dtype=float)
+        send_estimate(rec, robot, name, poses, indexes)
+        _send_edge(rec, name, scene.last_pose.get(name), poses, indexes)
+        if len(poses):
+            scene.last_pose[name] = poses[-1]
     _send_uncertainty(rec, robot, result, indexes)
-    _send_no_pose(rec, result, indexes, _last_seen(result, bounds))
+    scene.no_pose(rec, result, indexes)
     _send_suspects(rec, result, indexes, anchors)
+
+
+def _send_edge(rec: rr.RecordingStream, name: str, last: np.ndarray | None, poses: np.ndarray, indexes: Indexes) -> None:
+    """The trajectory's segment from the last pose of the previous window (`last`) to the first of this one, where both
+    are known."""
+    if last is None or not len(poses) or not (np.isfinite(last).all() and np.isfinite(poses[0]).all()):
+        return
+    segment = rr.LineStrips2D.columns(strips=np.stack([last[:2], poses[0, :2]])[None])
+    rec.send_columns(f"scene/{name}/trajectory", indexes=indexes.at(np.array([0])), columns=segment, strict=True)
+
+
+def style_markers(rec: rr.RecordingStream) -> None:
+    """The styles of the cascade's uncertainty, the no-pose marker and the suspect cable's ring."""
+    log_static(
+        rec,
+        "scene/cascade/uncertainty",
+        rr.LineStrips2D.from_fields(colors=ESTIMATE_COLOURS["cascade"], radii=px(LINE_PX / 2), draw_order=DRAW_ORDER["cascade"]),
+    )
+    log_static(
+        rec,
+        "scene/no_pose",
+        rr.Points2D.from_fields(colors=ESTIMATE_COLOURS["cascade"], radii=px(POINT_PX * 2), show_labels=True, draw_order=50.0),
+    )
+    log_static(
+        rec,
+        "scene/suspect_cable",
+        rr.Points2D.from_fields(colors=SUSPECT_COLOUR, radii=px(POINT_PX * 2.5), show_labels=True, draw_order=60.0),
+    )
 
 
 def _send_uncertainty(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: Indexes) -> None:
@@ -267,11 +447,6 @@ def _send_uncertainty(rec: rr.RecordingStream, robot: Robot, result: ReplayResul
         [uncertainty_ellipse(centre, covariance)[:, None], _phi_band(robot, centre, poses, covariance)], axis=1
     )
     send_batches(rec, "scene/cascade/uncertainty", indexes, rr.LineStrips2D, "strips", strips, known)
-    log_static(
-        rec,
-        "scene/cascade/uncertainty",
-        rr.LineStrips2D.from_fields(colors=ESTIMATE_COLOURS["cascade"], radii=px(LINE_PX / 2), draw_order=DRAW_ORDER["cascade"]),
-    )
 
 
 def uncertainty_ellipse(centre: np.ndarray, covariance: np.ndarray, points: int = ELLIPSE_POINTS) -> np.ndarray:
@@ -294,36 +469,28 @@ def _phi_band(robot: Robot, centre: np.ndarray, poses: np.ndarray, covariance: n
     return centre[:, None, None, :] + reach[None, None, :, None] * direction[:, :, None, :]
 
 
-def _last_seen(result: ReplayResult, bounds: np.ndarray) -> np.ndarray:
-    """Per sample the platform's position as last known (reference, else cascade, else network), (N, 2); before
-    anything is known, the first position known (or the workspace's centre)."""
-    seen = np.full((len(result), 2), np.nan)
+def _last_seen(result: ReplayResult, before: np.ndarray | None) -> np.ndarray:
+    """Per sample the platform's position as last known (reference, else cascade, else network), (N, 2), from
+    `before` (the last known in earlier windows) on; NaN until anything is known."""
+    seen = np.full((len(result) + 1, 2), np.nan)
+    if before is not None:
+        seen[0] = before
     for poses in (result.network, result.cascade, result.reference):
         if poses is not None:
             poses = np.asarray(poses, dtype=float)[:, :2]
             known = np.all(np.isfinite(poses), axis=1)
-            seen[known] = poses[known]
-    known = np.flatnonzero(np.all(np.isfinite(seen), axis=1))
-    if not len(known):
-        return np.broadcast_to(bounds.mean(axis=0), seen.shape).copy()
+            seen[1:][known] = poses[known]
     carried = np.maximum.accumulate(np.where(np.all(np.isfinite(seen), axis=1), np.arange(len(seen)), 0))
-    carried[: known[0]] = known[0]
-    return seen[carried]
+    return seen[carried][1:]
 
 
-def _send_no_pose(rec: rr.RecordingStream, result: ReplayResult, indexes: Indexes, seen: np.ndarray) -> None:
-    """`scene/no_pose`: "no pose: <verdict>" where the platform was last seen, at every sample the cascade gave no
-    pose; `follow`: the transform that keeps the platform's last known position at the follow view's centre."""
-    verdict = np.asarray(result.verdict)
+def _send_no_pose(rec: rr.RecordingStream, verdict: np.ndarray, indexes: Indexes, seen: np.ndarray) -> None:
+    """`scene/no_pose`: "no pose: <verdict>" where the platform was last seen (`seen`), at every sample the cascade
+    gave no pose; `follow`: the transform that keeps the platform's last known position at the follow view's centre."""
     missing = verdict != Verdict.CONVERGED
     labels = np.array([f"no pose: {Verdict(v).name.lower().replace('_', ' ')}" for v in verdict], dtype=object)
     send_batches(rec, "scene/no_pose", indexes, rr.Points2D, "positions", seen[:, None], missing, labels=labels)
-    log_static(
-        rec,
-        "scene/no_pose",
-        rr.Points2D.from_fields(colors=ESTIMATE_COLOURS["cascade"], radii=px(POINT_PX * 2), show_labels=True, draw_order=50.0),
-    )
-    if len(result):
+    if len(verdict):
         translation = np.column_stack([seen * FLIP_Y[:2], np.zeros(len(seen))])
         rec.send_columns("follow", indexes=indexes.at(), columns=rr.Transform3D.columns(translation=translation), strict=True)
 
@@ -335,21 +502,21 @@ def _send_suspects(rec: rr.RecordingStream, result: ReplayResult, indexes: Index
     positions = anchors[np.arange(len(result)), np.clip(suspects - 1, 0, 3)][:, None]
     labels = np.array([f"suspect cable {c}" for c in suspects], dtype=object)
     send_batches(rec, "scene/suspect_cable", indexes, rr.Points2D, "positions", positions, named, labels=labels)
-    log_static(
-        rec,
-        "scene/suspect_cable",
-        rr.Points2D.from_fields(colors=SUSPECT_COLOUR, radii=px(POINT_PX * 2.5), show_labels=True, draw_order=60.0),
-    )
 
 
-def _suspects(result: ReplayResult) -> np.ndarray:
+def _suspects(result: ReplayResult | Digest) -> np.ndarray:
     """Per sample the suspect cable, 1-4, or 0 (none named, or not judged)."""
     if result.suspect_cable is None:
         return np.zeros(len(result), dtype=np.int64)
     return np.asarray(result.suspect_cable, dtype=np.int64)
 
 
-def _log_series(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, indexes: Indexes) -> None:
+Series = tuple[str, np.ndarray, tuple[int, int, int], str, rr.components.InterpolationMode | None]
+
+
+def _series(robot: Robot, result: ReplayResult) -> Iterator[Series]:
+    """Each scalar series of a window's samples: entity, values, colour, name and interpolation (`send_series`)."""
+    cascade = ESTIMATE_COLOURS["cascade"]
     if result.reference is not None:
         for name, poses in _estimates(result):
             if name == "reference":
@@ -357,36 +524,25 @@ def _log_series(rec: rr.RecordingStream, robot: Robot, result: ReplayResult, ind
             position, phi = _position_error(poses, result.reference), np.degrees(_phi_error(poses, result.reference))
             colour = ESTIMATE_COLOURS[name]
             if name == "cascade":
-                send_series(rec, "series/cascade_error/position_um", indexes, position * 1e6, colour, "position (µm)")
-                send_series(rec, "series/cascade_error/phi_mdeg", indexes, phi * 1e3, CASCADE_PHI_COLOUR, "phi (mdeg)")
+                yield "series/cascade_error/position_um", position * 1e6, colour, "position (µm)", None
+                yield "series/cascade_error/phi_mdeg", phi * 1e3, CASCADE_PHI_COLOUR, "phi (mdeg)", None
             else:
-                send_series(rec, f"series/position_error_mm/{name}", indexes, position * 1e3, colour, name)
-                send_series(rec, f"series/phi_error_deg/{name}", indexes, phi, colour, name)
-    cascade = ESTIMATE_COLOURS["cascade"]
+                yield f"series/position_error_mm/{name}", position * 1e3, colour, name, None
+                yield f"series/phi_error_deg/{name}", phi, colour, name, None
     if result.threshold is not None:
-        statistic = np.asarray(result.statistic, dtype=float)
-        send_series(rec, "series/acceptance/statistic", indexes, statistic, cascade, "T")
-        threshold = np.full(len(result), result.threshold)
-        send_series(rec, "series/acceptance/threshold", indexes, threshold, THRESHOLD_COLOUR, "threshold")
-    send_series(rec, "series/residual_um", indexes, np.asarray(result.residual, dtype=float) * 1e6, cascade, "residual (µm)")
+        yield "series/acceptance/statistic", np.asarray(result.statistic, dtype=float), cascade, "T", None
+        yield "series/acceptance/threshold", np.full(len(result), result.threshold), THRESHOLD_COLOUR, "threshold", None
+    yield "series/residual_um", np.asarray(result.residual, dtype=float) * 1e6, cascade, "residual (µm)", None
+    per_cable = cable_residuals(robot, result) * 1e6
     for cable, colour in enumerate(CABLE_RESIDUAL_COLOURS):
-        per_cable = cable_residuals(robot, result)[:, cable] * 1e6
-        send_series(rec, f"series/cable_residual_um/l{cable + 1}", indexes, per_cable, colour, f"l{cable + 1}")
+        yield f"series/cable_residual_um/l{cable + 1}", per_cable[:, cable], colour, f"l{cable + 1}", None
     std = np.sqrt(np.einsum("nkk->nk", np.asarray(result.covariance, dtype=float)))
-    send_series(rec, "series/std/position_um", indexes, np.hypot(std[:, 0], std[:, 1]) * 1e6, cascade, "position (µm)")
-    send_series(rec, "series/std/phi_mdeg", indexes, np.degrees(std[:, 2]) * 1e3, CASCADE_PHI_COLOUR, "phi (mdeg)")
-    send_series(rec, "series/iterations", indexes, np.asarray(result.iterations, dtype=float), cascade, "iterations")
-    solve_us = np.asarray(result.solve_seconds, dtype=float) * 1e6
-    send_series(rec, "series/solve_time_us", indexes, solve_us, cascade, "solve time (µs)")
-    send_series(
-        rec,
-        "series/verdict",
-        indexes,
-        np.asarray(result.verdict, dtype=float),
-        cascade,
-        VERDICT_TITLE,
-        rr.components.InterpolationMode.StepAfter,
-    )
+    yield "series/std/position_um", np.hypot(std[:, 0], std[:, 1]) * 1e6, cascade, "position (µm)", None
+    yield "series/std/phi_mdeg", np.degrees(std[:, 2]) * 1e3, CASCADE_PHI_COLOUR, "phi (mdeg)", None
+    yield "series/iterations", np.asarray(result.iterations, dtype=float), cascade, "iterations", None
+    yield "series/solve_time_us", np.asarray(result.solve_seconds, dtype=float) * 1e6, cascade, "solve time (µs)", None
+    step = rr.components.InterpolationMode.StepAfter
+    yield "series/verdict", np.asarray(result.verdict, dtype=float), cascade, VERDICT_TITLE, step
 
 
 def cable_residuals(robot: Robot, result: ReplayResult) -> np.ndarray:
@@ -400,7 +556,7 @@ def cable_residuals(robot: Robot, result: ReplayResult) -> np.ndarray:
     return out
 
 
-def _estimates(result: ReplayResult) -> list[tuple[str, np.ndarray]]:
+def _estimates(result: ReplayResult | Digest) -> list[tuple[str, np.ndarray]]:
     """The poses of each estimate, NaN where it has none: reference (if any), network, cascade, baseline (if run)."""
     pairs = [("network", result.network), ("cascade", result.cascade)]
     if result.reference is not None:
@@ -409,6 +565,15 @@ def _estimates(result: ReplayResult) -> list[tuple[str, np.ndarray]]:
         converged = np.asarray(result.baseline_verdict) == Verdict.CONVERGED
         pairs.append(("baseline", np.where(converged[:, None], np.asarray(result.baseline, dtype=float), np.nan)))
     return pairs
+
+
+def _names(result: ReplayResult | Digest) -> list[str]:
+    """The estimates `_estimates` gives, by name."""
+    return ["reference"] * (result.reference is not None) + ["network", "cascade"] + ["baseline"] * (result.baseline is not None)
+
+
+def _poses(result: ReplayResult) -> list[np.ndarray]:
+    return [np.asarray(poses, dtype=float) for _, poses in _estimates(result)]
 
 
 def open_viewer(path: Path, *, spawn: bool, serve: bool) -> str | None:

@@ -283,6 +283,38 @@ def test_paper_experiment_reports_table_4(model, tmp_path):
     assert (tmp_path / "paper" / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_paper_experiment_reports_the_trajectory_inside_and_outside_the_wcw_apart(model, tmp_path):
+    """The split is the tension factor's at the published configuration (computed here: 37 inside, 13 outside), and
+    each group is the same solve's rows: the network's all-50 mean error is the groups' means weighted by size."""
+    from kinematics.paper import published_trajectory
+
+    robot = Robot.from_yaml(PAPER_YAML)
+    inside = int(np.sum(robot.tension_factor(published_trajectory(), robot.nominal_configuration()) > 0))
+    assert (inside, 50 - inside) == (37, 13)  # the published trajectory leaves the WCW at both ends
+    done = replay("paper-experiment", "--registry", model["registry"], "--out", tmp_path / "paper")
+    assert done.returncode == 0, done.stderr
+    results = json.loads((tmp_path / "paper" / "results.json").read_text())["results"]
+    every = results["published trajectory (50 points)"]
+    groups = {
+        "inside": results[f"published trajectory, inside the WCW ({inside} points)"],
+        "outside": results[f"published trajectory, outside the WCW ({50 - inside} points)"],
+    }
+    assert len(results) == 3 and [g["evaluation"]["samples"] for g in groups.values()] == [inside, 50 - inside]
+    assert sum(g["baseline"]["converged"] for g in groups.values()) == every["baseline"]["converged"]
+    assert (
+        sum(g["evaluation"]["cascade_verdicts"]["converged"] for g in groups.values())
+        == every["evaluation"]["cascade_verdicts"]["converged"]
+    )
+    for axis in ("x", "y", "phi"):
+        weighted = sum(g["evaluation"]["samples"] * g["evaluation"]["axes"][axis]["error_mean"] for g in groups.values()) / 50
+        assert weighted == pytest.approx(every["evaluation"]["axes"][axis]["error_mean"], rel=1e-9, abs=1e-12)
+    report = (tmp_path / "paper" / "report.md").read_text()
+    for name in results:
+        assert f"## {name}" in report and f"| {name} | network |" in report
+        assert name in done.stdout  # each group's table 4 is printed too
+    assert report.count("+1.43 +- 1.88 / -2.72 +- 4.05 / +2.32 +- 2.51") == 3  # the published all-50 numbers, per group
+
+
 def test_untrusted_poses_are_never_filled_in(tracked):
     samples = tracked["samples"]
     untrusted = samples["verdict"] != "converged"
