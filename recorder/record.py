@@ -35,6 +35,8 @@ MAX_TCP_PER_ADDRESS = 8  # one address's share of them (a robot may open one per
 TCP_BACKLOG = 1024  # connections the kernel queues until they are taken (or refused) here; a full queue drops newcomers unseen
 TCP_IDLE_TIMEOUT_S = 5.0  # a robot streams at hundreds of Hz: a connection without a valid frame for this long is closed
 TCP_PROVEN_S = 1.0  # a connection with a valid frame this recent is streaming: it is not closed to make room
+TCP_READ_BYTES = 65536
+TCP_READS_PER_WAKEUP = 2  # reads of one connection per wake-up: a closing sender's last bytes and its close at once
 ACCEPT_BATCH = 16  # connections taken per wake-up: a flood cannot starve the UDP socket, nor fill every slot with newcomers
 READY_FILE_VERSION = 1
 
@@ -199,7 +201,7 @@ class Recorder:
                 self.stopped = "duration reached"
                 break
             self.wakeups += 1
-            for key, _ in self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1))):
+            for key, _ in self._in_turn(self.selector.select(timeout=max(0.0, min(next_flush - now, 0.1)))):
                 key.data(key.fileobj)
             if self.live is not None:
                 self._write_estimates()
@@ -355,19 +357,31 @@ class Recorder:
         self.connections[conn] = Connection(StreamDecoder(self.ingest.key), host, sender, self.wakeups, now_s)
         self.selector.register(conn, selectors.EVENT_READ, self._read_tcp)
 
+    def _in_turn(self, ready: list[tuple[selectors.SelectorKey, int]]) -> list[tuple[selectors.SelectorKey, int]]:
+        """The sockets of one wake-up with the TCP connections in the order they were accepted, after the rest: a robot's
+        old connection (its last frames and its close) is read before its new one, which then takes over alone."""
+        order: dict[object, int] = {conn: k for k, conn in enumerate(self.connections)}
+        return sorted(ready, key=lambda item: order.get(item[0].fileobj, -1))
+
     def _read_tcp(self, conn: socket.socket) -> None:
-        connection = self.connections.get(conn)
-        if connection is None:
-            return  # closed to make room earlier in this wake-up
-        try:
-            chunk = conn.recv(65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except ConnectionError:
-            chunk = b""
-        if not chunk:
-            self._drop(conn)
-            return
+        """What a connection holds now, up to TCP_READS_PER_WAKEUP reads: a close is seen in the same wake-up as the
+        last bytes before it, and no stream starves the rest."""
+        for _ in range(TCP_READS_PER_WAKEUP):
+            if conn not in self.connections:
+                return  # closed to make room earlier in this wake-up, or by its sender
+            try:
+                chunk = conn.recv(TCP_READ_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionError:
+                chunk = b""
+            if not chunk:
+                self._drop(conn)
+                return
+            self._feed(conn, chunk)
+
+    def _feed(self, conn: socket.socket, chunk: bytes) -> None:
+        connection = self.connections[conn]
         now, valid = self.clock.now_ns(), False
         for raw, decoded in connection.decoder.feed(chunk):
             valid = valid or isinstance(decoded, Frame)

@@ -4,6 +4,7 @@ robots, and a busy port is named and leaves no log behind."""
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import threading
@@ -139,6 +140,22 @@ def test_a_robot_that_reconnects_is_not_a_second_sender(tmp_path):
     paths, stderr = recorder.stop()
     assert "two senders" not in stderr and describe(paths[0])["end"]["summary"]["conflicting_senders"] == {}
     assert len(senders_of(paths[0])) == 2
+
+
+def test_a_robot_that_reconnects_while_the_recorder_is_behind_is_not_a_second_sender(tmp_path):
+    """The recorder stopped (SIGSTOP: a busy machine) while the robot's first connection sends, closes and its
+    second one connects and sends: when the recorder runs again, both are waiting in one wake-up; the first's close
+    is read with its last bytes, before the second is, so the second takes over alone."""
+    recorder = RecorderProcess(tmp_path)
+    recorder.process.send_signal(signal.SIGSTOP)
+    try:
+        sent = [sent_by(simulate(recorder.addresses["tcp"], "tcp", 0.5)) for _ in range(2)]
+    finally:
+        recorder.process.send_signal(signal.SIGCONT)
+    time.sleep(0.5)
+    paths, stderr = recorder.stop()
+    assert "two senders" not in stderr and describe(paths[0])["end"]["summary"]["conflicting_senders"] == {}
+    assert sorted(senders_of(paths[0]).values()) == sorted(sent)
 
 
 def test_allow_admits_only_the_listed_robots(tmp_path):
