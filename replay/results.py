@@ -168,3 +168,15 @@ def as_replay(
         threshold,
         solve,
     )
+
+
+def position_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """|p - p_ref| in metres per sample of poses (N, 3) against the reference; NaN where either is unknown."""
+    d = np.asarray(poses, dtype=float)[:, :2] - np.asarray(reference, dtype=float)[:, :2]
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+def phi_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """phi - phi_ref wrapped to [-pi, pi), radians, per sample."""
+    d = np.asarray(poses, dtype=float)[:, 2] - np.asarray(reference, dtype=float)[:, 2]
+    return (d + np.pi) % (2 * np.pi) - np.pi

@@ -75,7 +75,7 @@ from recorder.rerun_scene import (
     style_series,
     verdict_plot,
 )
-from replay.results import Digest, ReplayResult, digest
+from replay.results import Digest, ReplayResult, digest, phi_error, position_error
 
 NO_REFERENCE_NOTE = "no reference pose in this log: estimates, residuals and verdicts only"
 CASCADE_PHI_COLOUR = (240, 130, 0)
@@ -339,7 +339,7 @@ def worst_moments(result: ReplayResult | Digest) -> list[Moment]:
         for name, poses in _estimates(result):
             if name == "reference":
                 continue
-            error = _position_error(poses, result.reference)
+            error = position_error(poses, result.reference)
             rows = np.flatnonzero(np.isfinite(error))
             for k in rows[np.argsort(-error[rows], kind="stable")[:LARGEST]].tolist():  # ties: the earliest first
                 moments.append(Moment(f"largest {name} position error", k, k, f"{error[k] * 1e3:.4g} mm"))
@@ -375,18 +375,6 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """(first, last) of each run of True in `mask`."""
     edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(edges == 1).tolist(), (np.flatnonzero(edges == -1) - 1).tolist()))
-
-
-def _position_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """|p - p_ref| in metres per sample; NaN where either is unknown."""
-    d = np.asarray(poses, dtype=float)[:, :2] - np.asarray(reference, dtype=float)[:, :2]
-    return np.hypot(d[:, 0], d[:, 1])
-
-
-def _phi_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """phi - phi_ref wrapped to [-pi, pi), radians."""
-    d = np.asarray(poses, dtype=float)[:, 2] - np.asarray(reference, dtype=float)[:, 2]
-    return (d + np.pi) % (2 * np.pi) - np.pi
 
 
 def _log_scene(
@@ -521,7 +509,7 @@ def _series(robot: Robot, result: ReplayResult) -> Iterator[Series]:
         for name, poses in _estimates(result):
             if name == "reference":
                 continue
-            position, phi = _position_error(poses, result.reference), np.degrees(_phi_error(poses, result.reference))
+            position, phi = position_error(poses, result.reference), np.degrees(phi_error(poses, result.reference))
             colour = ESTIMATE_COLOURS[name]
             if name == "cascade":
                 yield "series/cascade_error/position_um", position * 1e6, colour, "position (µm)", None

@@ -42,7 +42,7 @@ from recorder.rerun_scene import (
     style_series,
     verdict_plot,
 )
-from replay.results import ReplayResult
+from replay.results import ReplayResult, phi_error, position_error
 from replay.run import replay_log
 from training.paired import fell_back
 
@@ -131,7 +131,7 @@ def replay_summary(result: ReplayResult) -> dict:
 def pose_errors(poses: np.ndarray, reference: np.ndarray) -> dict | None:
     """RMS and largest position error (mm) and phi error (deg) over the samples where both are known; None where
     there are none."""
-    position, phi = _position_error(poses, reference), _phi_error(poses, reference)
+    position, phi = position_error(poses, reference), phi_error(poses, reference)
     known = np.isfinite(position) & np.isfinite(phi)
     if not known.any():
         return None
@@ -145,24 +145,12 @@ def pose_errors(poses: np.ndarray, reference: np.ndarray) -> dict | None:
     }
 
 
-def _position_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """|p - p_ref| (m) per sample; NaN where either is unknown."""
-    d = np.asarray(poses, dtype=float)[:, :2] - np.asarray(reference, dtype=float)[:, :2]
-    return np.hypot(d[:, 0], d[:, 1])
-
-
-def _phi_error(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """phi - phi_ref wrapped to [-pi, pi) (rad)."""
-    d = np.asarray(poses, dtype=float)[:, 2] - np.asarray(reference, dtype=float)[:, 2]
-    return (d + np.pi) % (2 * np.pi) - np.pi
-
-
 # series/<key>/<model>, drawn where the log has a reference: (title, error, its scale from m or rad, of which estimate)
 ERROR_SERIES = {
-    "network_position_error_mm": ("network alone: position error (mm)", _position_error, 1e3, "network"),
-    "network_phi_error_deg": ("network alone: phi error (deg)", _phi_error, np.degrees(1.0), "network"),
-    "cascade_position_error_um": ("cascade: position error (µm)", _position_error, 1e6, "cascade"),
-    "cascade_phi_error_mdeg": ("cascade: phi error (mdeg)", _phi_error, np.degrees(1.0) * 1e3, "cascade"),
+    "network_position_error_mm": ("network alone: position error (mm)", position_error, 1e3, "network"),
+    "network_phi_error_deg": ("network alone: phi error (deg)", phi_error, np.degrees(1.0), "network"),
+    "cascade_position_error_um": ("cascade: position error (µm)", position_error, 1e6, "cascade"),
+    "cascade_phi_error_mdeg": ("cascade: phi error (mdeg)", phi_error, np.degrees(1.0) * 1e3, "cascade"),
 }
 
 
