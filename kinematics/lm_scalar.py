@@ -30,21 +30,30 @@ def levenberg_marquardt_one(
     """One sample, arrays (4,), (6,), (3,): returns (final iterate [x, y, phi], RMS residual, iterations, verdict code).
     `geometry` is the sample's `Geometry` where the caller has it already."""
     l, q, x = lengths.tolist(), config.tolist(), initial.tolist()
-    lmin, lmax = robot.accepted_lengths
-    finite = x[0] - x[0] == 0.0 and x[1] - x[1] == 0.0 and x[2] - x[2] == 0.0  # NaN and inf fail
-    l0, l1, l2, l3 = l
-    in_limits = lmin <= l0 <= lmax and lmin <= l1 <= lmax and lmin <= l2 <= lmax and lmin <= l3 <= lmax
-    if not (finite and in_limits and valid_config(robot, q)):
+    if not valid_inputs(robot, l, q, x):
         return [math.nan, math.nan, math.nan], math.nan, 0, INVALID_INPUT
-    geometry = geometry or Geometry(robot, q, l)
+    return iterate(robot, geometry or Geometry(robot, q, l), x, residual_tol, max_iter)
+
+
+def valid_inputs(robot: Robot, lengths: list[float], config: list[float], start: list[float]) -> bool:
+    """Whether a start is finite and the lengths and configuration within the robot's accepted ranges."""
+    finite = start[0] - start[0] == 0.0 and start[1] - start[1] == 0.0 and start[2] - start[2] == 0.0  # NaN and inf fail
+    lmin, lmax = robot.accepted_lengths
+    l0, l1, l2, l3 = lengths
+    in_limits = lmin <= l0 <= lmax and lmin <= l1 <= lmax and lmin <= l2 <= lmax and lmin <= l3 <= lmax
+    return finite and in_limits and valid_config(robot, config)
+
+
+def iterate(robot: Robot, geometry: Geometry, x: list[float], residual_tol: float, max_iter: int):
+    """LM from the start `x` on one sample's valid inputs: as `levenberg_marquardt_one` returns."""
     lo, hi = geometry.lo, geometry.hi
-    x = [min(max(v, a), b) for v, a, b in zip(x, lo, hi)]
+    (x_lo, y_lo, p_lo), (x_hi, y_hi, p_hi) = lo, hi
+    x = [min(max(x[0], x_lo), x_hi), min(max(x[1], y_lo), y_hi), min(max(x[2], p_lo), p_hi)]
     cost, normal = geometry.normal_equations(x)
-    floor = 4.0 * (ROUNDING * max(l)) ** 2
+    floor = 4.0 * (ROUNDING * max(geometry.lengths)) ** 2
     lam = LAMBDA_START
     stationary = False
     iterations = 0
-    (x_lo, y_lo, p_lo), (x_hi, y_hi, p_hi) = lo, hi
     while iterations < max_iter:
         iterations += 1
         x0, x1, x2 = x
@@ -128,7 +137,9 @@ def min_eigenvalue(a, b, c, d, e, f) -> float:
 def valid_config(robot: Robot, q: list[float]) -> bool:
     """Scalar twin of `Robot.valid_configurations` (NaN fails every comparison)."""
     (ulo, uhi), (alo, ahi), (blo, bhi) = robot.accepted_u, robot.accepted_alpha, robot.accepted_beta
-    return all(ulo <= u <= uhi for u in q[:4]) and alo <= q[4] <= ahi and blo <= q[5] <= bhi
+    u0, u1, u2, u3, alpha, beta = q
+    in_u = ulo <= u0 <= uhi and ulo <= u1 <= uhi and ulo <= u2 <= uhi and ulo <= u3 <= uhi
+    return in_u and alo <= alpha <= ahi and blo <= beta <= bhi
 
 
 class Geometry:
@@ -143,6 +154,7 @@ class Geometry:
             ys.append(sy + u * sin_t)
         self.cables = [(ax, ay, bx, by, m) for ax, ay, (bx, by), m in zip(xs, ys, robot.attachments_list, lengths)]
         self.columns = robot.angle_column_list
+        self.lengths = lengths
         r = robot.platform_radius
         self.lo = [min(xs) - r, min(ys) - r, robot.phi_limits[0]]
         self.hi = [max(xs) + r, max(ys) + r, robot.phi_limits[1]]

@@ -181,16 +181,14 @@ def assess_one(
     x, y, phi = pose
     cos_p, sin_p = math.cos(phi), math.sin(phi)
     trig = ((math.cos(q[4]), math.sin(q[4])), (math.cos(q[5]), math.sin(q[5])))
-    sl = [noise.length_m**2] * 4
-    su = [noise.anchor_m**2] * 4
-    sa = [noise.inclination_rad**2] * 2
+    length_var, anchor_var, inclination_var = noise.length_m**2, noise.anchor_m**2, noise.inclination_rad**2
+    sa = [inclination_var, inclination_var]
     if spread is not None:
-        sl = [v + s * s for v, s in zip(sl, spread[:4])]
-        su = [v + s * s for v, s in zip(su, spread[4:8])]
-        sa = [v + s * s for v, s in zip(sa, spread[8:10])]
-    j, res, diag, g = [], [], [], ([0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0])
+        sa = [inclination_var + spread[8] * spread[8], inclination_var + spread[9] * spread[9]]
+    j, res, diag, grad = [], [], [], []
     a = b = c = d = e = f = 0.0  # J^T J
     pa = pb = pc = pd = pe = pf = 0.0  # J^T diag(S) J
+    tilt = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]  # per stay cable column: J^T g, g the lengths' derivative by its inclination
     for i in range(4):
         ax, ay, bx, by, measured = geometry.cables[i]
         column = geometry.columns[i]
@@ -201,22 +199,26 @@ def assess_one(
         cos_t, sin_t = trig[column]
         jx, jy, jp = -vx / length, -vy / length, (rby * vx - rbx * vy) / length
         du = (-vx * cos_t + vy * sin_t) / length
-        g[column][i] = q[i] * (vx * sin_t + vy * cos_t) / length
-        w = sl[i] + du * du * su[i]
+        gi = q[i] * (vx * sin_t + vy * cos_t) / length
+        w = length_var + du * du * anchor_var
+        if spread is not None:
+            w += spread[i] * spread[i] + du * du * spread[4 + i] * spread[4 + i]
+        t = tilt[column]
+        t[0], t[1], t[2] = t[0] + jx * gi, t[1] + jy * gi, t[2] + jp * gi
         j.append((jx, jy, jp))
         res.append(length - measured)
         diag.append(w)
+        grad.append(gi)
         a, b, c, d, e, f = a + jx * jx, b + jx * jy, c + jx * jp, d + jy * jy, e + jy * jp, f + jp * jp
         pa, pb, pc = pa + w * jx * jx, pb + w * jx * jy, pc + w * jx * jp
         pd, pe, pf = pd + w * jy * jy, pe + w * jy * jp, pf + w * jp * jp
     n = _null_vector_one(j)
     variance = n[0] * n[0] * diag[0] + n[1] * n[1] * diag[1] + n[2] * n[2] * diag[2] + n[3] * n[3] * diag[3]
-    for gc, s2 in zip(g, sa):
-        ng = n[0] * gc[0] + n[1] * gc[1] + n[2] * gc[2] + n[3] * gc[3]
+    along = [0.0, 0.0]  # n . g per column
+    for i in range(4):
+        along[geometry.columns[i]] += n[i] * grad[i]
+    for (g0, g1, g2), ng, s2 in zip(tilt, along, sa):
         variance += s2 * ng * ng
-        g0 = j[0][0] * gc[0] + j[1][0] * gc[1] + j[2][0] * gc[2] + j[3][0] * gc[3]
-        g1 = j[0][1] * gc[0] + j[1][1] * gc[1] + j[2][1] * gc[2] + j[3][1] * gc[3]
-        g2 = j[0][2] * gc[0] + j[1][2] * gc[1] + j[2][2] * gc[2] + j[3][2] * gc[3]
         pa, pb, pc = pa + s2 * g0 * g0, pb + s2 * g0 * g1, pc + s2 * g0 * g2
         pd, pe, pf = pd + s2 * g1 * g1, pe + s2 * g1 * g2, pf + s2 * g2 * g2
     nr = n[0] * res[0] + n[1] * res[1] + n[2] * res[2] + n[3] * res[3]
@@ -241,14 +243,17 @@ def _sandwich_one(inverse: list[list[float]], m: tuple[float, ...]) -> list[list
 
 
 def _null_vector_one(j: list[tuple[float, float, float]]) -> list[float]:
-    """Scalar twin of `_null_vectors`: the unit n (4,) with J^T n = 0."""
-    n = []
-    for i, (k0, k1, k2) in enumerate(((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))):
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = j[k0], j[k1], j[k2]
-        det = a0 * (b1 * c2 - c1 * b2) - b0 * (a1 * c2 - c1 * a2) + c0 * (a1 * b2 - b1 * a2)
-        n.append(-det if i % 2 else det)
-    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
-    return [v / norm for v in n] if norm > 0.0 else [math.nan] * 4
+    """Scalar twin of `_null_vectors`: the unit n (4,) with J^T n = 0, from the signed 3 x 3 minors of J
+    (each expanded along its x column over the 2 x 2 minors of the y and phi columns)."""
+    (x0, y0, p0), (x1, y1, p1), (x2, y2, p2), (x3, y3, p3) = j
+    m01, m02, m03 = y0 * p1 - y1 * p0, y0 * p2 - y2 * p0, y0 * p3 - y3 * p0
+    m12, m13, m23 = y1 * p2 - y2 * p1, y1 * p3 - y3 * p1, y2 * p3 - y3 * p2
+    n0 = x1 * m23 - x2 * m13 + x3 * m12
+    n1 = -(x0 * m23 - x2 * m03 + x3 * m02)
+    n2 = x0 * m13 - x1 * m03 + x3 * m01
+    n3 = -(x0 * m12 - x1 * m02 + x2 * m01)
+    norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    return [n0 / norm, n1 / norm, n2 / norm, n3 / norm] if norm > 0.0 else [math.nan] * 4
 
 
 def _inverse3_one(m: tuple[tuple[float, float, float], ...]) -> list[list[float]]:

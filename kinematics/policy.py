@@ -38,7 +38,7 @@ import numpy as np
 
 from kinematics import lm
 from kinematics.fk import FKResult, Verdict, retry_offsets
-from kinematics.lm_scalar import Geometry, levenberg_marquardt_one
+from kinematics.lm_scalar import Geometry, iterate, levenberg_marquardt_one, valid_inputs
 from kinematics.noise import NoiseModel, assess, assess_one
 from kinematics.robot import Robot
 from kinematics.suspect import PLATFORM_MOTION, Prior, suspect_cable
@@ -287,28 +287,26 @@ class RefinementPolicy:
         """One scalar solve: (pose, residual, T, iterations, verdict, settled, covariance, tension);
         `settled` means accepted with nothing left to check: a tiny residual, a well-determined
         pose, and one the cables can hold (tension factor > 0)."""
-        q = config.tolist()
-        geometry = Geometry(self.robot, q, lengths.tolist()) if all(map(math.isfinite, q)) else None
-        x, residual, iterations, verdict = levenberg_marquardt_one(
-            self.robot, lengths, config, start, math.inf, max_iter or self.max_iter, geometry
-        )
+        l, q, x = lengths.tolist(), config.tolist(), start.tolist()
+        if not valid_inputs(self.robot, l, q, x):
+            return [math.nan] * 3, math.nan, math.inf, 0, Verdict.INVALID_INPUT, False, None, math.nan
+        geometry = Geometry(self.robot, q, l)
+        x, residual, iterations, verdict = iterate(self.robot, geometry, x, math.inf, max_iter or self.max_iter)
         if verdict != Verdict.CONVERGED:
             return x, residual, math.inf, iterations, verdict, False, None, math.nan
-        assert geometry is not None  # a converged solve had finite inputs
         statistic, covariance, tension = assess_one(geometry, q, x, self.noise, extra)
         if not self._passes(residual, statistic):
             failed = Verdict.LEFT_WORKSPACE if _on_bound(x, geometry.lo, geometry.hi) else Verdict.NOT_CONVERGED
             return x, residual, statistic, iterations, failed, False, None, tension
-        settled = self._tiny(statistic) and _well_determined(covariance) and tension > 0.0 and self._within_training(lengths, q)
+        settled = self._tiny(statistic) and _well_determined(covariance) and tension > 0.0 and self._within_training(l + q)
         return x, residual, statistic, iterations, Verdict.CONVERGED, settled, covariance, tension
 
-    def _within_training(self, lengths: np.ndarray, q: list[float]) -> bool:
-        """Whether one sample's inputs lie within the network's training envelope (always so without one)."""
+    def _within_training(self, inputs: list[float]) -> bool:
+        """Whether one sample's inputs (10,) lie within the network's training envelope (always so without one)."""
         if self._trained_lists is None:
             return True
         low, high = self._trained_lists
-        values = lengths.tolist() + q
-        return all(map(operator.le, low, values)) and all(map(operator.le, values, high))
+        return all(map(operator.le, low, inputs)) and all(map(operator.le, inputs, high))
 
     @property
     def threshold(self) -> float | None:
@@ -588,7 +586,8 @@ def _mahalanobis2(delta: list[float], cov: list[list[float]]) -> float:
 
 
 def _well_determined(covariance) -> bool:
-    return all(covariance[k][k] <= WELL_DETERMINED[k] ** 2 for k in range(3))
+    (sx, sy, sp), (cx, cy, cp) = WELL_DETERMINED, covariance
+    return cx[0] <= sx * sx and cy[1] <= sy * sy and cp[2] <= sp * sp
 
 
 def _within_reach(x, previous) -> bool:
