@@ -128,6 +128,45 @@ def bench_batch(estimators: dict[str, CascadeEstimator], model: TorchPoseNet, q:
     return rows
 
 
+def bench_network_floor(estimator: CascadeEstimator, model: TorchPoseNet, q: np.ndarray) -> list[Row]:
+    """The network alone, the floor under the cascade's time on this machine (its 175,000 multiply-adds a sample
+    are in every estimate): one sample p50 and batch throughput, against torch eager on one thread."""
+    network = estimator.network
+    ours = []
+    for row in q[:2000]:
+        start = time.perf_counter_ns()
+        network.predict_one(row)
+        ours.append(time.perf_counter_ns() - start)
+    base = []
+    with torch.no_grad():
+        for row in q[:2000:4]:
+            start = time.perf_counter_ns()
+            model(torch.from_numpy(row[None].astype(np.float32)))
+            base.append(time.perf_counter_ns() - start)
+        batch = torch.from_numpy(q.astype(np.float32))
+        torch_rate = len(q) / best_of(lambda: model(batch), repeats=3)
+    p50, b50 = np.percentile(ours, 50) / 1e3, np.percentile(base, 50) / 1e3
+    rate = len(q) / best_of(lambda: network.predict(q), repeats=3)
+    return [
+        Row(
+            "network alone (published architecture), one sample, p50",
+            f"{p50:.0f} us",
+            f"{b50:.0f} us (torch eager)",
+            b50 / p50,
+            "(reported: the cascade's floor)",
+            True,
+        ),
+        Row(
+            f"network alone, batch of {len(q)}",
+            f"{rate / 1e3:.0f} k samples/s",
+            f"{torch_rate / 1e3:.0f} k samples/s (torch eager, one thread)",
+            rate / torch_rate,
+            "(reported: the cascade's floor)",
+            True,
+        ),
+    ]
+
+
 def wide_envelope(robot: Robot, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Exact samples over configurations no recipe trains on: anchors within 0.6 m of the
     nominal ones, alpha 20-50 deg, beta 30-60 deg, poses anywhere in the wrench-closure workspace."""
@@ -219,6 +258,7 @@ def run() -> list[Row]:
     return [
         *bench_one_sample(estimators, model, q[:5000], poses[:5000]),
         *bench_batch(estimators, model, q, poses),
+        *bench_network_floor(next(iter(estimators.values())), model, q),
         *bench_fallback(next(iter(estimators.values()))),
         *bench_outside_envelope(next(iter(estimators.values()))),
     ]
