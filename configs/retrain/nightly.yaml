@@ -3,7 +3,7 @@
 name: nightly
 # logs: /some/folder            # field runs, searched recursively for *.mcap; default: the data home's logs/, where `recorder record` writes
 recipe: ../dataset/paper-wide.yaml   # synthetic part of every new dataset (the published grid, 30% of it outside the WCW); all logs of the folder are mixed in
-train: ../train/default.yaml    # policy: 100 epochs capped at 10 minutes; a fit the cap stops depends on the machine's speed
+train: ../train/default.yaml    # policy: 100 epochs capped at 30 minutes; a fit the cap stops depends on the machine's speed
                                 # and load, and the report and the card say so (training.stopped; docs/training.md, "Reproducibility")
 robot: ../robot/paper-table3.yaml
 start: scratch                  # scratch | fine-tune (from the champion's weights)
