@@ -29,7 +29,7 @@ from testkit.fieldlog import write_field_log
 from testkit.quick_model import champion_registry
 
 SHORT_S, LONG_S = 120.0, 600.0
-HOUR_S = 3600.0
+HOUR_S = 3600.0  # also the length of the log whose peak memory grounds the 8-hour figure
 TOPICS = (TOPIC_JOINTS, TOPIC_REFERENCE)
 REPLAY = Path(sys.executable).parent / "replay"
 T = TypeVar("T")
@@ -95,11 +95,13 @@ def run() -> list[Row]:
         ours_read = {d: timed(read_log, log)[0] for d, log in logs.items()}
         before = {d: timed(read_as_before, log)[0] for d, log in logs.items()}
         mcap_s, messages = timed(read_with_mcap_ros2, logs[LONG_S])
+        hour_log = write_field_log(folder / "walk3600.mcap", PAPER_ROBOT, HOUR_S, imperfections=Imperfections())
+        hour_kb = replayed(hour_log, registry, folder / "out3600")[1]
     (short_s, short_kb), (long_s, long_kb) = runs[SHORT_S], runs[LONG_S]
     hour, stream_hour = per_hour(short_s, long_s), per_hour(streamed[SHORT_S], streamed[LONG_S])
     read_hour, before_hour = per_hour(ours_read[SHORT_S], ours_read[LONG_S]), per_hour(before[SHORT_S], before[LONG_S])
-    growth_kb_per_s = (long_kb - short_kb) / (LONG_S - SHORT_S)
-    eight_hours_mb = (long_kb + growth_kb_per_s * (8 * HOUR_S - LONG_S)) / 1024
+    growth_kb_per_s = (hour_kb - long_kb) / (HOUR_S - LONG_S)
+    eight_hours_mb = (hour_kb + growth_kb_per_s * 7 * HOUR_S) / 1024
     ours_rate, mcap_rate = messages / ours_read[LONG_S], messages / mcap_s
     return [
         Row(
@@ -120,7 +122,7 @@ def run() -> list[Row]:
         ),
         Row(
             "replay run, peak memory, 10-min vs 2-min log",
-            f"{long_kb / 1024:.0f} MB (8 h by its growth: {eight_hours_mb:.0f} MB)",
+            f"{long_kb / 1024:.0f} MB (1 h: {hour_kb / 1024:.0f} MB; 8 h by the growth from 10 min to 1 h: {eight_hours_mb:.0f} MB)",
             f"{short_kb / 1024:.0f} MB",
             long_kb / short_kb,
             "within 15%",
