@@ -180,7 +180,36 @@ def raw_frame(message: dict) -> bytes:
     return b"".join((ENCAPSULATION, _TIME.pack(stamp["sec"], stamp["nanosec"]), middle, _U32.pack(len(data)), data))
 
 
+@functools.lru_cache(maxsize=1024)
+def _joint_state_parts(frame_id: str, names: tuple[str, ...], count: int) -> tuple[bytes, struct.Struct, bytes]:
+    """The bytes of a JointState without velocities or efforts before its positions and after them, and their packer:
+    they depend only on the frame, the names and how many positions there are, so a squad's few kinds are encoded once
+    each (the recorder writes one per frame); bounded, like `_raw_frame_middle`."""
+    out = _Buffer()
+    out.header({"stamp": {"sec": 0, "nanosec": 0}, "frame_id": frame_id})
+    out.strings(list(names))
+    out.u32(count)
+    if count:
+        out.align(8)
+    before = bytes(out.data[len(ENCAPSULATION) + _TIME.size :])
+    out.data += bytes(8 * count)
+    end = len(out.data)
+    out.f64s([])
+    out.f64s([])
+    return before, struct.Struct(f"<{count}d"), bytes(out.data[end:])
+
+
 def joint_state(message: dict) -> bytes:
+    """sensor_msgs/JointState; one without velocities or efforts (the recorder's) from its cached parts."""
+    if message["velocity"] or message["effort"]:
+        return _joint_state(message)
+    header, positions = message["header"], message["position"]
+    stamp = header["stamp"]
+    before, packer, after = _joint_state_parts(header["frame_id"], tuple(message["name"]), len(positions))
+    return b"".join((ENCAPSULATION, _TIME.pack(stamp["sec"], stamp["nanosec"]), before, packer.pack(*positions), after))
+
+
+def _joint_state(message: dict) -> bytes:
     out = _Buffer()
     out.header(message["header"])
     out.strings(message["name"])

@@ -29,6 +29,7 @@ RHYTHM_FRAMES = 5  # frames of a source before its usual interval is known and a
 CLOCK_JUMP_NS = 1_000_000_000  # a source clock off the running estimate by more than this has jumped
 REJECTED_KEEP_BYTES = 256  # of a refused datagram, enough to see what it was; a flood of huge ones cannot fill the disk
 MAX_CLAIMANTS = 16  # senders told apart per source when several claim it; more are still kept in /squad/raw, not listed
+ANCHOR, TRACKER = Kind.ANCHOR, Kind.TRACKER  # looked up once: an Enum member's lookup is slow for a per-frame path
 
 
 @dataclass
@@ -46,6 +47,7 @@ class SourceStats:
     recent: deque = field(default_factory=lambda: deque(maxlen=SEQUENCE_WINDOW))
     recent_set: set[int] = field(default_factory=set)
     offset_minima: deque = field(default_factory=lambda: deque(maxlen=CLOCK_WINDOW_S))
+    window_min: float = math.inf  # the smallest of offset_minima, kept as they change
     second_min: float = math.inf
     received_this_second: int = 0
     last_receive_ns: int | None = None
@@ -86,11 +88,13 @@ class SourceStats:
             self.skipped.clear()
             self.highest = sequence
         elif step > 0:
-            skipped = range(sequence - step + 1, sequence)  # just past the highest so far, up to this one
-            self.missing.update(skipped)
-            self.skipped.extend(skipped)
+            if step > 1:
+                skipped = range(sequence - step + 1, sequence)  # just past the highest so far, up to this one
+                self.missing.update(skipped)
+                self.skipped.extend(skipped)
             self.highest = sequence
-            self._forget_old_gaps(sequence)
+            if self.skipped:
+                self._forget_old_gaps(sequence)
         else:
             self.reordered += 1
             self.missing.discard(sequence)
@@ -131,19 +135,22 @@ class SourceStats:
         if math.isfinite(estimate) and abs(difference - estimate) > CLOCK_JUMP_NS:
             self.clock_jumps += 1
             self.offset_minima.clear()
+            self.window_min = math.inf
             self.second_min = difference
             return int(estimate - difference)
-        self.second_min = min(self.second_min, difference)
+        if difference < self.second_min:
+            self.second_min = difference
         return None
 
     def offset_ns(self) -> float:
         """Receive clock minus source clock: the smallest difference of the last seconds
         (the network only ever adds delay)."""
-        return min([*self.offset_minima, self.second_min])
+        return min(self.window_min, self.second_min)
 
     def roll_second(self) -> None:
         if math.isfinite(self.second_min):
             self.offset_minima.append(self.second_min)
+            self.window_min = min(self.offset_minima)
         self.second_min = math.inf
         self.received_this_second = 0
 
@@ -175,16 +182,14 @@ class Ingest:
             self.rejected["duplicate"] += 1
             raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "sender": sender, "reason": "duplicate"}
             return [*claimed, (TOPIC_REJECTED, {**raw, "data": data}, receive_ns, receive_ns)]
-        jump = stats.observe_clock(receive_ns, frame.source_time_ns)
-        events = self._events(frame, receive_ns, silent, jump)
-        published = frame.source_time_ns + int(stats.offset_ns())
+        source_ns = frame.source_time_ns
+        jump = stats.observe_clock(receive_ns, source_ns)
+        published = source_ns + int(stats.offset_ns())
         raw = {"receive_stamp": stamp(receive_ns), "transport": transport, "sender": sender, "reason": "", "data": data}
-        return [
-            *claimed,
-            *events,
-            (TOPIC_RAW, raw, receive_ns, frame.source_time_ns),
-            self._measurement(frame, receive_ns, published),
-        ]
+        records = [(TOPIC_RAW, raw, receive_ns, source_ns), self._measurement(frame, receive_ns, published)]
+        if claimed or silent is not None or jump is not None:
+            return [*claimed, *self._events(frame, receive_ns, silent, jump), *records]
+        return records
 
     def refused(self, data: bytes, reason: str, receive_ns: int, transport: str, sender: str) -> tuple:
         """Count a refused datagram or byte run and keep its first bytes on /squad/rejected."""
@@ -270,10 +275,11 @@ class Ingest:
 
     def _measurement(self, frame: Frame, receive_ns: int, published_ns: int) -> tuple:
         source: Source = frame.source
-        header = {"stamp": stamp(published_ns), "frame_id": source.name}
-        if source.kind is Kind.TRACKER:
+        kind = source.kind
+        if kind is TRACKER:
             return TOPIC_REFERENCE, pose_message(published_ns, source.name, *frame.values), receive_ns, published_ns
-        if source.kind is Kind.ANCHOR:
+        header = {"stamp": stamp(published_ns), "frame_id": source.name}
+        if kind is ANCHOR:
             u, l = self.calibration.anchor(source.index, *frame.values)
             names, positions = [f"l{source.index}", f"u{source.index}"], [l, u]
         else:

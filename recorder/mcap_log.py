@@ -61,8 +61,10 @@ class LogWriter:
         self.flush()
 
     def write(self, topic: str, message: dict, log_time_ns: int, publish_time_ns: int) -> None:
+        """Encode `message` for `topic`'s channel and add it (as `write_encoded` adds one, inline: two per frame)."""
         channel, encode = self.channels[topic]
-        self.write_encoded(channel, encode(message), log_time_ns, publish_time_ns)
+        self.mcap.add_message(channel, log_time_ns, encode(message), publish_time_ns, self.messages)
+        self.messages += 1
 
     def write_encoded(self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """A message already in CDR (recorder/cdr.py `encode_columns`) on a channel of `channels`."""

@@ -62,6 +62,7 @@ SOURCES = {
     )
 }
 SOURCE_BY_NAME = {s.name: s for s in SOURCES.values()}
+LAYOUTS = {s.id: s.kind.value for s in SOURCES.values()}  # each source's payload layout, looked up once (Enum.value is slow)
 
 
 @dataclass(frozen=True)
@@ -125,10 +126,11 @@ def frame_size(version: int, length: int) -> int:
 def decode(data: bytes, key: bytes | None = None) -> Frame | Rejection:
     """Decode exactly one frame (a datagram); anything else is a Rejection with its reason.
     With `key`, only authenticated frames with a matching MAC are accepted."""
-    if len(data) > MAX_FRAME:
-        return Rejection(Reason.OVERSIZED, f"{len(data)} bytes, at most {MAX_FRAME}")
-    if len(data) < HEADER.size + CRC.size:
-        return Rejection(Reason.TRUNCATED, f"{len(data)} bytes, shorter than header and CRC")
+    received = len(data)
+    if received > MAX_FRAME:
+        return Rejection(Reason.OVERSIZED, f"{received} bytes, at most {MAX_FRAME}")
+    if received < HEADER.size + CRC.size:
+        return Rejection(Reason.TRUNCATED, f"{received} bytes, shorter than header and CRC")
     magic, version, source_id, sequence, stamp, length = HEADER.unpack_from(data)
     if magic != MAGIC:
         return Rejection(Reason.BAD_MAGIC, f"magic {magic!r}")
@@ -137,12 +139,12 @@ def decode(data: bytes, key: bytes | None = None) -> Frame | Rejection:
     if length > MAX_PAYLOAD:
         return Rejection(Reason.OVERSIZED, f"payload length {length}, at most {MAX_PAYLOAD}")
     end, size = HEADER.size + length, frame_size(version, length)
-    if len(data) < size:
-        return Rejection(Reason.TRUNCATED, f"{len(data)} bytes, header says {size}")
-    if len(data) > size:
-        return Rejection(Reason.BAD_LENGTH, f"{len(data)} bytes, header says {size}")
+    if received < size:
+        return Rejection(Reason.TRUNCATED, f"{received} bytes, header says {size}")
+    if received > size:
+        return Rejection(Reason.BAD_LENGTH, f"{received} bytes, header says {size}")
     (crc,) = CRC.unpack_from(data, end)
-    if crc != zlib.crc32(memoryview(data)[:end]):
+    if crc != zlib.crc32(data[:end]):
         return Rejection(Reason.BAD_CRC, "CRC mismatch")
     if key is not None and version != AUTHENTICATED:
         return Rejection(Reason.MISSING_MAC, "frame without a MAC; this recorder requires authenticated frames")
@@ -153,7 +155,7 @@ def decode(data: bytes, key: bytes | None = None) -> Frame | Rejection:
     source = SOURCES.get(source_id)
     if source is None:
         return Rejection(Reason.UNKNOWN_SOURCE, f"source id {source_id}")
-    layout = source.kind.value
+    layout = LAYOUTS[source_id]
     if length != layout.size:
         return Rejection(Reason.BAD_LENGTH, f"{source.name} payload is {layout.size} bytes, got {length}")
     return Frame(source, sequence, stamp, layout.unpack_from(data, HEADER.size))
