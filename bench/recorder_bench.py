@@ -1,5 +1,5 @@
 """Recorder ingest on loopback: sustained zero-loss rate for a minute, with and without the live estimate
-(`--estimate`, and with `--view FILE.rrd` besides), the highest zero-loss rate of a ramp, and memory over the long
+(`--estimate`, and with `--view FILE.rrd` besides), at 20,000 frames/s and at the rated 8,800, the highest zero-loss rate of a ramp, and memory over the long
 run. Baselines: a bare UDP sink that only counts datagrams, fed as fast as this process can send (the ceiling of
 Python on loopback here), and for the live estimate the same frames recorded without it."""
 
@@ -28,6 +28,7 @@ from testkit.quick_model import champion_registry
 from testkit.recorder import paced_send, start_recorder, walk_frames
 
 SUSTAINED_RATE = 20_000
+RATED_RATE = 8_800  # twenty times the field rate of one robot (docs/reliability.md), where --estimate must lose nothing
 SUSTAINED_S = 60.0
 RAMP = (30_000, 40_000, 50_000, 60_000, 80_000)
 RAMP_S = 5.0
@@ -177,6 +178,7 @@ def live_rows(rate: int, seconds: float) -> tuple[Recorded, list[Row]]:
 def run() -> list[Row]:
     ceiling = sink_ceiling()
     bare, live = live_rows(SUSTAINED_RATE, SUSTAINED_S)
+    rated = live_rows(RATED_RATE, SUSTAINED_S)[1]
     best = SUSTAINED_RATE if bare.logged == bare.sent else 0
     for rate in RAMP:
         ramp = record(frames(int(rate * RAMP_S), 0), rate)
@@ -193,6 +195,7 @@ def run() -> list[Row]:
             zero_loss(bare, SUSTAINED_RATE),
         ),
         *live,
+        *rated,
         Row(
             "recorder, highest zero-loss rate of the ramp",
             f"{best:,} frames/s",
