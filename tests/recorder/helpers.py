@@ -1,11 +1,16 @@
-"""A recorder run as a real subprocess on loopback, for the end-to-end tests."""
+"""A recorder run as a real subprocess on loopback, for the end-to-end tests; a real small disk for the disk guard's."""
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import ClassVar
+
+import pytest
 
 from testkit.recorder import StartedRecorder, start_recorder
 
@@ -37,3 +42,17 @@ def record(folder: Path, frames, *options: str, transport: str = "udp", speed: f
     send(frames, recorder.addresses[transport], transport, speed)
     time.sleep(0.3)  # let the last datagrams arrive
     return recorder.stop()[0]
+
+
+@contextlib.contextmanager
+def tmpfs(root: Path, size_mb: int) -> Iterator[Path]:
+    """A tmpfs of `size_mb` mounted at `root` (made here) while the block runs; the test is skipped where mounting is
+    not permitted (it needs root, as in CI and the dev VM)."""
+    root.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(root)], capture_output=True)
+    if mounted.returncode:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {mounted.stderr.decode().strip()}")
+    try:
+        yield root
+    finally:
+        subprocess.run(["umount", str(root)], check=True)

@@ -21,7 +21,7 @@ from recorder.mcap_log import LogSeries, SplitPolicy
 from recorder.reader import raw_frames
 from recorder.salvage import salvage
 from recorder.wire import decode, encode
-from tests.recorder.helpers import RecorderProcess
+from tests.recorder.helpers import RecorderProcess, tmpfs
 
 BIN = Path(sys.executable).parent
 MB = 1_000_000
@@ -31,13 +31,8 @@ DISK_MB = 8
 @pytest.fixture
 def disk(tmp_path):
     """An 8 MB tmpfs mounted for this test and unmounted after it; skipped where mounting is not permitted."""
-    root = tmp_path / "disk"
-    root.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(root)], capture_output=True)
-    if mounted.returncode:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {mounted.stderr.decode().strip()}")
-    yield root
-    subprocess.run(["umount", str(root)], check=True)
+    with tmpfs(tmp_path / "disk", DISK_MB) as root:
+        yield root
 
 
 def fill(root: Path, leave: int) -> None:

@@ -22,7 +22,7 @@ from recorder.disk_guard import free_bytes
 from testkit.quick_model import champion_registry
 from testkit.recorder import paced_send, walk_frames
 from tests.conftest import PAPER_YAML
-from tests.recorder.helpers import BIN
+from tests.recorder.helpers import BIN, tmpfs
 
 DISK_MB, MIN_FREE_MB = 64, 4
 RATE, SEND_S = 440, 15.0  # one robot at the field rate, long enough for the byte rate the guard smooths to settle
@@ -33,13 +33,8 @@ STATUS = re.compile(r"(\d+) frames/s  lost (\d+)  rejected (\d+)  ([\d.]+) MB  d
 @pytest.fixture
 def disk(tmp_path):
     """A tmpfs of DISK_MB mounted for this test and unmounted after it; skipped where mounting is not permitted."""
-    root = tmp_path / "disk"
-    root.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(root)], capture_output=True)
-    if mounted.returncode:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {mounted.stderr.decode().strip()}")
-    yield root
-    subprocess.run(["umount", str(root)], check=True)
+    with tmpfs(tmp_path / "disk", DISK_MB) as root:
+        yield root
 
 
 def on_terminal(argv: list[str]) -> tuple[subprocess.Popen, list[bytes]]:
