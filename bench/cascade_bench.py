@@ -14,12 +14,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.special import erfc
 from torch import nn
 
 from bench.common import Row, best_of
 from bench.kinematics_bench import scipy_refine
 from kinematics.cascade import CascadeEstimator
 from kinematics.network import PoseNetwork
+from kinematics.noise import NoiseModel
 from kinematics.paper import PAPER_ROBOT
 from kinematics.robot import Robot
 from kinematics.workspace import random_poses
@@ -243,6 +245,40 @@ def bench_outside_envelope(estimator: CascadeEstimator, n: int = 2000) -> list[R
     ]
 
 
+PRECISE_M = 5e-3  # the issue's "none more than 5 mm off"
+RARE = 1e-4  # at most this share of accepted poses more than PRECISE_M off stands for "none"
+
+
+def bench_precision_bound(estimator: CascadeEstimator, sigma_m: float = 1e-4, n: int = 4000) -> list[Row]:
+    """Whether "none more than 5 mm off" and ">= 99% CONVERGED at 100 um" can hold together over the
+    wide envelope. Bound: the Cramer-Rao covariance sigma^2 (J^T J)^-1 at each true pose (length noise
+    only) gives a lower bound on each sample's chance of an x or y error above 5 mm for any unbiased
+    estimator; accepting the most precise samples first, the share whose mean chance stays at RARE
+    is the most any such estimator can accept (100,000 samples). Ours: the cascade on n of
+    them with that noise (every one outside the nominal training envelope, so each gets the second look)."""
+    robot = estimator.robot
+    q, poses = wide_envelope(robot, 100_000, seed=13)
+    jacobian = robot.jacobian(poses, q[:, 4:])
+    crb = sigma_m**2 * np.linalg.inv(np.einsum("nki,nkj->nij", jacobian, jacobian))
+    worst_sd = np.sqrt(np.maximum(crb[:, 0, 0], crb[:, 1, 1]))
+    chance = np.sort(erfc(PRECISE_M / worst_sd / np.sqrt(2.0)))
+    most = np.searchsorted(np.cumsum(chance) / np.arange(1, len(chance) + 1), RARE, side="right") / len(chance)
+    lengths = q[:n, :4] + np.random.default_rng(14).normal(0.0, sigma_m, (n, 4))
+    noisy = CascadeEstimator(robot, estimator.network, noise=NoiseModel(sigma_m, 1e-9, 1e-9))
+    result = noisy.estimate(np.column_stack([lengths, q[:n, 4:]]))
+    off = np.max(np.abs(result.poses[result.converged, :2] - poses[:n][result.converged, :2]), axis=1) > PRECISE_M
+    return [
+        Row(
+            f"cascade at {sigma_m * 1e6:.0f} um length noise over the wide envelope, {n} samples",
+            f"{result.converged.mean():.2%} CONVERGED, {off.sum()} of them > 5 mm off",
+            f"any unbiased estimator (Cramer-Rao): at most {most:.2%} accepted for <= 1 in {1 / RARE:,.0f} > 5 mm off",
+            result.converged.mean() / most,
+            ">= 99% CONVERGED and none > 5 mm off: contradict each other",
+            False,
+        )
+    ]
+
+
 def run() -> list[Row]:
     torch.set_num_threads(1)
     robot = Robot.from_yaml(PAPER_ROBOT)
@@ -261,4 +297,5 @@ def run() -> list[Row]:
         *bench_network_floor(next(iter(estimators.values())), model, q),
         *bench_fallback(next(iter(estimators.values()))),
         *bench_outside_envelope(next(iter(estimators.values()))),
+        *bench_precision_bound(next(iter(estimators.values()))),
     ]
