@@ -44,6 +44,7 @@ from kinematics.robot import Robot
 from kinematics.suspect import PLATFORM_MOTION, Prior, suspect_cable
 
 FIRST, NEAR, WIDE, GLOBAL = range(4)  # the stage that produced a sample's outcome
+CONVERGED = int(Verdict.CONVERGED)  # compared in per-start loops, where an Enum member's lookup costs a call
 NEAR_RADIUS = (0.02, 5.0)  # m, deg
 WIDE_RADIUS = (0.1, 25.0)
 GLOBAL_PHI_STEP_DEG = 1.0
@@ -60,6 +61,7 @@ SAME_BASIN = (1e-3, math.radians(0.1))  # screened end points this close (m, rad
 SCALAR_BELOW = 64  # starts that run one by one on the scalar path rather than vectorised
 TRAINED_MARGIN_SIGMA = 4.0  # an input this many of its noise std past the network's training range lies outside it
 GLOBAL_CHUNK = 64  # samples whose global starts are found together (the branch arrays stay in cache)
+BRANCH_DTYPE = np.float32  # the branch points' arithmetic: float32 halves the search's cheapest-to-save cost
 
 
 @dataclass(slots=True)
@@ -415,16 +417,8 @@ class RefinementPolicy:
         spent = np.bincount(owners, weights=iterations, minlength=len(lengths)).astype(np.int64)
         floor = self.noise.length_m**2 * 4.0
         usable &= ~(residual**2 * 4.0 > SCREEN_REACH * floor)
-        kept: dict[int, list[list[float]]] = {}
-        chosen = []
-        candidates = np.flatnonzero(usable)
-        position, angle = SAME_BASIN
-        for i, owner, x in zip(candidates.tolist(), owners[candidates].tolist(), ends[candidates].tolist()):
-            basins = kept.setdefault(owner, [])
-            if all(abs(x[0] - y[0]) > position or abs(x[1] - y[1]) > position or abs(x[2] - y[2]) > angle for y in basins):
-                basins.append(x)
-                chosen.append(i)
-        chosen = np.array(chosen, dtype=np.int64)
+        chosen = np.flatnonzero(usable)
+        chosen = chosen[_first_of_basins(owners[chosen], ends[chosen])]
         return owners[chosen], ends[chosen].reshape(-1, 3), spent
 
     def _screen_steps(self, owners, starts, lengths, configs):
@@ -462,65 +456,73 @@ class RefinementPolicy:
         test; one is the answer, two or more distinct ones make the sample AMBIGUOUS, none leave it
         failed. The starts of all the samples are screened and solved together."""
         out.stage[rows] = GLOBAL
-        starts = global_starts(self.robot, lengths[rows], configs[rows])
-        owners = np.repeat(rows, [len(s) for s in starts])
+        starts, counts = global_starts(self.robot, lengths[rows], configs[rows])
         owners, found = self._search(
-            owners, np.concatenate(starts).reshape(-1, 3), lengths, configs, spread, out, POLISH_ITERATIONS_FACTOR * self.max_iter
+            np.repeat(rows, counts), starts, lengths, configs, spread, out, POLISH_ITERATIONS_FACTOR * self.max_iter
         )
-        order = np.argsort(owners, kind="stable")
-        first, last = np.searchsorted(owners[order], rows, "left"), np.searchsorted(owners[order], rows, "right")
-        for row, a, b in zip(rows, first, last):
-            self._conclude(row, tuple(values[order[a:b]] for values in found), out)
+        order = np.lexsort((found[2], owners))  # by sample, and within one by T, best first
+        owners, found = owners[order], tuple(values[order] for values in found)
+        first, last = np.searchsorted(owners, rows, "left"), np.searchsorted(owners, rows, "right")
+        accepted = (found[4] == CONVERGED).tolist()
+        for row, a, b in zip(rows.tolist(), first.tolist(), last.tolist()):
+            self._conclude(row, found, range(a, b), [k for k in range(a, b) if accepted[k]], out)
 
-    def _conclude(self, row: int, found, out: Solutions) -> None:
-        """One sample's verdict from the poses its global search solved (`_solve_many`'s results)."""
+    def _conclude(self, row: int, found, solved: range, accepted: list[int], out: Solutions) -> None:
+        """One sample's verdict from the poses its global search solved: `found` (`_solve_many`'s results)
+        at the indices `solved`, of which `accepted` passed the test, best first."""
         poses, covariance = found[0], found[5]
-        accepted = [k for k in np.argsort(found[2]) if found[4][k] == Verdict.CONVERGED]
-        answers = [] if out.verdict[row] != Verdict.CONVERGED else [(out.poses[row].copy(), out.covariance[row].copy())]
+        settled = out.verdict[row] == CONVERGED
+        answers = [(out.poses[row].copy(), out.covariance[row].copy())] if settled else []
         for k in accepted:
             if all(_distinct(poses[k], covariance[k], pose, cov) for pose, cov in answers):
                 answers.append((poses[k], covariance[k]))
         if len(answers) > 1:
             out.verdict[row], out.poses[row], out.covariance[row], out.stage[row] = Verdict.AMBIGUOUS, np.nan, np.nan, GLOBAL
-        elif answers and out.verdict[row] != Verdict.CONVERGED:
+        elif answers and not settled:
             self._take(out, row, found, accepted[0], GLOBAL)
-        elif not answers and len(poses):
-            best = int(np.argmin(found[1]))
+        elif not answers and solved:
+            best = solved.start + int(np.argmin(found[1][solved.start : solved.stop]))
             out.iterates[row], out.residual[row], out.statistic[row] = poses[best], found[1][best], found[2][best]
             out.verdict[row], out.stage[row] = found[4][best], GLOBAL
             out.poses[row], out.covariance[row] = np.nan, np.nan
 
 
-def global_starts(robot: Robot, lengths: np.ndarray, configs: np.ndarray) -> list[np.ndarray]:
-    """Starts for the global search of each sample, lengths (R, 4) and configs (R, 6): per sample
-    (M, 3), the local minima, lowest first, of the four-cable residual along each branch of each
-    cable pair's circle intersections over the phi grid."""
+def global_starts(robot: Robot, lengths: np.ndarray, configs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts for the global search of samples with lengths (R, 4) and configs (R, 6): the local
+    minima, lowest first, of the four-cable residual along each branch of each cable pair's circle
+    intersections over the phi grid, at most GLOBAL_STARTS per sample. Returns the starts (M, 3),
+    sample by sample, and how many each sample has (R,)."""
     lo_phi, hi_phi = robot.phi_limits
     phi = np.linspace(lo_phi, hi_phi, math.ceil(math.degrees(hi_phi - lo_phi) / GLOBAL_PHI_STEP_DEG) + 1)
     lo, hi = robot.pose_bounds(configs)
-    starts = []
+    starts, counts = [], []
     for first in range(0, len(lengths), GLOBAL_CHUNK):
         rows = slice(first, first + GLOBAL_CHUNK)
         points, minima = _branch_minima(robot, lengths[rows], configs[rows], phi)
         order = np.argsort(minima, axis=1, kind="stable")[:, :GLOBAL_STARTS]
-        for k, row in enumerate(range(len(lengths))[rows]):
-            chosen = order[k][np.isfinite(minima[k, order[k]])]
-            f, b = np.divmod(chosen, points.shape[1])
-            starts.append(np.clip(np.column_stack([points[0, b, k, f], points[1, b, k, f], phi[f]]), lo[row], hi[row]))
-    return starts
+        chosen = np.isfinite(np.take_along_axis(minima, order, axis=1))
+        k, picked = np.nonzero(chosen)
+        f, b = np.divmod(order[k, picked], points.shape[1])
+        at = np.column_stack([points[0, b, k, f], points[1, b, k, f], phi[f]])
+        starts.append(np.clip(at, lo[rows][k], hi[rows][k]))
+        counts.append(chosen.sum(axis=1))
+    if not starts:
+        return np.empty((0, 3)), np.zeros(0, dtype=np.int64)
+    return np.concatenate(starts), np.concatenate(counts)
 
 
 def _branch_minima(robot: Robot, lengths: np.ndarray, configs: np.ndarray, phi: np.ndarray):
     """The branch points (2, B, R, F) of every cable pair's circles over the phi grid, and the
     four-cable residual (R, F * B) at those that are local minima along their branch, inf elsewhere.
     Where a pair's circles meet, its own two cables fit exactly; where they miss, the branch point
-    is their nearest approach (h = 0), off by |a| - l_i and |d - a| - l_j."""
-    ax, ay = robot.anchor_xy(configs)
-    c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
-    bx, by = robot.attachments[:, 0], robot.attachments[:, 1]
+    is their nearest approach (h = 0), off by |a| - l_i and |d - a| - l_j. In BRANCH_DTYPE: a start
+    need only lie in its pose's basin, and the grid's half step (0.5 deg) already puts it millimetres off."""
+    ax, ay = (a.astype(BRANCH_DTYPE) for a in robot.anchor_xy(configs))
+    c, s = np.cos(phi).astype(BRANCH_DTYPE)[:, None], np.sin(phi).astype(BRANCH_DTYPE)[:, None]
+    bx, by = robot.attachments[:, 0].astype(BRANCH_DTYPE), robot.attachments[:, 1].astype(BRANCH_DTYPE)
     cx = ax.T[:, None, :] - (c * bx - s * by)  # circle centres A_i - R(phi) B_i, (R, F, 4)
     cy = ay.T[:, None, :] - (s * bx + c * by)
-    l = lengths[:, None, :]  # (R, 1, 4)
+    l = lengths.astype(BRANCH_DTYPE)[:, None, :]  # (R, 1, 4)
     l2 = l * l
     px, py, costs = [], [], []
     for i, j in PAIRS:
@@ -557,6 +559,31 @@ def _branch_minima(robot: Robot, lengths: np.ndarray, configs: np.ndarray, phi: 
     minima[..., 1:][cost[..., 1:] > cost[..., :-1]] = np.inf  # along each branch, not above either neighbour
     minima[..., :-1][cost[..., :-1] > cost[..., 1:]] = np.inf
     return points, np.moveaxis(minima, 0, -1).reshape(len(lengths), -1)
+
+
+def _first_of_basins(owners: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Which of `points` (M, 3) lie in no basin of an earlier kept point of the same owner (the first
+    of each basin, in order): kept unless within SAME_BASIN of such a point on every axis. Greedy,
+    a rank within its owner at a time over all owners at once (a few dozen ranks at most)."""
+    order = np.argsort(owners, kind="stable")
+    grouped = owners[order]
+    begins = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
+    group = np.cumsum(np.r_[False, grouped[1:] != grouped[:-1]])
+    rank = np.arange(len(order)) - begins[group] if len(order) else np.zeros(0, dtype=np.int64)
+    width = int(rank.max()) + 1 if len(order) else 0
+    laid = np.zeros((len(begins), width, 3))
+    laid[group, rank] = points[order]
+    position, angle = SAME_BASIN
+    apart = np.abs(laid[:, :, None, :] - laid[:, None, :, :]) > (position, position, angle)
+    near = ~np.any(apart, axis=-1)  # (groups, width, width); NaN points are near every point, as `>` is False
+    present = np.zeros((len(begins), width), dtype=bool)
+    present[group, rank] = True
+    kept = np.zeros_like(present)
+    for k in range(width):
+        kept[:, k] = present[:, k] & ~np.any(near[:, k, :k] & kept[:, :k], axis=1)
+    out = np.empty(len(order), dtype=bool)
+    out[order] = kept[group, rank]
+    return out
 
 
 def _widened(envelope: tuple[np.ndarray, np.ndarray], noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:

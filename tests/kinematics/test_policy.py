@@ -255,7 +255,7 @@ def test_verdicts_under_noise_are_honest(robot, network):
 
 def accepted_poses(policy: RefinementPolicy, lengths: np.ndarray, config: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every pose (and covariance) the policy's global search accepts for one sample."""
-    candidates = global_starts(policy.robot, lengths[None], config[None])[0]
+    candidates, _ = global_starts(policy.robot, lengths[None], config[None])
     _, starts, _ = policy._screened(np.zeros(len(candidates), dtype=np.int64), candidates, lengths[None], config[None])
     m = len(starts)
     poses, _, _, _, verdict, covariance, _ = policy._solve_many(
