@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
 from cablesquad.errors import UserError
@@ -16,7 +18,7 @@ from kinematics import ConfigError, Robot, Verdict
 from kinematics.cascade import CascadeEstimator
 from kinematics.lm_scalar import Geometry
 from kinematics.noise import NoiseModel, assess, assess_one
-from kinematics.policy import DISTINCT_D2, FIRST, GLOBAL, RefinementPolicy, global_starts
+from kinematics.policy import DISTINCT_D2, FIRST, GLOBAL, SAME_BASIN, RefinementPolicy, _first_of_basins, global_starts
 from kinematics.workspace import random_poses
 from tests.conftest import PAPER_YAML
 
@@ -375,3 +377,29 @@ def test_a_solve_cut_short_by_max_solve_s_is_not_converged_never_a_guess(robot):
     assert stream.verdict[0] == Verdict.NOT_CONVERGED and np.all(np.isnan(stream.poses[0]))
     batch = estimator.estimate(q)  # the cap is the control loop's: the batch path takes its time
     assert batch.converged[0] and np.max(np.abs(batch.poses[0] - poses[k])) < POSE_TOL
+
+
+def first_of_basins_one_by_one(owners: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The greedy the policy's vectorised dedup must equal: in order, a point is kept unless a kept point of its owner
+    lies within SAME_BASIN of it on every axis."""
+    kept: dict[int, list[np.ndarray]] = {}
+    out = []
+    for owner, x in zip(owners.tolist(), points):
+        near = any(not np.any(np.abs(x - y) > (SAME_BASIN[0], SAME_BASIN[0], SAME_BASIN[1])) for y in kept.get(owner, []))
+        out.append(not near)
+        if not near:
+            kept.setdefault(owner, []).append(x)
+    return np.array(out, dtype=bool)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 40), st.integers(1, 4))
+def test_the_screened_starts_keep_the_first_of_each_basin(seed, m, owners_count):
+    """Points in clusters around a few centres, spaced about the basin size apart, so that chains (a near b near c,
+    a not near c) occur, with owners interleaved and NaN points (near every point, as in the loop it replaced)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-0.01, 0.01, (3, 3))
+    points = centres[rng.integers(0, 3, m)] + rng.uniform(-1.5, 1.5, (m, 3)) * (SAME_BASIN[0], SAME_BASIN[0], SAME_BASIN[1])
+    points[rng.random(m) < 0.1] = np.nan
+    owners = rng.integers(0, owners_count, m)
+    assert np.array_equal(_first_of_basins(owners, points), first_of_basins_one_by_one(owners, points))
