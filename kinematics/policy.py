@@ -61,7 +61,7 @@ SAME_BASIN = (1e-3, math.radians(0.1))  # screened end points this close (m, rad
 SCALAR_BELOW = 64  # starts that run one by one on the scalar path rather than vectorised
 TRAINED_MARGIN_SIGMA = 4.0  # an input this many of its noise std past the network's training range lies outside it
 GLOBAL_CHUNK = 64  # samples whose global starts are found together (the branch arrays stay in cache)
-BRANCH_DTYPE = np.float32  # the branch points' arithmetic: float32 halves the search's cheapest-to-save cost
+BRANCH_DTYPE = np.float32  # the branch points' arithmetic: about half float64's time; every solve stays float64
 
 
 @dataclass(slots=True)
