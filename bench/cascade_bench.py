@@ -252,9 +252,10 @@ RARE = 1e-4  # at most this share of accepted poses more than PRECISE_M off stan
 def bench_precision_bound(estimator: CascadeEstimator, sigma_m: float = 1e-4, n: int = 4000) -> list[Row]:
     """Whether "none more than 5 mm off" and ">= 99% CONVERGED at 100 um" can hold together over the
     wide envelope. Bound: the Cramer-Rao covariance sigma^2 (J^T J)^-1 at each true pose (length noise
-    only) gives a lower bound on each sample's chance of an x or y error above 5 mm for any unbiased
-    estimator; accepting the most precise samples first, the share whose mean chance stays at RARE
-    is the most any such estimator can accept (100,000 samples). Ours: the cascade on n of
+    only), the least error covariance of any unbiased estimator and the least-squares pose's to first
+    order, gives each sample's chance of an x or y error above 5 mm for errors normal with it;
+    accepting the most precise samples first, the share whose mean chance stays at RARE is the most
+    such an estimator can accept (100,000 samples). Ours: the cascade on n of
     them with that noise (every one outside the nominal training envelope, so each gets the second look)."""
     robot = estimator.robot
     q, poses = wide_envelope(robot, 100_000, seed=13)
@@ -271,7 +272,7 @@ def bench_precision_bound(estimator: CascadeEstimator, sigma_m: float = 1e-4, n:
         Row(
             f"cascade at {sigma_m * 1e6:.0f} um length noise over the wide envelope, {n} samples",
             f"{result.converged.mean():.2%} CONVERGED, {off.sum()} of them > 5 mm off",
-            f"any unbiased estimator (Cramer-Rao): at most {most:.2%} accepted for <= 1 in {1 / RARE:,.0f} > 5 mm off",
+            f"an efficient estimator (Cramer-Rao): at most {most:.2%} accepted for <= 1 in {1 / RARE:,.0f} > 5 mm off",
             result.converged.mean() / most,
             ">= 99% CONVERGED and none > 5 mm off: contradict each other",
             False,
