@@ -1,7 +1,7 @@
 """`python -m bench.replay_day --hours 8`: a crew's whole day through `replay run`. An N-hour simulated walk is
 written at speed (testkit/fieldlog.py, as the replay bench's logs), then replayed with every output by the bench's
 model; prints the wall time, the peak memory and the seconds per hour of log. Not part of `make bench`: writing an
-8-hour log takes about 25 minutes on the project's 2-core VM, replaying it about 6."""
+8-hour log took 21 minutes on the project's 2-core VM, replaying it 5.5."""
 
 from __future__ import annotations
 

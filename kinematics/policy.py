@@ -565,12 +565,15 @@ def _first_of_basins(owners: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Which of `points` (M, 3) lie in no basin of an earlier kept point of the same owner (the first
     of each basin, in order): kept unless within SAME_BASIN of such a point on every axis. Greedy,
     a rank within its owner at a time over all owners at once (a few dozen ranks at most)."""
+    if not len(owners):
+        return np.zeros(0, dtype=bool)
     order = np.argsort(owners, kind="stable")
     grouped = owners[order]
-    begins = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
-    group = np.cumsum(np.r_[False, grouped[1:] != grouped[:-1]])
-    rank = np.arange(len(order)) - begins[group] if len(order) else np.zeros(0, dtype=np.int64)
-    width = int(rank.max()) + 1 if len(order) else 0
+    new_group = np.r_[True, grouped[1:] != grouped[:-1]]
+    begins = np.flatnonzero(new_group)
+    group = np.cumsum(new_group) - 1
+    rank = np.arange(len(order)) - begins[group]
+    width = int(rank.max()) + 1
     laid = np.zeros((len(begins), width, 3))
     laid[group, rank] = points[order]
     position, angle = SAME_BASIN
