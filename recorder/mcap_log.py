@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import mcap
+import numpy as np
 from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer, Metadata
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType
 
 from recorder.cdr import ENCODERS
 from recorder.log_format import (
@@ -28,6 +29,7 @@ from recorder.log_format import (
     TOPIC_TF_STATIC,
     static_transforms,
 )
+from recorder.mcap_batch import BatchWriter
 
 
 class LogWriter:
@@ -40,7 +42,7 @@ class LogWriter:
     ) -> None:
         self.path = path
         self.file = open(path, "xb")  # noqa: SIM115 (the writer owns its file; close() closes it)
-        self.mcap = Writer(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        self.mcap = BatchWriter(self.file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self.mcap.start(profile="ros2", library=f"cablesquad recorder, mcap {mcap.__version__}")
         used = set(topics.values())
         schema_ids = {
@@ -61,15 +63,16 @@ class LogWriter:
         self.flush()
 
     def write(self, topic: str, message: dict, log_time_ns: int, publish_time_ns: int) -> None:
-        """Encode `message` for `topic`'s channel and add it (as `write_encoded` adds one, inline: two per frame)."""
+        """Encode `message` for `topic`'s channel and add it (the recorder's path: two per frame)."""
         channel, encode = self.channels[topic]
         self.mcap.add_message(channel, log_time_ns, encode(message), publish_time_ns, self.messages)
         self.messages += 1
 
-    def write_encoded(self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
-        """A message already in CDR (recorder/cdr.py `encode_columns`) on a channel of `channels`."""
-        self.mcap.add_message(channel, log_time_ns, data, publish_time_ns, self.messages)
-        self.messages += 1
+    def write_batch(self, channels: np.ndarray, times_ns: np.ndarray, datas: Sequence[bytes]) -> None:
+        """Messages already in CDR, in order, on channels of `channels`, logged and published at `times_ns`, added at
+        once (`BatchWriter.add_messages`): the file as many `add_message` calls write."""
+        self.mcap.add_messages(channels, times_ns, datas, self.messages + np.arange(len(datas)))
+        self.messages += len(datas)
 
     def flush(self) -> None:
         self.mcap.flush()

@@ -163,7 +163,8 @@ class EstimatesWriter:
     """estimates.mcap: the poses as PoseStamped, all in the one frame POSE_FRAME so Foxglove overlays them: the
     cascade's on /squad/estimated_pose only where it converged, the network's guess on /squad/network_pose, and the
     reference copied over; /tf_static first, and per sample the scene on /squad/scene (replay/foxglove_scene.py). Each
-    window's messages (`write`) are encoded as columns (recorder/cdr.py `encode_columns`) and written sample by sample;
+    window's messages (`write`) are encoded as columns (recorder/cdr.py `encode_columns`) and written at once, in
+    sample order (`LogWriter.write_batch`);
     the end-of-run metadata counts the samples and the converged ones."""
 
     def __init__(self, path: Path, robot: Robot, robot_yaml: bytes, run: dict[str, str]) -> None:
@@ -188,11 +189,13 @@ class EstimatesWriter:
             (writer.channels[topic][0], _pose_columns(result.time_ns, values)) for topic, values in poses.items()
         ]
         streams.append((writer.channels[TOPIC_SCENE][0], encoded(scene(self.robot, result))))
-        for k, t in enumerate(result.time_ns.tolist()):
-            for channel, messages in streams:
-                message = messages[k]
-                if message is not None:
-                    writer.write_encoded(channel, message, t, t)
+        messages = np.empty((len(result), len(streams)), dtype=object)  # a row per sample, a column per stream
+        for column, (_, data) in enumerate(streams):
+            messages[:, column] = data
+        kept = np.not_equal(messages, None)
+        shape = messages.shape
+        channels = np.broadcast_to(np.array([channel for channel, _ in streams]), shape)[kept]
+        writer.write_batch(channels, np.broadcast_to(result.time_ns[:, None], shape)[kept], messages[kept].tolist())
         self.samples += len(result)
         self.converged += int(converged.sum())
 
