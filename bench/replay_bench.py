@@ -29,7 +29,7 @@ from testkit.fieldlog import write_field_log
 from testkit.quick_model import champion_registry
 
 SHORT_S, LONG_S = 120.0, 600.0
-HOUR_S = 3600.0  # also the length of the log whose peak memory grounds the 8-hour figure
+HOUR_S = 3600.0  # also the length of the longest log: its replay gives the cost per hour and grounds the 8-hour figure
 TOPICS = (TOPIC_JOINTS, TOPIC_REFERENCE)
 REPLAY = Path(sys.executable).parent / "replay"
 T = TypeVar("T")
@@ -76,9 +76,9 @@ def timed(fn: Callable[..., T], *args: object) -> tuple[float, T]:
     return time.perf_counter() - start, out
 
 
-def per_hour(short_s: float, long_s: float) -> float:
-    """Seconds one more hour of log costs, from the runs of the short and the long log."""
-    return (long_s - short_s) / (LONG_S - SHORT_S) * HOUR_S
+def per_hour(short_s: float, long_s: float, long_log_s: float = LONG_S) -> float:
+    """Seconds one more hour of log costs, from the runs of the short log and of a longer one (`long_log_s` long)."""
+    return (long_s - short_s) / (long_log_s - SHORT_S) * HOUR_S
 
 
 def run() -> list[Row]:
@@ -96,9 +96,10 @@ def run() -> list[Row]:
         before = {d: timed(read_as_before, log)[0] for d, log in logs.items()}
         mcap_s, messages = timed(read_with_mcap_ros2, logs[LONG_S])
         hour_log = write_field_log(folder / "walk3600.mcap", PAPER_ROBOT, HOUR_S, imperfections=Imperfections())
-        hour_kb = replayed(hour_log, registry, folder / "out3600")[1]
+        hour_run_s, hour_kb = replayed(hour_log, registry, folder / "out3600")
     (short_s, short_kb), (long_s, long_kb) = runs[SHORT_S], runs[LONG_S]
-    hour, stream_hour = per_hour(short_s, long_s), per_hour(streamed[SHORT_S], streamed[LONG_S])
+    hour, ten_minutes = per_hour(short_s, hour_run_s, HOUR_S), per_hour(short_s, long_s)
+    stream_hour = per_hour(streamed[SHORT_S], streamed[LONG_S])
     read_hour, before_hour = per_hour(ours_read[SHORT_S], ours_read[LONG_S]), per_hour(before[SHORT_S], before[LONG_S])
     growth_kb_per_s = (hour_kb - long_kb) / (HOUR_S - LONG_S)
     eight_hours_mb = (hour_kb + growth_kb_per_s * 7 * HOUR_S) / 1024
@@ -106,7 +107,7 @@ def run() -> list[Row]:
     return [
         Row(
             "replay run, one more hour of log (every output)",
-            f"{hour:.1f} s/h (reading {read_hour:.1f} s/h)",
+            f"{hour:.1f} s/h, 1 h against 2 min (10 min against 2 min: {ten_minutes:.1f} s/h; reading {read_hour:.1f} s/h)",
             f"reading as before {before_hour:.1f} s/h",
             before_hour / hour,
             "<= 10 s per hour",
@@ -114,9 +115,9 @@ def run() -> list[Row]:
         ),
         Row(
             "replay run, one more hour of log, --solve batch (the default) vs --solve stream",
-            f"{hour:.1f} s/h",
+            f"{ten_minutes:.1f} s/h (10 min against 2 min)",
             f"{stream_hour:.1f} s/h (one sample at a time, warm starts)",
-            stream_hour / hour,
+            stream_hour / ten_minutes,
             "(reported)",
             True,
         ),

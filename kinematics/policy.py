@@ -41,7 +41,7 @@ from kinematics.fk import FKResult, Verdict, retry_offsets
 from kinematics.lm_scalar import Geometry, iterate, levenberg_marquardt_one, valid_inputs
 from kinematics.noise import NoiseModel, assess, assess_one
 from kinematics.robot import Robot
-from kinematics.suspect import PLATFORM_MOTION, Prior, suspect_cable
+from kinematics.suspect import PLATFORM_MOTION, Prior, Priors, suspect_cable, suspect_cables
 
 FIRST, NEAR, WIDE, GLOBAL = range(4)  # the stage that produced a sample's outcome
 CONVERGED = int(Verdict.CONVERGED)  # compared in per-start loops, where an Enum member's lookup costs a call
@@ -173,16 +173,21 @@ class RefinementPolicy:
 
     def _attribute(self, out: Solutions, lengths, configs, spread, times_s: np.ndarray, earlier=None) -> None:
         """`suspect_cable` of every failed sample of a batch in time order, each against the latest
-        accepted sample before it (`earlier`, solve_batch's `accepted`, where none in the batch is)."""
+        accepted sample before it (`earlier`, solve_batch's `accepted`, where none in the batch is), all at once."""
         accepted = out.verdict == Verdict.CONVERGED
         latest = np.maximum.accumulate(np.where(accepted, np.arange(len(accepted)), -1))
         before = np.concatenate([[-1], latest[:-1]])
-        for row in np.flatnonzero(self._attributable(out.verdict, out.statistic) & ((before >= 0) | (earlier is not None))):
-            k = before[row]
-            pose, covariance, time_s = (out.poses[k], out.covariance[k], times_s[k]) if k >= 0 else earlier
-            prior = Prior(pose, covariance, times_s[row] - time_s)
-            extra = None if spread is None else spread[row]
-            out.suspect_cable[row] = self.suspect(lengths[row], configs[row], prior, extra) or 0
+        rows = np.flatnonzero(self._attributable(out.verdict, out.statistic) & ((before >= 0) | (earlier is not None)))
+        if not rows.size:
+            return
+        k = before[rows]
+        inside = k >= 0
+        poses = np.where(inside[:, None], out.poses[k], np.nan if earlier is None else earlier[0])
+        covariances = np.where(inside[:, None, None], out.covariance[k], np.nan if earlier is None else earlier[1])
+        ages = times_s[rows] - np.where(inside, times_s[k], np.nan if earlier is None else earlier[2])
+        priors = Priors(poses, covariances, ages)
+        extra = None if spread is None else spread[rows]
+        out.suspect_cable[rows] = suspect_cables(self.robot, self.noise, lengths[rows], configs[rows], priors, extra, self.motion)
 
     def _attributable(self, verdict, statistic):
         """Whether a sample failed because its residual failed the test (not invalid input, a solve

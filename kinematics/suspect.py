@@ -63,66 +63,116 @@ def suspect_cable(
 ) -> int | None:
     """The cable (1-4) whose reading alone explains a failed sample given `prior`, or None where
     the evidence does not single one out (or the prior is too old, or a fit did not settle)."""
-    if not 0.0 <= prior.age_s <= PRIOR_MAX_AGE_S or not np.all(np.isfinite(prior.covariance)):
-        return None
-    grown = prior.covariance + np.diag(np.square([motion[0], motion[0], motion[1]]) * prior.age_s**2)
-    d2, final = leave_one_out(robot, noise, lengths, config, Prior(prior.pose, grown, prior.age_s), spread)
+    priors = Priors(prior.pose[None], prior.covariance[None], np.array([prior.age_s]))
+    named = suspect_cables(robot, noise, lengths[None], config[None], priors, None if spread is None else spread[None], motion)
+    return int(named[0]) or None
+
+
+@dataclass(frozen=True, slots=True)
+class Priors:
+    """K priors: poses (K, 3), covariances (K, 3, 3), ages (K,) in seconds."""
+
+    poses: np.ndarray
+    covariances: np.ndarray
+    ages_s: np.ndarray
+
+
+def suspect_cables(
+    robot: Robot,
+    noise: NoiseModel,
+    lengths: np.ndarray,
+    configs: np.ndarray,
+    priors: Priors,
+    spread: np.ndarray | None = None,
+    motion: tuple[float, float] = PLATFORM_MOTION,
+) -> np.ndarray:
+    """`suspect_cable` of K failed samples at once, lengths (K, 4), configs (K, 6), spread (K, 10) or None:
+    per sample the cable 1-4, or 0 where none is named."""
+    ages = np.asarray(priors.ages_s, dtype=float)
+    usable = (ages >= 0.0) & (ages <= PRIOR_MAX_AGE_S) & np.all(np.isfinite(priors.covariances), axis=(1, 2))
+    out = np.zeros(len(ages), dtype=np.int8)
+    if not usable.any():
+        return out
+    grown = priors.covariances[usable].copy()
+    grown[:, [0, 1, 2], [0, 1, 2]] += np.square([motion[0], motion[0], motion[1]]) * ages[usable, None] ** 2
+    extra = None if spread is None else spread[usable]
+    d2, final = leave_one_out(robot, noise, lengths[usable], configs[usable], priors.poses[usable], grown, extra)
     threshold = chi2_3_quantile(noise.false_alarm)
     consistent, inconsistent = final & (d2 <= threshold), final & (d2 > threshold)
-    named = [k for k in range(4) if consistent[k] and all(inconsistent[i] for i in range(4) if i != k)]
-    return named[0] + 1 if named else None
+    named = consistent & (inconsistent.sum(axis=1, keepdims=True) - inconsistent == 3)  # all the others inconsistent
+    out[usable] = np.where(named.any(axis=1), np.argmax(named, axis=1) + 1, 0)
+    return out
 
 
 def leave_one_out(
-    robot: Robot, noise: NoiseModel, lengths: np.ndarray, config: np.ndarray, prior: Prior, spread: np.ndarray | None = None
+    robot: Robot,
+    noise: NoiseModel,
+    lengths: np.ndarray,
+    configs: np.ndarray,
+    poses: np.ndarray,
+    covariances: np.ndarray,
+    spread: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """For each k, the three readings other than cable k's fitted together with `prior` (Gauss-Newton
-    from the prior pose, all four systems at once): the fit's chi-square with 3 degrees of freedom
-    (4,), and whether it is final (4,). Three equations in three unknowns fit exactly on their own;
-    with the prior the statistic says whether that exact pose is one the prior allows. A fit that
-    has not settled is final only where its statistic is already below the threshold: no pose
-    fits better than the minimum, so that one is consistent whatever the remaining steps do."""
-    anchors = robot.anchor_xy(np.asarray(config, dtype=float)[None].repeat(4, axis=0))
-    measured = np.asarray(lengths, dtype=float)[ROWS]  # (4, 3)
-    full = _length_covariance(robot, noise, prior.pose, config, spread)
-    s = full[ROWS[:, :, None], ROWS[:, None, :]]  # (4, 3, 3)
-    p = np.broadcast_to(prior.covariance, (4, 3, 3))
-    poses = np.tile(np.asarray(prior.pose, dtype=float), (4, 1))
+    """For each of K samples (lengths (K, 4), configs (K, 6)) and each k, the three readings other than
+    cable k's fitted together with the sample's prior (`poses` (K, 3), `covariances` (K, 3, 3); Gauss-Newton
+    from the prior pose, all 4K systems at once, a sample's four left alone once all four have settled): the
+    fit's chi-square with 3 degrees of freedom (K, 4), and whether it is final (K, 4). Three equations in three
+    unknowns fit exactly on their own; with the prior the statistic says whether that exact pose is one the
+    prior allows. A fit that has not settled is final only where its statistic is already below the
+    threshold: no pose fits better than the minimum, so that one is consistent whatever the remaining steps do."""
+    k = len(lengths)
+    rows = np.tile(ROWS, (k, 1))  # system 4 i + c: sample i without cable c
+    anchors = robot.anchor_xy(np.repeat(np.asarray(configs, dtype=float), 4, axis=0))
+    measured = np.asarray(lengths, dtype=float)[:, ROWS].reshape(-1, 3)
+    full = _length_covariance(robot, noise, poses, configs, spread)
+    s = full[:, ROWS[:, :, None], ROWS[:, None, :]].reshape(-1, 3, 3)
+    p = np.repeat(covariances, 4, axis=0)
+    prior = np.repeat(np.asarray(poses, dtype=float), 4, axis=0)
+    fitted = prior.copy()
     threshold = chi2_3_quantile(noise.false_alarm)
-    settled = np.zeros(4, dtype=bool)
+    settled = np.zeros(4 * k, dtype=bool)
+    going = np.arange(4 * k)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         for _ in range(FIT_STEPS):
-            model, j = _subsystems(robot, anchors, poses)
-            innovation = measured - model - _apply(j, prior.pose - poses)
-            gain = np.swapaxes(np.linalg.solve(j @ p @ np.swapaxes(j, 1, 2) + s, j @ p), 1, 2)  # P J^T (J P J^T + S)^-1
-            target = prior.pose + _apply(gain, innovation)
-            settled = _quadratic(target - poses, p) <= SETTLED**2
-            poses = target
-            if np.all(settled):
+            mine = (anchors[0][:, going], anchors[1][:, going])
+            model, j = _subsystems(robot, mine, fitted[going], rows[going])
+            jp = j @ p[going]
+            innovation = measured[going] - model - _apply(j, prior[going] - fitted[going])
+            gain = np.swapaxes(np.linalg.solve(jp @ np.swapaxes(j, 1, 2) + s[going], jp), 1, 2)  # P J^T (J P J^T + S)^-1
+            target = prior[going] + _apply(gain, innovation)
+            settled[going] = _quadratic(target - fitted[going], p[going]) <= SETTLED**2
+            fitted[going] = target
+            done = np.repeat(settled.reshape(k, 4).all(axis=1), 4)
+            going = np.flatnonzero(~done)
+            if not going.size:
                 break
-        misfit = measured - _subsystems(robot, anchors, poses)[0]
-        d2 = _quadratic(misfit, s) + _quadratic(poses - prior.pose, p)
-    return d2, np.isfinite(d2) & (settled | (d2 <= threshold))
+        misfit = measured - _subsystems(robot, anchors, fitted, rows)[0]
+        d2 = (_quadratic(misfit, s) + _quadratic(fitted - prior, p)).reshape(k, 4)
+    return d2, np.isfinite(d2) & (settled.reshape(k, 4) | (d2 <= threshold))
 
 
-def _subsystems(robot: Robot, anchors: tuple[np.ndarray, np.ndarray], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row k: the lengths (3,) and Jacobian (3, 3) of the cables other than k at pose k of `poses` (4, 3)."""
-    lengths, jx, jy, jp = length_jacobian(*robot.cable_vectors(poses.T, anchors))  # cable-major (4, 4)
-    picked = np.arange(4)[:, None]
-    return lengths.T[picked, ROWS], np.stack([jx.T, jy.T, jp.T], axis=-1)[picked, ROWS]
+def _subsystems(
+    robot: Robot, anchors: tuple[np.ndarray, np.ndarray], poses: np.ndarray, rows: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """System n's lengths (3,) and Jacobian (3, 3) of its cables `rows[n]` (3,) at its pose `poses[n]` (N, 3)."""
+    lengths, jx, jy, jp = length_jacobian(*robot.cable_vectors(poses.T, anchors))  # cable-major (4, N)
+    picked = np.arange(len(poses))[:, None]
+    return lengths.T[picked, rows], np.stack([jx.T, jy.T, jp.T], axis=-1)[picked, rows]
 
 
 def _length_covariance(
-    robot: Robot, noise: NoiseModel, pose: np.ndarray, config: np.ndarray, spread: np.ndarray | None
+    robot: Robot, noise: NoiseModel, poses: np.ndarray, configs: np.ndarray, spread: np.ndarray | None
 ) -> np.ndarray:
-    """The readings' covariance S (4, 4) carried into length space at `pose`, as in `kinematics.noise`:
+    """The readings' covariance S (K, 4, 4) carried into length space at `poses` (K, 3), as in `kinematics.noise`:
     each cable's own noise and its anchor's, plus each stay cable's inclination shared by its two anchors."""
-    sensitivity = robot.configuration_sensitivity(np.asarray(pose, dtype=float)[None], config)[0]  # d l_i / d (u_i, alpha, beta)
-    extra = np.zeros(10) if spread is None else np.square(np.asarray(spread, dtype=float))
-    angle_var = noise.inclination_rad**2 + extra[8:10]
-    diagonal = noise.length_m**2 + extra[:4] + sensitivity[:, 0] ** 2 * (noise.anchor_m**2 + extra[4:8])
-    stays = sensitivity[:, 1:3]
-    return np.diag(diagonal) + (stays * angle_var) @ stays.T
+    sensitivity = robot.configuration_sensitivity(np.asarray(poses, dtype=float), configs)  # d l_i / d (u_i, alpha, beta)
+    extra = np.zeros((len(sensitivity), 10)) if spread is None else np.square(np.asarray(spread, dtype=float))
+    angle_var = noise.inclination_rad**2 + extra[:, 8:10]
+    diagonal = noise.length_m**2 + extra[:, :4] + sensitivity[:, :, 0] ** 2 * (noise.anchor_m**2 + extra[:, 4:8])
+    stays = sensitivity[:, :, 1:3]
+    out = (stays * angle_var[:, None, :]) @ np.swapaxes(stays, 1, 2)
+    out[:, [0, 1, 2, 3], [0, 1, 2, 3]] += diagonal
+    return out
 
 
 def _apply(m: np.ndarray, v: np.ndarray) -> np.ndarray:

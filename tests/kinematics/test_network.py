@@ -30,6 +30,11 @@ def samples(robot):
     return nominal_samples(robot, 3000, seed=21)
 
 
+# float32 sums of k = 64 products (the widest layer here) taken in another order, as another BLAS kernel or torch
+# takes them, differ by up to k * 2**-24 (3.8e-6) of the terms' size, about the outputs' own.
+FLOAT32_TOL = 64 * 2.0**-24
+
+
 def relative_error(ours: np.ndarray, reference: np.ndarray) -> float:
     """Largest error relative to each output's scale (its largest magnitude)."""
     return float(np.max(np.abs(ours - reference) / np.abs(reference).max(axis=0)))
@@ -43,7 +48,7 @@ def test_predict_matches_torch_in_float64_and_float32(network, trained_state, sa
         double = forward(trained_state, "tanh", torch.tensor(q)).numpy()
         single = forward(trained_state, "tanh", torch.tensor(q, dtype=torch.float32)).numpy()
     assert relative_error(ours, double) < 1e-12
-    assert relative_error(ours, single) < 1e-6
+    assert relative_error(ours, single) < FLOAT32_TOL
 
 
 @pytest.mark.parametrize("activation", ["sigmoid", "tanh", "silu", "gelu"])
@@ -73,8 +78,8 @@ def test_float32_arithmetic_is_the_default_with_float64_results(artifact, networ
         single = forward(trained_state, "tanh", torch.tensor(q, dtype=torch.float32)).numpy()
     batch, one = fast.predict(q), np.array([fast.predict(row) for row in q[:200]])
     assert batch.dtype == one.dtype == np.float64 and "float32" in repr(fast)
-    assert relative_error(batch, network.predict(q)) < 1e-6 and relative_error(batch, single) < 1e-6
-    assert relative_error(one, batch[:200]) < 1e-6
+    assert relative_error(batch, network.predict(q)) < FLOAT32_TOL and relative_error(batch, single) < FLOAT32_TOL
+    assert relative_error(one, batch[:200]) < FLOAT32_TOL
     with pytest.raises(ValueError, match="dtype: expected float64 or float32, got float16"):
         PoseNetwork(artifact, dtype=np.float16)
 

@@ -1,8 +1,8 @@
 """Replay in time windows (`replay run --window-s`): a log read and synchronised a window at a time gives, to the bit,
 the samples of the whole log at once, with window edges mid-motion and inside a lost burst of encoder frames; estimated
 and written a window at a time, it gives the outputs of one window over the whole log: the same verdicts, suspect
-cables, inputs and network guesses, and poses that differ only where a window's solve took the other of the policy's
-two equivalent paths (vectorised, or one start at a time: kinematics/policy.py SCALAR_BELOW)."""
+cables and inputs, network guesses within float32 rounding, and poses that differ only where a window's solve took the
+other of the policy's two equivalent paths (vectorised, or one start at a time: kinematics/policy.py SCALAR_BELOW)."""
 
 from __future__ import annotations
 
@@ -119,20 +119,26 @@ def registry(tmp_path_factory) -> Path:
 POSE_TOL = 1e-3  # of the pose's standard deviation
 ABS_M, ABS_MM = 1e-8, 1e-5  # m (poses, residuals), mm and deg (the summary's statistics)
 EXACT = ["time_ns", "l1", "l2", "l3", "l4", "u1", "u2", "u3", "u4", "alpha", "beta", "verdict", "start", "stage"]
-EXACT += ["suspect_cable", "network_x", "network_y", "network_phi", "reference_x", "reference_y", "reference_phi"]
+EXACT += ["suspect_cable", "reference_x", "reference_y", "reference_phi"]
+# The network's float32 guesses of a window and of the whole log come from matrix products of other shapes, and BLAS
+# picks its kernel, and so its order of summation, by shape (on AVX-512 machines small batches take another one): sums
+# of up to 64 float32 products then differ by up to 64 * 2**-24 (4e-6) of their terms' size, of order 1 m or rad here.
+GUESSES, GUESS_TOL = ["network_x", "network_y", "network_phi"], 1e-5
 TIMINGS = {"solve_us", "iterations"}  # wall clock; LM's steps, which differ between its two paths
 
 
 def assert_samples_agree(small: pd.DataFrame, whole: pd.DataFrame) -> None:
-    """Every sample's inputs, guesses and verdicts to the bit; poses, covariances, T and residuals within tolerance."""
+    """Every sample's inputs and verdicts to the bit, its guesses within float32 rounding; poses, covariances, T and
+    residuals within tolerance."""
     assert list(small.columns) == list(whole.columns) and len(small) == len(whole)
     assert small[EXACT].equals(whole[EXACT])
+    np.testing.assert_allclose(small[GUESSES], whole[GUESSES], rtol=0, atol=GUESS_TOL)
     std = np.sqrt(whole[["cov_xx", "cov_yy", "cov_phiphi"]].to_numpy())
     for axis, sigma in zip(("x", "y", "phi"), std.T):
         difference = np.abs(small[f"cascade_{axis}"] - whole[f"cascade_{axis}"])
         assert np.array_equal(np.isnan(difference), np.isnan(whole[f"cascade_{axis}"]))
         assert np.nanmax(difference / sigma) <= POSE_TOL
-    for column in set(whole.columns) - set(EXACT) - TIMINGS - {"cascade_x", "cascade_y", "cascade_phi"}:
+    for column in set(whole.columns) - set(EXACT) - set(GUESSES) - TIMINGS - {"cascade_x", "cascade_y", "cascade_phi"}:
         np.testing.assert_allclose(small[column], whole[column], rtol=1e-6, atol=ABS_M, err_msg=column)
 
 
@@ -198,7 +204,10 @@ SCENE_TOL = 1e-6  # m: float32 coordinates of about a metre step by 1.2e-7
 
 
 def _tolerance(entity: str) -> float:
-    """ABS_M in the entity's unit: metres in the scene, micrometres or millidegrees, else mm or deg (and T)."""
+    """ABS_M in the entity's unit: metres in the scene, micrometres or millidegrees, else mm or deg (and T); the
+    network's guesses and errors within GUESS_TOL (m or rad: in mm it bounds the degrees too)."""
+    if "/network" in entity:
+        return GUESS_TOL * (1e3 if entity.startswith("/series") else 1.0)
     if not entity.startswith("/series"):
         return SCENE_TOL
     return ABS_M * 1e6 if entity.endswith(("_um", "_mdeg")) or "_um/" in entity else ABS_MM
@@ -296,8 +305,9 @@ def test_a_failed_sample_that_opens_a_window_is_judged_against_the_last_accepted
     small, whole = (replay_log(slipping_log, robot, estimator, solve=solve, window_s=w).result for w in (EDGE_S, WHOLE_S))
     named = np.flatnonzero(whole.suspect_cable)
     assert set(SLIPS) <= set(named.tolist()) and set(whole.suspect_cable[named]) == {3}
-    for part in ("verdict", "suspect_cable", "stage", "start", "network"):
+    for part in ("verdict", "suspect_cable", "stage", "start"):
         np.testing.assert_array_equal(getattr(small, part), getattr(whole, part), err_msg=part)
+    np.testing.assert_allclose(small.network, whole.network, rtol=0, atol=GUESS_TOL)
     std = np.sqrt(np.diagonal(whole.covariance, axis1=1, axis2=2))
     assert np.nanmax(np.abs(small.cascade - whole.cascade) / std) <= POSE_TOL
     if solve == "stream":  # one sample at a time, the warm start carried over the edge: the same solves

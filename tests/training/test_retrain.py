@@ -233,11 +233,10 @@ def test_a_run_killed_halfway_leaves_the_registry_as_it_was(job):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
-    datasets = set((job / "store").iterdir())
+    logged = set((job / "logs").rglob("*"))
     deadline = time.monotonic() + 120
-    while set((job / "store").iterdir()) == datasets and time.monotonic() < deadline:
-        time.sleep(0.02)  # the new dataset is built: training starts now
-    time.sleep(1.0)
+    while set((job / "logs").rglob("*")) == logged and time.monotonic() < deadline:
+        time.sleep(0.01)  # Lightning writes its first log file: training has started (a fast machine trains in a second)
     assert process.poll() is None, "the run finished before it could be killed"
     process.send_signal(signal.SIGKILL)
     process.communicate(timeout=30)
