@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
@@ -230,7 +231,10 @@ def send_estimate(rec: rr.RecordingStream, robot: Robot, name: str, poses: np.nd
     if len(ends):
         segments = np.stack([poses[ends - 1, :2], poses[ends, :2]], axis=1)
         rec.send_columns(
-            f"scene/{name}/trajectory", indexes=indexes.at(ends), columns=rr.LineStrips2D.columns(strips=segments), strict=True
+            f"scene/{name}/trajectory",
+            indexes=indexes.at(ends),
+            columns=rr.LineStrips2D.columns(strips=strips(segments)),
+            strict=True,
         )
 
 
@@ -244,11 +248,27 @@ def style_estimate(rec: rr.RecordingStream, name: str) -> None:
     log_static(rec, f"scene/{name}/trajectory", rr.LineStrips2D.from_fields(colors=colour, radii=px(LINE_PX / 2)))
 
 
+STRIP_TYPE = rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]).as_arrow_array().type
+
+
+def strips(points: np.ndarray) -> pa.Array:
+    """Strips of equal length, points (m, p, 2), as Rerun's LineStrip2D component array, built at once (Rerun's own
+    conversion of an array of strips walks it strip by strip in Python: a million strips an hour of replay)."""
+    m, p = points.shape[:2]
+    flat = pa.FixedSizeListArray.from_arrays(pa.array(points.astype(np.float32).reshape(-1)), type=STRIP_TYPE.value_type)
+    return pa.ListArray.from_arrays(pa.array(np.arange(m + 1, dtype=np.int32) * p), flat, type=STRIP_TYPE)
+
+
+def _instances(field: str, values: np.ndarray) -> np.ndarray | pa.Array:
+    """A field's instances, (M, ...), as an archetype's `columns` takes them: strips as `strips` builds them."""
+    return strips(values) if field == "strips" else values
+
+
 def send_known(rec: rr.RecordingStream, entity: str, indexes: Indexes, archetype: _Drawn, field: str, values: np.ndarray) -> None:
     """A row per sample of `values` (N, k, ...) only where all of it is finite: elsewhere the viewer keeps the last."""
     rows = np.flatnonzero(finite_rows(values))
     if len(rows):
-        fields: dict[str, Any] = {field: values[rows].reshape(-1, *values.shape[2:])}
+        fields: dict[str, Any] = {field: _instances(field, values[rows].reshape(-1, *values.shape[2:]))}
         columns = archetype.columns(**fields).partition(np.full(len(rows), values.shape[1]))
         rec.send_columns(entity, indexes=indexes.at(rows), columns=columns, strict=True)
 
@@ -268,7 +288,7 @@ def send_batches(
     if n == 0:
         return
     lengths = np.where(shown, k, 0)
-    fields = {field: values[shown].reshape(-1, *values.shape[2:])}
+    fields: dict[str, Any] = {field: _instances(field, values[shown].reshape(-1, *values.shape[2:]))}
     if labels is not None:
         fields["labels"] = np.repeat(labels[shown], k)
     columns = archetype.columns(**fields).partition(lengths)
