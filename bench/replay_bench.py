@@ -33,25 +33,31 @@ HOUR_S = 3600.0  # also the length of the longest log: its replay gives the cost
 TOPICS = (TOPIC_JOINTS, TOPIC_REFERENCE)
 REPLAY = Path(sys.executable).parent / "replay"
 T = TypeVar("T")
+REPEATS = 3  # replays of each log; the fastest is kept, as the one least disturbed by the machine's other tenants
 LAUNCHER = """
-import resource, subprocess, sys
+import os, resource, subprocess, sys
+os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core, the replay's and every thread it starts
 code = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL).returncode
 print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
 sys.exit(code)
 """
 
 
-def replayed(log: Path, registry: Path, out: Path, *options: str) -> tuple[float, int]:
-    """`replay run` of one log with every output written, as a user runs it: wall seconds and peak RSS (kB).
-    It is started from a small launcher: a child forked from this process would count this process's memory
-    (which holds a trained model) as its own peak, since the peak RSS survives exec."""
-    argv = [str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out), *options]
-    start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-c", LAUNCHER, *argv], capture_output=True, text=True)
-    took = time.perf_counter() - start
-    if done.returncode != 0:
-        raise RuntimeError(f"replay run {log} failed:\n{done.stderr}")
-    return took, int(done.stdout.split()[-1])
+def replayed(log: Path, registry: Path, out: Path, *options: str, repeats: int = REPEATS) -> tuple[float, int]:
+    """`replay run` of one log with every output written, as a user runs it, on one core, `repeats` times: the
+    fastest run's wall seconds and the largest peak RSS (kB). It is started from a small launcher: a child forked
+    from this process would count this process's memory (which holds a trained model) as its own peak, since the
+    peak RSS survives exec."""
+    runs = []
+    for k in range(repeats):
+        argv = [str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out / str(k)), *options]
+        start = time.perf_counter()
+        done = subprocess.run([sys.executable, "-c", LAUNCHER, *argv], capture_output=True, text=True)
+        took = time.perf_counter() - start
+        if done.returncode != 0:
+            raise RuntimeError(f"replay run {log} failed:\n{done.stderr}")
+        runs.append((took, int(done.stdout.split()[-1])))
+    return min(t for t, _ in runs), max(kb for _, kb in runs)
 
 
 def read_as_before(log: Path) -> int:

@@ -41,7 +41,7 @@ def main(hours: float, log: Path | None, keep: Path | None) -> None:
             written_s = time.perf_counter() - started
         hours = _hours_of(log)
         registry = champion_registry(folder / "models", Robot.from_yaml(PAPER_ROBOT), hidden=(64, 64), samples=40_000, steps=3000)
-        wall_s, peak_kb = replayed(log, registry, folder / "replay")
+        wall_s, peak_kb = replayed(log, registry, folder / "replay", repeats=1)
         report = {
             "log": str(log),
             "log_hours": round(hours, 3),
