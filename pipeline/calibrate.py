@@ -46,6 +46,7 @@ SCREEN_EVALUATIONS = 30  # and this many evaluations
 CORRELATED = 0.9  # a parameter left undetermined is explained by those it correlates with beyond this
 ROUNDING = 64.0 * np.finfo(float).eps  # relative length error the geometry's rounding leaves
 INPUT_COLUMNS = 13  # l1..l4, u1..u4, alpha, beta, x, y, phi
+CHUNK = 8192  # samples whose residuals and Jacobian are formed at once: the fit holds a chunk's, not the log's
 
 
 @dataclass(frozen=True)
@@ -231,18 +232,35 @@ def calibrate(
         theta[free] = x
         return theta
 
+    def whitened(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The whitened misfit of `rows` (4 per sample) and its Jacobian in the freed values."""
+        theta = theta_of(x)
+        off = misfit(columns, theta, q[rows], poses[rows], raw[rows]) / sigma[rows]
+        jac = model_jacobian(columns, theta, q[rows], poses[rows], raw[rows])[:, :, free] / sigma[rows][:, :, None]
+        return off.ravel(), jac.reshape(-1, int(free.sum()))
+
+    def compressed(x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fit's residuals and Jacobian at x (the misfit of `rows` and the prior terms) compressed to
+        len(x) + 1 rows (`folded` chunk by chunk, then `unfolded`): scipy's trust-region steps and costs use
+        them only through J^T J, J^T r and |r|, so they are the full problem's, while the memory is a chunk's."""
+        triangle = np.column_stack([np.diag(1.0 / prior[free]), (x - drawing[free]) / prior[free]])
+        for first in range(0, len(rows), CHUNK):
+            triangle = folded(triangle, *whitened(x, rows[first : first + CHUNK]))
+        return unfolded(triangle)
+
     def objective(rows: np.ndarray):
-        """The whitened misfit and prior terms on `rows`, and their Jacobian, as functions of the freed values."""
+        """The compressed residuals and their Jacobian on `rows`, as functions of the freed values; scipy asks
+        for the Jacobian at the point whose residuals it has just taken, so one compression serves both."""
+        last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
-        def weighted(x: np.ndarray) -> np.ndarray:
-            off = misfit(columns, theta_of(x), q[rows], poses[rows], raw[rows])
-            return np.concatenate([(off / sigma[rows]).ravel(), (x - drawing[free]) / prior[free]])
+        def at(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            key = x.tobytes()
+            if key not in last:
+                last.clear()
+                last[key] = compressed(x, rows)
+            return last[key]
 
-        def jacobian(x: np.ndarray) -> np.ndarray:
-            jac = model_jacobian(columns, theta_of(x), q[rows], poses[rows], raw[rows])[:, :, free] / sigma[rows][:, :, None]
-            return np.vstack([jac.reshape(-1, int(free.sum())), np.diag(1.0 / prior[free])])
-
-        return weighted, jacobian
+        return (lambda x: at(x)[0]), (lambda x: at(x)[1])
 
     def fit(start: np.ndarray, rows: np.ndarray, max_nfev: int | None = None):
         fun, jac = objective(rows)
@@ -256,9 +274,9 @@ def calibrate(
         starts = _global_starts(free, q, lambda shift, rows: fit(drawing[free] + shift, rows, SCREEN_EVALUATIONS))
         best = min([best, *(fit(x, everything) for x in starts)], key=lambda f: f.cost)
     theta = theta_of(best.x)
-    jac = (model_jacobian(columns, theta, q, poses, raw)[:, :, free] / sigma[:, :, None]).reshape(-1, int(free.sum()))
+    r = compressed(best.x, everything)[1][:-1]  # J^T J + the priors' precision = R^T R
     covariance = np.zeros((len(NAMES), len(NAMES)))
-    covariance[np.ix_(free, free)] = np.linalg.inv(jac.T @ jac + np.diag(prior[free] ** -2.0))
+    covariance[np.ix_(free, free)] = np.linalg.inv(r.T @ r)
     std = np.sqrt(np.diag(covariance))
     with np.errstate(invalid="ignore", divide="ignore"):
         correlation = np.nan_to_num(covariance / np.outer(std, std))
@@ -280,6 +298,19 @@ def calibrate(
         dof,
         threshold,
     )
+
+
+def folded(triangle: np.ndarray, residuals: np.ndarray, jacobian: np.ndarray) -> np.ndarray:
+    """The triangle R of the QR of [J | r] (n + 1 columns) with more rows of `residuals` (m,) and `jacobian`
+    (m, n) stacked under the rows it stands for."""
+    return np.linalg.qr(np.vstack([triangle, np.column_stack([jacobian, residuals])]), mode="r")
+
+
+def unfolded(triangle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The compressed residuals r~ = [Q^T r; |r - Q Q^T r|] (n + 1,) and Jacobian J~ = [R; 0] (n + 1, n) of a
+    `folded` triangle: J~^T J~ = J^T J, J~^T r~ = J^T r and |r~| = |r|."""
+    n = triangle.shape[1] - 1
+    return np.append(triangle[:n, n], abs(triangle[n, n])), np.vstack([triangle[:n, :n], np.zeros((1, n))])
 
 
 def check_priors(priors: dict[str, float]) -> dict[str, float]:

@@ -20,11 +20,13 @@ from pipeline import calibrate as calibration
 from pipeline.calibrate import (
     NAMES,
     calibrate,
+    folded,
     model_jacobian,
     model_lengths,
     parameters,
     residual_noise,
     robot_yaml,
+    unfolded,
     with_parameters,
 )
 from pipeline.recipe import load_recipe
@@ -104,6 +106,40 @@ def test_the_fit_model_is_the_robot_and_its_jacobian_the_derivative():
         numeric = (misfit(theta + step) - misfit(theta - step)) / 2e-6
         # Central differences err by h^2 times the third derivative (about 1/m^2): 1e-12; rounding eps/h: 1e-10.
         assert np.max(np.abs(jac[:, :, k] - numeric)) < 1e-8, NAMES[k]
+
+
+EPS = np.finfo(float).eps
+
+
+def test_a_folded_problem_keeps_the_normal_equations_and_the_cost():
+    """Rows folded chunk by chunk into the QR triangle give J~^T J~ = J^T J, J~^T r~ = J^T r and |r~| = |r|:
+    what scipy's trust-region steps and costs are made of. Householder QR is backward stable: each holds to a
+    few hundred rounding errors of its terms' size."""
+    rng = np.random.default_rng(8)
+    jac = rng.normal(size=(1000, 6)) * np.logspace(0, 4, 6)  # columns of very different scales, as the parameters'
+    res = rng.normal(size=1000)
+    triangle = np.column_stack([np.eye(6), np.zeros(6)])
+    for first in range(0, 1000, 37):
+        triangle = folded(triangle, res[first : first + 37], jac[first : first + 37])
+    small, compressed = unfolded(triangle)
+    full, rhs = np.vstack([np.eye(6), jac]), np.append(np.zeros(6), res)
+    scale = np.abs(full).T @ np.abs(full)
+    assert np.all(np.abs(compressed.T @ compressed - full.T @ full) <= 1e3 * EPS * scale)
+    assert np.all(np.abs(compressed.T @ small - full.T @ rhs) <= 1e3 * EPS * (np.abs(full).T @ np.abs(rhs)))
+    assert small @ small == pytest.approx(rhs @ rhs, rel=1e3 * EPS)
+
+
+def test_the_fit_does_not_depend_on_its_chunks(monkeypatch):
+    nominal, theta = perturbed_truth(1)
+    q, lengths, poses = field_like_samples(theta, nominal, 300, 2)
+    whole = calibrate(nominal, q, lengths, poses, LENGTH_NOISE)
+    monkeypatch.setattr(calibration, "CHUNK", 7)
+    chunked = calibrate(nominal, q, lengths, poses, LENGTH_NOISE)
+    # Both fits stop within scipy's xtol (1e-15, relative) of their optimum; the rounding of other chunks moves
+    # that optimum by about 1e-8 of a standard deviation (measured on the bench's walks against the unfolded fit).
+    assert np.all(np.abs(chunked.parameters - whole.parameters) <= 1e-6 * whole.std)
+    np.testing.assert_allclose(chunked.std, whole.std, rtol=1e-9)
+    assert chunked.statistic == pytest.approx(whole.statistic, rel=1e-12)
 
 
 def test_recovers_the_perturbation_to_what_the_noise_allows():
