@@ -274,9 +274,9 @@ def calibrate(
         starts = _global_starts(free, q, lambda shift, rows: fit(drawing[free] + shift, rows, SCREEN_EVALUATIONS))
         best = min([best, *(fit(x, everything) for x in starts)], key=lambda f: f.cost)
     theta = theta_of(best.x)
-    r = compressed(best.x, everything)[1][:-1]  # J^T J + the priors' precision = R^T R
+    triangle = compressed(best.x, everything)[1][:-1]  # R, with R^T R = J^T J + the priors' precision
     covariance = np.zeros((len(NAMES), len(NAMES)))
-    covariance[np.ix_(free, free)] = np.linalg.inv(r.T @ r)
+    covariance[np.ix_(free, free)] = np.linalg.inv(triangle.T @ triangle)
     std = np.sqrt(np.diag(covariance))
     with np.errstate(invalid="ignore", divide="ignore"):
         correlation = np.nan_to_num(covariance / np.outer(std, std))

@@ -164,8 +164,7 @@ class EstimatesWriter:
     cascade's on /squad/estimated_pose only where it converged, the network's guess on /squad/network_pose, and the
     reference copied over; /tf_static first, and per sample the scene on /squad/scene (replay/foxglove_scene.py). Each
     window's messages (`write`) are encoded as columns (recorder/cdr.py `encode_columns`) and written at once, in
-    sample order (`LogWriter.write_batch`);
-    the end-of-run metadata counts the samples and the converged ones."""
+    sample order (`LogWriter.write_batch`); the end-of-run metadata counts the samples and the converged ones."""
 
     def __init__(self, path: Path, robot: Robot, robot_yaml: bytes, run: dict[str, str]) -> None:
         self.path, self.robot, self.robot_yaml, self.run = path, robot, robot_yaml, run
