@@ -46,7 +46,7 @@ SCREEN_EVALUATIONS = 30  # and this many evaluations
 CORRELATED = 0.9  # a parameter left undetermined is explained by those it correlates with beyond this
 ROUNDING = 64.0 * np.finfo(float).eps  # relative length error the geometry's rounding leaves
 INPUT_COLUMNS = 13  # l1..l4, u1..u4, alpha, beta, x, y, phi
-CHUNK = 8192  # samples whose residuals and Jacobian are formed at once: the fit holds a chunk's, not the log's
+CHUNK = 1024  # samples whose residuals and Jacobian (or noise) are formed at once: the fit holds a chunk's, not the log's
 
 
 @dataclass(frozen=True)
@@ -183,9 +183,18 @@ def _geometry(columns: np.ndarray, theta: np.ndarray, q: np.ndarray, poses: np.n
 
 def residual_noise(config: RobotConfig, q, lengths, poses, input_std: np.ndarray) -> np.ndarray:
     """The standard deviation (N, 4) of each residual from the inputs' noise (N, 13) or (13,), carried
-    through the geometry to first order (central differences), with the geometry's rounding as a floor."""
+    through the geometry to first order (central differences), with the geometry's rounding as a floor;
+    CHUNK samples at a time, so that the differences' temporaries are a chunk's."""
     robot = Robot(config)
     std = np.broadcast_to(np.asarray(input_std, dtype=float), (len(q), INPUT_COLUMNS))
+    parts = [np.empty((0, 4))]
+    for first in range(0, len(q), CHUNK):
+        rows = slice(first, first + CHUNK)
+        parts.append(_residual_noise(robot, q[rows], lengths[rows], poses[rows], std[rows]))
+    return np.concatenate(parts)
+
+
+def _residual_noise(robot: Robot, q, lengths, poses, std: np.ndarray) -> np.ndarray:
     variance = std[:, 0:4] ** 2 + (ROUNDING * np.abs(lengths)) ** 2
     inputs = np.column_stack([q, poses])
     for k in range(9):

@@ -29,6 +29,7 @@ from pipeline.recipe import load_recipe
 from pipeline.sources import field_samples, paper_text_samples
 from pipeline.store import BuildOptions, Store, diff
 from recorder.reader import BACKWARDS_TOLERANCE_NS
+from recorder.windows import REPEATED
 
 console = wide_console(stderr=True)
 store_option = home_folder_option("--store", "store_dir", paths.datasets_dir, "Dataset store folder.")
@@ -132,6 +133,8 @@ def build_dataset(
                 f"[yellow]warning[/yellow]: {entry['path']}: time goes backwards; {entry['backwards']} measurements "
                 f"stamped more than {BACKWARDS_TOLERANCE_NS / 1e9:g} s before ones already logged were left out"
             )
+        if entry.get("repeated"):
+            _warn(f"{entry['path']}: {entry['repeated']} {REPEATED}")
     if skipped:
         _warn(f"{len(skipped)} of {len(options.logs)} logs skipped; the manifest's inputs list them with the reason")
     for note in manifest.get("notes", []):

@@ -14,7 +14,8 @@ from cablesquad.errors import UserError
 from kinematics.names import INPUTS, POSE
 from kinematics.robot import Robot
 from pipeline.table import file_sha256
-from recorder.reader import alignment_spread, read_log_noting_damage, synchronise
+from recorder.reader import REFERENCE, noting_damage
+from recorder.windows import WINDOW_S, Window, WindowedLog
 
 PAPER_COLUMNS = 13
 NAMES = INPUTS + POSE  # l1..l4, u1..u4, alpha, beta, x, y, phi: the paper's columns, and the dataset's
@@ -47,26 +48,14 @@ class Samples:
 
 
 def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, recalibrate: bool = False) -> Samples:
-    """The log's configurations synchronised onto its reference-pose times, rows that would
-    need interpolating across a gap dropped (lineage says `skipped` when the log has no
-    reference pose). A log recorded with another robot file is refused, or, with
-    `recalibrate`, read back to encoder counts with its recorded calibration and converted
-    with `robot`'s (the case of a robot calibrated after the run)."""
-    try:
-        streams, damage = read_log_noting_damage(path)
-    except UserError as exc:
-        raise SourceError(str(exc)) from None
-    except (OSError, ValueError) as exc:
-        raise SourceError(f"{path}: cannot read the log ({exc})") from None
-    if "robot_config_hash" not in streams.run:
-        raise SourceError(
-            f"{path}: not a log of `recorder record`: no run metadata (not an MCAP file, an MCAP file written by another "
-            "tool, or a log cut short before its first flush)"
-        )
-    damaged = bool(damage)
-    if damaged and strict:
-        raise SourceError(f"{'; '.join(damage)} (refused with --strict; `recorder recover` it first)")
-    logged_hash = streams.run.get("robot_config_hash")
+    """The log's configurations synchronised onto its reference-pose times (one sample per time: the first pose logged
+    at it), rows that would need interpolating across a gap dropped (lineage says `skipped` when the log has no
+    reference pose). The log is read a window at a time (recorder/windows.py, the replay's reader), so only the
+    samples are held, not the log's readings. A log recorded with another robot file is refused, or, with
+    `recalibrate`, read back to encoder counts with its recorded calibration and converted with `robot`'s (the case
+    of a robot calibrated after the run)."""
+    log, damage = _opened(Path(path), strict)
+    logged_hash = log.run.get("robot_config_hash")
     converted = logged_hash != robot.content_hash
     if converted and not recalibrate:
         raise SourceError(
@@ -79,18 +68,42 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
         "sha256": file_sha256(path),
         "damaged": "; ".join(damage) or False,
         "recalibrated_from": logged_hash if converted else None,
-        "backwards": sum(count for count, _ in streams.backwards.values()),
     }
-    if not streams.has_reference:
+    if not log.has_reference:
         return Samples(*_empty(), {**lineage, "skipped": "no reference pose in the log"})
-    q10, valid = synchronise(streams, streams.reference_times, max_gap_s)
-    finite = valid & np.all(np.isfinite(streams.reference_poses), axis=1)
-    q10, poses, times = q10[finite], streams.reference_poses[finite], streams.reference_times[finite]
+    none = (np.empty((0, 10)), np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty((0, 10)))
+    kept = [none] + [_kept(window) for window in log.windows(WINDOW_S, max_gap_s, robot.noise.timing_s)]
+    q10, poses, times, spread = (np.concatenate(part) for part in zip(*kept))
     if converted:
-        q10 = _recalibrated(q10, _recorded_calibration(streams.run, path), robot.config.encoders)
-    lineage.update(samples=int(finite.sum()), dropped=int((~finite).sum()))
-    spread = alignment_spread(streams, times, robot.noise.timing_s)
+        q10 = _recalibrated(q10, _recorded_calibration(log.run, path), robot.config.encoders)
+    tally = log.tally
+    lineage.update(
+        samples=len(times),
+        dropped=tally.readings[REFERENCE] - tally.repeated_reference - len(times),
+        backwards=sum(count for count, _ in tally.backwards.values()),
+    )
+    if tally.repeated_reference:
+        lineage["repeated"] = tally.repeated_reference
     return Samples(q10[:, 4:], q10[:, :4], poses, times, lineage, spread=spread)
+
+
+def _opened(path: Path, strict: bool) -> tuple[WindowedLog, list[str]]:
+    """A log of `recorder record` opened to be read window by window, and its damage (refused with `strict`)."""
+    try:
+        log, damage = noting_damage(WindowedLog, path)
+    except UserError as exc:
+        raise SourceError(str(exc)) from None
+    except (OSError, ValueError) as exc:
+        raise SourceError(f"{path}: cannot read the log ({exc})") from None
+    if damage and strict:
+        raise SourceError(f"{'; '.join(damage)} (refused with --strict; `recorder recover` it first)")
+    return log, damage
+
+
+def _kept(window: Window) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A window's q (n, 10), reference poses, times and spread where q is valid and the pose finite."""
+    keep = window.valid & np.all(np.isfinite(window.reference), axis=1)
+    return window.q[keep], window.reference[keep], window.times[keep], window.spread[keep]
 
 
 def found_log_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, recalibrate: bool = False) -> Samples:

@@ -32,6 +32,8 @@ from recorder.reader import (
     stream_spread,
 )
 
+WINDOW_S = 60.0  # of log read and synchronised at a time, by default
+REPEATED = "reference poses logged at a time that already has one were left out: the first at each time is used"
 NEIGHBOURS = 2  # readings a window needs beyond its first and last sample: the bracket's end and one more
 
 
@@ -51,12 +53,14 @@ class Window:
 @dataclass
 class Tally:
     """What a log's streams held, counted over the whole log as its windows are read: readings kept per stream,
-    non-finite values per joint, non-finite reference poses, and readings left out as a clock set back (per stream:
-    how many, the largest step back in s)."""
+    non-finite values per joint, non-finite reference poses, reference poses logged at a time that already has one
+    (the first is the sample's), and readings left out as a clock set back (per stream: how many, the largest step
+    back in s)."""
 
     readings: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STREAMS, 0))
     non_finite: dict[str, int] = field(default_factory=lambda: dict.fromkeys(JOINT_NAMES, 0))
     bad_reference: int = 0
+    repeated_reference: int = 0
     backwards: dict[str, tuple[int, float]] = field(default_factory=dict)
 
 
@@ -214,4 +218,5 @@ class _Windower:
         t, poses = self.clock.t, self.clock.v
         inside = np.flatnonzero((t >= times[0]) & (t <= times[-1]))
         _, first = np.unique(t[inside], return_index=True)
+        self.log.tally.repeated_reference += len(inside) - len(first)
         return poses[inside[first]]

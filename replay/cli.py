@@ -36,12 +36,13 @@ from kinematics.robot import Robot
 from pipeline.arrays import split_for_robot, text_arrays
 from pipeline.store import Store
 from recorder.info import log_files
+from recorder.windows import WINDOW_S
 from replay.figure import error_figure
 from replay.outputs import EstimatesWriter, SamplesWriter, summary, write_parquet, write_summary
 from replay.paper import TABLE_4_COLUMNS, paper_experiment, table_4_rows
 from replay.parallel import each_log
 from replay.results import Digests, as_replay
-from replay.run import SOLVES, WINDOW_S, ReplayError, WindowedReplay
+from replay.run import SOLVES, ReplayError, WindowedReplay
 from replay.view import RecordingWriter, open_viewer
 
 console = wide_console(stderr=True)

@@ -18,10 +18,9 @@ from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.log_format import JOINT_NAMES
 from recorder.reader import noting_damage
-from recorder.windows import Tally, WindowedLog
+from recorder.windows import REPEATED, WINDOW_S, Tally, WindowedLog
 from replay.results import ReplayResult, as_replay, concatenated
 
-WINDOW_S = 60.0  # of log read and synchronised at a time
 SOLVES = ("batch", "stream")  # all samples together, vectorised; or one at a time, as the control loop runs them
 
 
@@ -99,6 +98,8 @@ def stream_faults(tally: Tally) -> list[str]:
             f"time goes backwards in {name}: {count} samples stamped up to {step:.3f} s before ones already "
             "logged are left out (a source clock set back); the rest is replayed in time order"
         )
+    if tally.repeated_reference:
+        notes.append(f"{tally.repeated_reference} {REPEATED}")
     if tally.bad_reference:
         notes.append(f"{tally.bad_reference} non-finite reference poses: those samples are left out of the error statistics")
     return notes
