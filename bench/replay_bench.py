@@ -1,5 +1,5 @@
-"""`replay run` at field scale: what one more hour of log costs, whether peak memory grows with the
-log, and how fast the reader gets a log's joint and reference streams out of it. The logs are
+"""`replay run` at field scale: what one more hour of log costs, whether its peak memory (and that of
+`pipeline build-dataset --log` and `calibrate --log`) grows with the log, and how fast the reader gets a log's joint and reference streams out of it. The logs are
 simulated walks (100 Hz encoders, 20 Hz tracker, every radio imperfection) written at speed through
 the recorder's own ingest and writer (testkit/fieldlog.py). Baselines, in the same process: reading
 as `replay run` did before (every record salvaged, every message decoded by mcap-ros2-support), and
@@ -31,7 +31,7 @@ from testkit.quick_model import champion_registry
 SHORT_S, LONG_S = 120.0, 600.0
 HOUR_S = 3600.0  # also the length of the longest log: its replay gives the cost per hour and grounds the 8-hour figure
 TOPICS = (TOPIC_JOINTS, TOPIC_REFERENCE)
-REPLAY = Path(sys.executable).parent / "replay"
+REPLAY, PIPELINE = Path(sys.executable).parent / "replay", Path(sys.executable).parent / "pipeline"
 T = TypeVar("T")
 REPEATS = 3  # replays of each log; the fastest is kept, as the one least disturbed by the machine's other tenants
 LAUNCHER = """
@@ -45,19 +45,40 @@ sys.exit(code)
 
 def replayed(log: Path, registry: Path, out: Path, *options: str, repeats: int = REPEATS) -> tuple[float, int]:
     """`replay run` of one log with every output written, as a user runs it, on one core, `repeats` times: the
-    fastest run's wall seconds and the largest peak RSS (kB). It is started from a small launcher: a child forked
-    from this process would count this process's memory (which holds a trained model) as its own peak, since the
-    peak RSS survives exec."""
-    runs = []
-    for k in range(repeats):
-        argv = [str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out / str(k)), *options]
-        start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", LAUNCHER, *argv], capture_output=True, text=True)
-        took = time.perf_counter() - start
-        if done.returncode != 0:
-            raise RuntimeError(f"replay run {log} failed:\n{done.stderr}")
-        runs.append((took, int(done.stdout.split()[-1])))
+    fastest run's wall seconds and the largest peak RSS (kB)."""
+    runs = [
+        launched([str(REPLAY), "run", str(log), "--registry", str(registry), "--out", str(out / str(k)), *options])
+        for k in range(repeats)
+    ]
     return min(t for t, _ in runs), max(kb for _, kb in runs)
+
+
+def launched(argv: list[str]) -> tuple[float, int]:
+    """One command on one core: its wall seconds and peak RSS (kB). It is started from a small launcher: a child
+    forked from this process would count this process's memory (which holds a trained model) as its own peak, since
+    the peak RSS survives exec."""
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-c", LAUNCHER, *argv], capture_output=True, text=True)
+    took = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} failed:\n{done.stderr}")
+    return took, int(done.stdout.split()[-1])
+
+
+def pipeline_peaks(logs: dict[float, Path], folder: Path) -> dict[str, dict[float, int]]:
+    """Peak RSS (kB) of `pipeline build-dataset --log` and `pipeline calibrate --log` of each log."""
+    commands = {
+        "build-dataset": lambda log, d: [
+            "build-dataset",
+            "--log",
+            str(log),
+            "--no-synthetic",
+            "--store",
+            str(folder / f"store{d:.0f}"),
+        ],
+        "calibrate": lambda log, d: ["calibrate", str(PAPER_ROBOT), "--log", str(log), "--out", str(folder / f"cal{d:.0f}.yaml")],
+    }
+    return {name: {d: launched([str(PIPELINE), *argv(log, d)])[1] for d, log in logs.items()} for name, argv in commands.items()}
 
 
 def read_as_before(log: Path) -> int:
@@ -103,14 +124,14 @@ def run() -> list[Row]:
         mcap_s, messages = timed(read_with_mcap_ros2, logs[LONG_S])
         hour_log = write_field_log(folder / "walk3600.mcap", PAPER_ROBOT, HOUR_S, imperfections=Imperfections())
         hour_run_s, hour_kb = replayed(hour_log, registry, folder / "out3600")
+        pipeline_kb = pipeline_peaks({**logs, HOUR_S: hour_log}, folder)
     (short_s, short_kb), (long_s, long_kb) = runs[SHORT_S], runs[LONG_S]
     hour, ten_minutes = per_hour(short_s, hour_run_s, HOUR_S), per_hour(short_s, long_s)
     stream_hour = per_hour(streamed[SHORT_S], streamed[LONG_S])
     read_hour, before_hour = per_hour(ours_read[SHORT_S], ours_read[LONG_S]), per_hour(before[SHORT_S], before[LONG_S])
-    growth_kb_per_s = (hour_kb - long_kb) / (HOUR_S - LONG_S)
-    eight_hours_mb = (hour_kb + growth_kb_per_s * 7 * HOUR_S) / 1024
     ours_rate, mcap_rate = messages / ours_read[LONG_S], messages / mcap_s
     return [
+        *[memory_row(f"pipeline {name} --log, peak memory, 10-min vs 2-min log", kb) for name, kb in pipeline_kb.items()],
         Row(
             "replay run, one more hour of log (every output)",
             f"{hour:.1f} s/h, 1 h against 2 min (10 min against 2 min: {ten_minutes:.1f} s/h; reading {read_hour:.1f} s/h)",
@@ -127,14 +148,7 @@ def run() -> list[Row]:
             "(reported)",
             True,
         ),
-        Row(
-            "replay run, peak memory, 10-min vs 2-min log",
-            f"{long_kb / 1024:.0f} MB (1 h: {hour_kb / 1024:.0f} MB; 8 h by the growth from 10 min to 1 h: {eight_hours_mb:.0f} MB)",
-            f"{short_kb / 1024:.0f} MB",
-            long_kb / short_kb,
-            "within 15%",
-            long_kb <= 1.15 * short_kb,
-        ),
+        memory_row("replay run, peak memory, 10-min vs 2-min log", {SHORT_S: short_kb, LONG_S: long_kb, HOUR_S: hour_kb}),
         Row(
             f"reading joint and reference streams, {messages:,} messages",
             f"{ours_rate:,.0f} messages/s",
@@ -144,3 +158,18 @@ def run() -> list[Row]:
             True,
         ),
     ]
+
+
+def memory_row(name: str, peak_kb: dict[float, int]) -> Row:
+    """Peak memory of the 10-minute log against the 2-minute one, with the 1-hour log's and the 8-hour figure the
+    growth from 10 minutes to 1 hour gives."""
+    short_kb, long_kb, hour_kb = peak_kb[SHORT_S], peak_kb[LONG_S], peak_kb[HOUR_S]
+    eight_hours_mb = (hour_kb + (hour_kb - long_kb) / (HOUR_S - LONG_S) * 7 * HOUR_S) / 1024
+    return Row(
+        name,
+        f"{long_kb / 1024:.0f} MB (1 h: {hour_kb / 1024:.0f} MB; 8 h by the growth from 10 min to 1 h: {eight_hours_mb:.0f} MB)",
+        f"{short_kb / 1024:.0f} MB",
+        long_kb / short_kb,
+        "within 15%",
+        long_kb <= 1.15 * short_kb,
+    )
