@@ -87,6 +87,9 @@ TIMELINES = ("time", "sample")
 LARGEST = 3  # samples listed per largest-error entry of the worst moments
 MAX_RUNS = 20  # runs of samples without a pose listed in the worst moments (the rest counted)
 UNCERTAINTY_SIGMA = 3.0  # standard deviations the cascade's position ellipse and orientation band span
+# "no pose: <verdict>" by verdict code (0..5), and "suspect cable <n>" by cable (1-4; 0 is never shown)
+NO_POSE_LABELS = np.array([f"no pose: {v.name.lower().replace('_', ' ')}" for v in sorted(Verdict)], dtype=object)
+SUSPECT_LABELS = np.array([f"suspect cable {c}" for c in range(5)], dtype=object)
 ELLIPSE_POINTS = 33  # points of each drawn ellipse (and of each orientation ray, so they batch together)
 FLUSH_TIMEOUT_S = 120.0  # a window's recording not written by then: Rerun's file sink failed (a full disk)
 CABLE_RESIDUAL_COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189))  # l1..l4
@@ -476,7 +479,7 @@ def _send_no_pose(rec: rr.RecordingStream, verdict: np.ndarray, indexes: Indexes
     """`scene/no_pose`: "no pose: <verdict>" where the platform was last seen (`seen`), at every sample the cascade
     gave no pose; `follow`: the transform that keeps the platform's last known position at the follow view's centre."""
     missing = verdict != Verdict.CONVERGED
-    labels = np.array([f"no pose: {Verdict(v).name.lower().replace('_', ' ')}" for v in verdict], dtype=object)
+    labels = NO_POSE_LABELS[np.asarray(verdict, dtype=np.int64)]
     send_batches(rec, "scene/no_pose", indexes, rr.Points2D, "positions", seen[:, None], missing, labels=labels)
     if len(verdict):
         translation = np.column_stack([seen * FLIP_Y[:2], np.zeros(len(seen))])
@@ -488,7 +491,7 @@ def _send_suspects(rec: rr.RecordingStream, result: ReplayResult, indexes: Index
     suspects = _suspects(result)
     named = (suspects > 0) & finite_rows(anchors)
     positions = anchors[np.arange(len(result)), np.clip(suspects - 1, 0, 3)][:, None]
-    labels = np.array([f"suspect cable {c}" for c in suspects], dtype=object)
+    labels = SUSPECT_LABELS[suspects]
     send_batches(rec, "scene/suspect_cable", indexes, rr.Points2D, "positions", positions, named, labels=labels)
 
 
