@@ -74,6 +74,7 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
     none = (np.empty((0, 10)), np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty((0, 10)))
     kept = [none] + [_kept(window) for window in log.windows(WINDOW_S, max_gap_s, robot.noise.timing_s)]
     q10, poses, times, spread = (np.concatenate(part) for part in zip(*kept))
+    del kept  # the windows' pieces: their memory is reused by what follows instead of held beside the samples
     if converted:
         q10 = _recalibrated(q10, _recorded_calibration(log.run, path), robot.config.encoders)
     tally = log.tally

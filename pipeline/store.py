@@ -124,13 +124,14 @@ class Store:
             if not len(rows_kept):
                 continue
             run = samples.lineage["sha256"][:16]
+            taken = slice(None) if len(rows_kept) == len(samples.poses) else rows_kept  # every row: views, not copies
             table = rows(
-                samples.q[rows_kept],
-                samples.lengths[rows_kept],
-                samples.poses[rows_kept],
+                samples.q[taken],
+                samples.lengths[taken],
+                samples.poses[taken],
                 "field",
                 f"log-{run}",
-                samples.time_ns[rows_kept],
+                samples.time_ns[taken],
                 options.field_weight,
                 np.full(len(rows_kept), split, dtype=object),
             )

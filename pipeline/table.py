@@ -25,8 +25,8 @@ def rows(q: np.ndarray, lengths: np.ndarray, poses: np.ndarray, source: str, gro
     """A table of samples: configurations q (N, 6), lengths (N, 4), poses (N, 3) and per-row
     (or scalar) bookkeeping."""
     n = len(poses)
-    values = np.column_stack([lengths, q, poses])
-    columns = {name: values[:, k] for k, name in enumerate(NUMERIC)}
+    numeric = [lengths[:, k] for k in range(4)] + [q[:, k] for k in range(6)] + [poses[:, k] for k in range(3)]
+    columns = dict(zip(NUMERIC, numeric))  # column views: arrow copies each once, with no stacked copy of them all
     columns["source"] = np.full(n, source, dtype=object)
     columns["group"] = np.broadcast_to(np.asarray(group, dtype=object), (n,))
     columns["time_ns"] = np.broadcast_to(np.asarray(time_ns, dtype=np.int64), (n,))
