@@ -34,6 +34,8 @@ from replay.foxglove_scene import encoded, scene
 from replay.results import Digest, ReplayResult, digest
 
 STAGES = ("first", "near", "wide", "global")  # kinematics.policy FIRST .. GLOBAL
+STAGE_NAMES = np.array(STAGES, dtype=object)  # by stage code, so a window's are looked up at once
+VERDICT_NAMES = np.array([v.name.lower() for v in sorted(Verdict)], dtype=object)  # by verdict code (0..5)
 POSE_SCHEMA = "geometry_msgs/msg/PoseStamped"
 ROW_GROUP = 65_536  # samples per Parquet row group (about an hour at the tracker's 20 Hz)
 COVARIANCE_ENTRIES = tuple((a, b) for a, b in itertools.combinations_with_replacement(enumerate(("x", "y", "phi")), 2))
@@ -139,13 +141,13 @@ def _sample_columns(result: ReplayResult, rows: slice) -> dict[str, np.ndarray |
             columns |= {f"{label}_{axis}": poses[rows, k] for k, axis in enumerate(AXES)}
     suspects = _suspects(result)[rows]
     columns |= {
-        "verdict": pa.array([Verdict(v).name.lower() for v in result.verdict[rows]], type=pa.string()),
+        "verdict": pa.array(VERDICT_NAMES[np.asarray(result.verdict[rows], dtype=np.int64)], type=pa.string()),
         "residual_m": result.residual[rows],
         "iterations": result.iterations[rows],
         "solve_us": result.solve_seconds[rows] * 1e6,
         "start": pa.array(np.where(result.start[rows] == 1, "warm", "network").astype(object), type=pa.string()),
         "statistic": result.statistic[rows],
-        "stage": pa.array([STAGES[s] for s in result.stage[rows]], type=pa.string()),
+        "stage": pa.array(STAGE_NAMES[np.asarray(result.stage[rows], dtype=np.int64)], type=pa.string()),
         "suspect_cable": pa.array(suspects, type=pa.int8(), mask=suspects == 0),
     }
     columns |= {f"cov_{a}{b}": result.covariance[rows, i, j] for (i, a), (j, b) in COVARIANCE_ENTRIES}
