@@ -14,8 +14,8 @@ from cablesquad.errors import UserError
 from kinematics.names import INPUTS, POSE
 from kinematics.robot import Robot
 from pipeline.table import file_sha256
-from recorder.reader import REFERENCE, noting_damage
-from recorder.windows import WINDOW_S, Window, WindowedLog
+from recorder.reader import REFERENCE
+from recorder.windows import WINDOW_S, Window, WindowedLog, open_windowed
 
 PAPER_COLUMNS = 13
 NAMES = INPUTS + POSE  # l1..l4, u1..u4, alpha, beta, x, y, phi: the paper's columns, and the dataset's
@@ -90,12 +90,7 @@ def field_samples(path: Path, robot: Robot, max_gap_s: float, strict: bool, reca
 
 def _opened(path: Path, strict: bool) -> tuple[WindowedLog, list[str]]:
     """A log of `recorder record` opened to be read window by window, and its damage (refused with `strict`)."""
-    try:
-        log, damage = noting_damage(WindowedLog, path)
-    except UserError as exc:
-        raise SourceError(str(exc)) from None
-    except (OSError, ValueError) as exc:
-        raise SourceError(f"{path}: cannot read the log ({exc})") from None
+    log, damage = open_windowed(path, SourceError)
     if damage and strict:
         raise SourceError(f"{'; '.join(damage)} (refused with --strict; `recorder recover` it first)")
     return log, damage

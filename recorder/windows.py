@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cablesquad.errors import UserError
 from recorder.log_format import JOINT_NAMES, TOPIC_JOINTS, TOPIC_REFERENCE
 from recorder.reader import (
     BACKWARDS_TOLERANCE_NS,
@@ -26,6 +27,7 @@ from recorder.reader import (
     forward_in_time,
     interpolated,
     iter_columns,
+    noting_damage,
     open_recorded,
     robot_yaml,
     stream_pieces,
@@ -62,6 +64,17 @@ class Tally:
     bad_reference: int = 0
     repeated_reference: int = 0
     backwards: dict[str, tuple[int, float]] = field(default_factory=dict)
+
+
+def open_windowed(path: Path, error: type[UserError] = UserError) -> tuple[WindowedLog, list[str]]:
+    """A log opened to be read window by window, and its damage (warned of as DamagedLogWarning, returned here as
+    messages); a log that is refused, or a file that cannot be read, raises `error` naming the file."""
+    try:
+        return noting_damage(WindowedLog, Path(path))
+    except UserError as exc:
+        raise error(str(exc)) from None
+    except (OSError, ValueError) as exc:
+        raise error(f"{path}: cannot read the log ({exc})") from None
 
 
 class WindowedLog:

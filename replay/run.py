@@ -17,8 +17,7 @@ from kinematics.cascade import Accepted, CascadeEstimator, CascadeResult
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.log_format import JOINT_NAMES
-from recorder.reader import noting_damage
-from recorder.windows import REPEATED, WINDOW_S, Tally, WindowedLog
+from recorder.windows import REPEATED, WINDOW_S, Tally, WindowedLog, open_windowed
 from replay.results import ReplayResult, as_replay, concatenated
 
 SOLVES = ("batch", "stream")  # all samples together, vectorised; or one at a time, as the control loop runs them
@@ -67,12 +66,7 @@ class Carried:
 
 def open_log(path: Path, robot: Robot) -> tuple[WindowedLog, list[str]]:
     """Open a log (a damaged one as far as it is intact, with a warning) recorded with `robot`."""
-    try:
-        log, notes = noting_damage(WindowedLog, path)
-    except UserError as exc:
-        raise ReplayError(str(exc)) from None
-    except (OSError, ValueError) as exc:
-        raise ReplayError(f"{path}: cannot read the log ({exc})") from None
+    log, notes = open_windowed(path, ReplayError)
     logged = log.run.get("robot_config_hash")
     if logged != robot.content_hash:
         raise ReplayError(
