@@ -8,6 +8,7 @@ pose is reported only where the policy says CONVERGED, never the guess.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass
@@ -17,7 +18,7 @@ import numpy as np
 from cablesquad.errors import UserError
 from kinematics.fk import Verdict
 from kinematics.names import INPUTS
-from kinematics.network import PoseNetwork
+from kinematics.network import BLOCK_ROWS, PoseNetwork
 from kinematics.noise import NoiseModel
 from kinematics.policy import RefinementPolicy, Solutions
 from kinematics.robot import Robot
@@ -25,6 +26,9 @@ from kinematics.suspect import PLATFORM_MOTION, Prior
 
 NETWORK, WARM = 0, 1  # which start a sample's solve came from (`start`)
 Accepted = tuple[np.ndarray, np.ndarray, float]  # a time series' last accepted pose, its covariance and time (s)
+# Samples `estimate` refines at once: a batch's memory is then a chunk's (its retries' and searches' starts), and, a
+# whole number of the network's blocks, each chunk's guesses are the whole batch's.
+CHUNK = 8 * BLOCK_ROWS
 
 
 @dataclass(slots=True)
@@ -32,7 +36,7 @@ class CascadeResult:
     """Per sample: `poses` (N, 3) and `covariance` (N, 3, 3) NaN wherever `verdict` is not
     CONVERGED; `guesses` the network's output (NaN where a stream did not need it); `statistic`
     the acceptance test's T; `stage` how far the policy went (kinematics.policy FIRST .. GLOBAL);
-    `seconds` the solve time (a batch's time / N); `start` NETWORK or WARM; `suspect_cable` 1-4
+    `seconds` the solve time (a chunk's time / its N); `start` NETWORK or WARM; `suspect_cable` 1-4
     where a sample that failed the test named the cable whose reading explains it, 0 elsewhere."""
 
     poses: np.ndarray
@@ -130,18 +134,29 @@ class CascadeEstimator:
         times_s: np.ndarray | None = None,
         accepted: Accepted | None = None,
     ) -> CascadeResult:
-        """Poses for a batch q (N, 10): the network's guesses, refined together (vectorised).
+        """Poses for a batch q (N, 10): the network's guesses, refined together (vectorised), CHUNK samples at a time.
         `spread` (N, 10) adds a standard deviation to each input beyond the noise model (m, rad),
         e.g. from aligning the streams in time. With `times_s` (N,), samples in time order, a
         failed sample's prior for `suspect_cable` is the latest accepted sample before it
         (`accepted`: one before the batch, as the previous batch of a time series left it)."""
         q = _as_inputs(q)
-        n = len(q)
+        times = None if times_s is None else np.asarray(times_s, dtype=float)
+        parts = []
+        for first in range(0, max(len(q), 1), CHUNK):
+            rows = slice(first, first + CHUNK)
+            chunk_times = None if times is None else times[rows]
+            part = self._estimate_chunk(q[rows], None if spread is None else spread[rows], chunk_times, accepted)
+            accepted = latest_accepted(part, chunk_times, accepted)
+            parts.append(part)
+        return parts[0] if len(parts) == 1 else concatenated(parts)
+
+    def _estimate_chunk(self, q: np.ndarray, spread, times_s, accepted: Accepted | None) -> CascadeResult:
+        """`estimate` of one chunk; its solve time is shared out evenly over its samples."""
         began = time.perf_counter()
         guesses = self.network.predict(q)
         found = self.policy.solve_batch(q[:, :4], q[:, 4:], guesses, spread, times_s, accepted)
-        seconds = np.full(n, (time.perf_counter() - began) / max(n, 1))
-        return _result(found, guesses, seconds, np.full(n, NETWORK, np.int8))
+        seconds = np.full(len(q), (time.perf_counter() - began) / max(len(q), 1))
+        return _result(found, guesses, seconds, np.full(len(q), NETWORK, np.int8))
 
     def estimate_one(self, q: np.ndarray, spread: np.ndarray | None = None, prior: Prior | None = None) -> CascadeSample:
         """The pose for one q (10,), the control loop's path: scalar refinement, no batch overhead.
@@ -207,6 +222,21 @@ class CascadeEstimator:
                 accepted = (found.pose, found.covariance, float(times_s[i]))
             seconds[i] = time.perf_counter() - began
         return _result(out, guesses, seconds, start)
+
+
+def latest_accepted(result: CascadeResult, times_s: np.ndarray | None, before: Accepted | None) -> Accepted | None:
+    """The last accepted sample of `result` (at `times_s`): its pose, covariance and time; `before` where none is, or
+    where there are no times."""
+    converged = np.flatnonzero(result.converged)
+    if times_s is None or not len(converged):
+        return before
+    k = int(converged[-1])
+    return result.poses[k], result.covariance[k], float(times_s[k])
+
+
+def concatenated(parts: list[CascadeResult]) -> CascadeResult:
+    """Results of consecutive batches as one."""
+    return CascadeResult(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(CascadeResult)))
 
 
 def _result(found: Solutions, guesses: np.ndarray, seconds: np.ndarray, start: np.ndarray) -> CascadeResult:

@@ -582,13 +582,13 @@ def _first_of_basins(owners: np.ndarray, points: np.ndarray) -> np.ndarray:
     laid = np.zeros((len(begins), width, 3))
     laid[group, rank] = points[order]
     position, angle = SAME_BASIN
-    apart = np.abs(laid[:, :, None, :] - laid[:, None, :, :]) > (position, position, angle)
-    near = ~np.any(apart, axis=-1)  # (groups, width, width); NaN points are near every point, as `>` is False
     present = np.zeros((len(begins), width), dtype=bool)
     present[group, rank] = True
     kept = np.zeros_like(present)
     for k in range(width):
-        kept[:, k] = present[:, k] & ~np.any(near[:, k, :k] & kept[:, :k], axis=1)
+        apart = np.abs(laid[:, k, None, :] - laid[:, :k, :]) > (position, position, angle)  # rank k against the earlier
+        near = ~np.any(apart, axis=-1)  # (groups, k); a NaN point is near every point, as `>` is False
+        kept[:, k] = present[:, k] & ~np.any(near & kept[:, :k], axis=1)
     out = np.empty(len(order), dtype=bool)
     out[order] = kept[group, rank]
     return out

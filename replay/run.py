@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from cablesquad.errors import UserError
-from kinematics.cascade import Accepted, CascadeEstimator, CascadeResult
+from kinematics.cascade import Accepted, CascadeEstimator, CascadeResult, latest_accepted
 from kinematics.fk import Verdict
 from kinematics.robot import Robot
 from recorder.log_format import JOINT_NAMES
@@ -58,9 +58,7 @@ class Carried:
     def advance(self, cascade: CascadeResult, times_s: np.ndarray | None) -> None:
         """Past a window whose cascade result (at `times_s`) is `cascade`."""
         converged = np.flatnonzero(cascade.verdict == Verdict.CONVERGED)
-        if times_s is not None and len(converged):
-            k = int(converged[-1])
-            self.accepted = (cascade.poses[k], cascade.covariance[k], float(times_s[k]))
+        self.accepted = latest_accepted(cascade, times_s, self.accepted)
         self.previous = cascade.poses[-1] if len(converged) and converged[-1] == len(cascade.verdict) - 1 else None
 
 

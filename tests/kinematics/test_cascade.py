@@ -9,7 +9,7 @@ import yaml
 from scipy.optimize import least_squares
 
 from kinematics import Robot, Verdict
-from kinematics.cascade import NETWORK, WARM, CascadeEstimator
+from kinematics.cascade import CHUNK, NETWORK, WARM, CascadeEstimator
 from kinematics.network import PoseNetwork
 from kinematics.paper import published_trajectory
 from testkit.quick_model import nominal_samples
@@ -37,7 +37,9 @@ def test_every_validation_pose_is_recovered_exactly(estimator, robot):
     assert np.max(np.abs(result.poses - poses)) < POSE_TOL
     assert np.array_equal(result.guesses, estimator.network.predict(q))
     assert np.all(result.start == NETWORK)
-    assert np.all(result.seconds == result.seconds[0]) and 0 < result.seconds[0] < 1e-2
+    for first in range(0, len(q), CHUNK):  # a chunk's time shared out over its samples
+        chunk = result.seconds[first : first + CHUNK]
+        assert np.all(chunk == chunk[0]) and 0 < chunk[0] < 1e-2
     guess_error = np.abs(result.guesses - poses)
     print(
         f"network alone: mean |error| {guess_error[:, :2].mean() * 1e3:.2f} mm, {np.degrees(guess_error[:, 2].mean()):.2f} deg;"
@@ -218,3 +220,34 @@ def test_a_guess_far_off_is_recovered_by_the_wide_search(robot):
     for k in range(0, len(q), 30):
         one = estimator.estimate_one(q[k])
         assert one.converged and np.max(np.abs(one.pose - poses[k])) < POSE_TOL
+
+
+def test_a_batch_refined_a_chunk_at_a_time_is_the_batch_refined_at_once(artifact, robot, monkeypatch):
+    """Chunks of the network's block size give every sample's guess (the float32 network's, which depends on the block
+    it is computed in), verdict, stage and suspect cable bit for bit, a slip at a chunk's edge judged against the last
+    pose accepted in the chunk before. The vectorised solves' rounding depends on a sample's place in its batch on this
+    machine (one of 1,324 samples here took 78 steps in one and 76 in the other), so poses agree within 1e-3 of their
+    standard deviation, far inside it, and T and residuals to 1e-6 of themselves, as in tests/replay/test_replay_windows.py."""
+    from kinematics import cascade
+    from kinematics.network import BLOCK_ROWS
+    from tests.kinematics.test_suspect_cable import readings, walk
+
+    estimator = CascadeEstimator(robot, PoseNetwork(artifact))
+    t, poses = walk(robot, 2 * BLOCK_ROWS + 300)
+    q = readings(robot, poses, robot.noise, 11)
+    slipped = slice(BLOCK_ROWS, BLOCK_ROWS + 3)  # the second chunk opens with a 20 mm slip of cable 3
+    q[slipped, 2] += 20e-3
+    results = {}
+    for chunk in (BLOCK_ROWS, 10 * len(q)):
+        monkeypatch.setattr(cascade, "CHUNK", chunk)
+        results[chunk] = estimator.estimate(q, times_s=t)
+    chunked, whole = results.values()
+    for name in ("guesses", "verdict", "stage", "start", "suspect_cable"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name), err_msg=name)
+    std = np.sqrt(np.diagonal(whole.covariance, axis1=1, axis2=2))
+    assert np.array_equal(np.isnan(chunked.poses), np.isnan(whole.poses))
+    assert np.nanmax(np.abs(chunked.poses - whole.poses) / std) <= 1e-3
+    np.testing.assert_allclose(chunked.statistic, whole.statistic, rtol=1e-6)
+    np.testing.assert_allclose(chunked.residual, whole.residual, rtol=1e-6, atol=1e-12)
+    assert np.all(whole.verdict[slipped] != Verdict.CONVERGED) and whole.suspect_cable[BLOCK_ROWS] == 3
+    assert np.any(whole.stage != 0), "some samples went past their first solve"
