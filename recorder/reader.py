@@ -175,11 +175,6 @@ def forward_in_time(t_ns: np.ndarray, tolerance_ns: int = BACKWARDS_TOLERANCE_NS
     return keep, float(behind.max()) / 1e9 if not keep.all() else 0.0
 
 
-def read_log_noting_damage(path: str | Path) -> tuple[LogStreams, list[str]]:
-    """`read_log`, with the damage warnings returned as messages for the caller to report."""
-    return noting_damage(read_log, Path(path))
-
-
 def noting_damage(read: Callable[[Path], T], path: Path) -> tuple[T, list[str]]:
     """`read(path)` (a log opened), with the damage warnings returned as messages for the caller to report."""
     with warnings.catch_warnings(record=True) as caught:
