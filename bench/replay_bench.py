@@ -1,7 +1,8 @@
 """`replay run` at field scale: what one more hour of log costs, whether its peak memory (and that of
-`pipeline build-dataset --log` and `calibrate --log`) grows with the log, and how fast the reader gets a log's joint and reference streams out of it. The logs are
-simulated walks (100 Hz encoders, 20 Hz tracker, every radio imperfection) written at speed through
-the recorder's own ingest and writer (testkit/fieldlog.py). Baselines, in the same process: reading
+`pipeline build-dataset --log` and `calibrate --log`) grows with the log, and how fast the reader
+gets a log's joint and reference streams out of it. The logs are simulated walks (100 Hz encoders,
+20 Hz tracker, every radio imperfection) written at speed through the recorder's own ingest and
+writer (testkit/fieldlog.py). Baselines, in the same process: reading
 as `replay run` did before (every record salvaged, every message decoded by mcap-ros2-support), and
 mcap's indexed reader with mcap-ros2-support's decoder on the same file."""
 
@@ -67,18 +68,14 @@ def launched(argv: list[str]) -> tuple[float, int]:
 
 def pipeline_peaks(logs: dict[float, Path], folder: Path) -> dict[str, dict[float, int]]:
     """Peak RSS (kB) of `pipeline build-dataset --log` and `pipeline calibrate --log` of each log."""
-    commands = {
-        "build-dataset": lambda log, d: [
-            "build-dataset",
-            "--log",
-            str(log),
-            "--no-synthetic",
-            "--store",
-            str(folder / f"store{d:.0f}"),
-        ],
-        "calibrate": lambda log, d: ["calibrate", str(PAPER_ROBOT), "--log", str(log), "--out", str(folder / f"cal{d:.0f}.yaml")],
-    }
-    return {name: {d: launched([str(PIPELINE), *argv(log, d)])[1] for d, log in logs.items()} for name, argv in commands.items()}
+    peaks: dict[str, dict[float, int]] = {"build-dataset": {}, "calibrate": {}}
+    for d, log in logs.items():
+        store, robot_file = folder / f"store{d:.0f}", folder / f"cal{d:.0f}.yaml"
+        build = ["build-dataset", "--log", str(log), "--no-synthetic", "--store", str(store)]
+        fit = ["calibrate", str(PAPER_ROBOT), "--log", str(log), "--out", str(robot_file)]
+        peaks["build-dataset"][d] = launched([str(PIPELINE), *build])[1]
+        peaks["calibrate"][d] = launched([str(PIPELINE), *fit])[1]
+    return peaks
 
 
 def read_as_before(log: Path) -> int:

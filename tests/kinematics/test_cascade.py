@@ -8,12 +8,13 @@ import pytest
 import yaml
 from scipy.optimize import least_squares
 
-from kinematics import Robot, Verdict
+from kinematics import Robot, Verdict, cascade
 from kinematics.cascade import CHUNK, NETWORK, WARM, CascadeEstimator
-from kinematics.network import PoseNetwork
+from kinematics.network import BLOCK_ROWS, PoseNetwork
 from kinematics.paper import published_trajectory
 from testkit.quick_model import nominal_samples
 from tests.conftest import PAPER_YAML
+from tests.kinematics.test_suspect_cable import readings, walk
 
 POSE_TOL = 1e-9  # metres and radians (1e-6 mm): exact lengths and a converged refinement
 
@@ -228,10 +229,6 @@ def test_a_batch_refined_a_chunk_at_a_time_is_the_batch_refined_at_once(artifact
     pose accepted in the chunk before. The vectorised solves' rounding depends on a sample's place in its batch on this
     machine (one of 1,324 samples here took 78 steps in one and 76 in the other), so poses agree within 1e-3 of their
     standard deviation, far inside it, and T and residuals to 1e-6 of themselves, as in tests/replay/test_replay_windows.py."""
-    from kinematics import cascade
-    from kinematics.network import BLOCK_ROWS
-    from tests.kinematics.test_suspect_cable import readings, walk
-
     estimator = CascadeEstimator(robot, PoseNetwork(artifact))
     t, poses = walk(robot, 2 * BLOCK_ROWS + 300)
     q = readings(robot, poses, robot.noise, 11)
